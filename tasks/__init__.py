@@ -1,0 +1,19 @@
+"""Luigi tasks of the SAS pipeline: thin wrappers around `pipeline/` and `model/`.
+
+`luigi --module tasks All --local-scheduler` runs the whole DAG. Every stage's tunables are
+read from the section of `luigi.cfg` named after its class.
+"""
+import os
+
+import luigi.configuration
+
+# LUIGI_CONFIG_PATH names one file for luigi itself; we also accept several profiles
+# separated by ':' (e.g. configs/r2r.cfg:configs/paper.cfg), later ones overriding earlier ones.
+_paths = os.environ.get("LUIGI_CONFIG_PATH", "")
+if os.pathsep in _paths:
+    for _p in _paths.split(os.pathsep):
+        if _p:
+            luigi.configuration.add_config_path(_p)
+
+from tasks.base import Stage, dataset  # noqa: E402,F401
+from tasks.all import All  # noqa: E402,F401

@@ -1,0 +1,155 @@
+"""The DAG framework: fingerprints, rerun semantics, atomicity, metadata, manifest.
+
+Each scenario runs the real `luigi` command line in a subprocess (local scheduler) over a
+temp copy of `toy_stages.py`, the way a user runs the pipeline.
+"""
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pandas as pd
+import pyarrow.parquet as pq
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture()
+def toy(tmp_path):
+    shutil.copy(REPO / "tests" / "toy_stages.py", tmp_path / "toy_stages.py")
+    (tmp_path / "luigi.cfg").write_text(
+        "[core]\nautoload_range=false\n[retcode]\nalready_running=10\nmissing_data=20\n"
+        "not_run=25\ntask_failed=30\nscheduling_error=35\nunhandled_exception=40\n"
+        f"[dataset]\nroot={tmp_path / 'artifacts'}\n"
+    )
+    return tmp_path
+
+
+def luigi_run(cwd: Path, *args: str, check: bool = True) -> subprocess.CompletedProcess:
+    env = {**os.environ, "PYTHONPATH": f"{cwd}{os.pathsep}{REPO}"}
+    env.pop("LUIGI_CONFIG_PATH", None)
+    p = subprocess.run([sys.executable, "-m", "luigi", "--module", "toy_stages", *args, "--local-scheduler"],
+                       cwd=cwd, env=env, capture_output=True, text=True, timeout=120)
+    if check:
+        assert p.returncode == 0, p.stdout + p.stderr
+    return p
+
+
+def run_ids(root: Path) -> dict[str, str]:
+    ids = {}
+    for s in "abc":
+        m = root / "artifacts" / "synthetic" / s / "_stage.json"
+        ids[s] = json.loads(m.read_text())["run_id"] if m.exists() else None
+    return ids
+
+
+def changed(before: dict, after: dict) -> set[str]:
+    return {k for k in before if before[k] != after[k]}
+
+
+def test_build_writes_metadata_and_manifest(toy):
+    luigi_run(toy, "ToyAll")
+    ds = toy / "artifacts" / "synthetic"
+    c = pq.read_table(ds / "c" / "c.parquet")
+    meta = json.loads(c.schema.metadata[b"pipeline"])
+    assert meta["task"] == "C" and meta["params"] == {"fail": False}
+    assert set(meta["input_fingerprints"]) == {"b"} and len(meta["code_fingerprint"]) == 64
+    assert list(pd.read_parquet(ds / "c" / "c.parquet").z) == [1, 3, 5]
+    man = pd.read_parquet(ds / "manifest.parquet")
+    assert set(man.stage) == {"a", "b", "c"}
+    assert man.set_index("path").loc["c/c.parquet", "rows"] == 3
+    for p in man.path:  # every artifact in the manifest opens with pandas
+        if p.endswith(".parquet"):
+            pd.read_parquet(ds / p)
+
+
+def test_noop_rerun_is_fast_and_runs_nothing(toy):
+    luigi_run(toy, "ToyAll")
+    before = run_ids(toy)
+    t0 = time.time()
+    luigi_run(toy, "ToyAll")
+    assert changed(before, run_ids(toy)) == set()
+    assert time.time() - t0 < 20  # generous: interpreter start-up; the check itself is milliseconds
+
+
+def test_parameter_change_reruns_stage_and_downstream_only(toy):
+    luigi_run(toy, "ToyAll")
+    before = run_ids(toy)
+    luigi_run(toy, "ToyAll", "--B-factor", "5")
+    assert changed(before, run_ids(toy)) == {"b", "c"}
+    assert list(pd.read_parquet(toy / "artifacts/synthetic/c/c.parquet").z) == [1, 6, 11]
+
+
+def test_code_change_reruns_stage_and_downstream_only(toy):
+    luigi_run(toy, "ToyAll")
+    before = run_ids(toy)
+    src = (toy / "toy_stages.py").read_text()
+    (toy / "toy_stages.py").write_text(src.replace("df.assign(z=df.y + 1)", "df.assign(z=df.y + 2)"))
+    luigi_run(toy, "ToyAll")
+    # the toy module holds all three stages, so all share one code fingerprint... except that
+    # code fingerprints are per *module*: separate modules are what real stages use. Here we
+    # check the file-level rule: every stage defined in the edited module reruns.
+    assert changed(before, run_ids(toy)) == {"a", "b", "c"}
+
+
+def test_code_change_in_library_module_reruns_only_its_users(toy):
+    (toy / "toylib.py").write_text("def bump(v):\n    return v + 1\n")
+    src = (toy / "toy_stages.py").read_text()
+    src = src.replace("import pandas as pd\n", "import pandas as pd\nimport toylib\n")
+    src = src.replace('    stage = "c"\n', '    stage = "c"\n    code = (toylib,)\n')
+    src = src.replace("df.assign(z=df.y + 1)", "df.assign(z=toylib.bump(df.y))")
+    (toy / "toy_stages.py").write_text(src)
+    luigi_run(toy, "ToyAll")
+    before = run_ids(toy)
+    (toy / "toylib.py").write_text("def bump(v):\n    return v + 10\n")
+    luigi_run(toy, "ToyAll")
+    assert changed(before, run_ids(toy)) == {"c"}
+    assert list(pd.read_parquet(toy / "artifacts/synthetic/c/c.parquet").z) == [10, 12, 14]
+
+
+def test_rerun_flag_forces_stage_and_downstream(toy):
+    luigi_run(toy, "ToyAll")
+    before = run_ids(toy)
+    luigi_run(toy, "ToyAll", "--B-rerun")
+    assert changed(before, run_ids(toy)) == {"b", "c"}
+    # forcing a root task alone, then All: the downstream sees a new upstream run and reruns
+    mid = run_ids(toy)
+    luigi_run(toy, "A", "--rerun")
+    assert changed(mid, run_ids(toy)) == {"a"}
+    luigi_run(toy, "ToyAll")
+    assert changed(mid, run_ids(toy)) == {"a", "b", "c"}
+
+
+def test_failed_stage_exits_nonzero_and_leaves_nothing(toy):
+    luigi_run(toy, "ToyAll")
+    before = run_ids(toy)
+    p = luigi_run(toy, "ToyAll", "--C-fail", check=False)
+    assert p.returncode == 30, p.stdout + p.stderr  # [retcode] task_failed
+    ds = toy / "artifacts" / "synthetic"
+    # the previous complete C is untouched, no temp directory is left behind
+    assert run_ids(toy) == before
+    assert not list(ds.glob(".tmp-*"))
+
+
+def test_killed_stage_leaves_no_complete_artifact(toy):
+    """SIGKILL a stage mid-write: the stage is not complete and reruns cleanly."""
+    src = (toy / "toy_stages.py").read_text()
+    src = src.replace('        out.write_parquet("c.parquet", df.assign(z=df.y + 1))\n',
+                      '        out.write_parquet("c.parquet", df.assign(z=df.y + 1))\n'
+                      '        import os, signal, pathlib\n'
+                      '        if pathlib.Path("KILL").exists():\n'
+                      '            os.kill(os.getpid(), signal.SIGKILL)\n')
+    (toy / "toy_stages.py").write_text(src)
+    (toy / "KILL").write_text("")
+    luigi_run(toy, "ToyAll", check=False)
+    ds = toy / "artifacts" / "synthetic"
+    assert (ds / "b" / "_stage.json").exists()
+    assert not (ds / "c").exists()  # half-written output exists only in a .tmp- dir
+    assert list(ds.glob(".tmp-c-*"))
+    (toy / "KILL").unlink()
+    luigi_run(toy, "ToyAll")
+    assert (ds / "c" / "_stage.json").exists() and not list(ds.glob(".tmp-*"))
