@@ -140,6 +140,7 @@ def edge_geometry(src_pos: np.ndarray, dst_pos: np.ndarray):
     horiz = np.hypot(d[:, 0], d[:, 1])
     distance = np.sqrt(horiz**2 + d[:, 2] ** 2)
     heading = np.mod(np.arctan2(d[:, 0], d[:, 1]), 2 * np.pi)  # clockwise from +y
+    heading[heading >= 2 * np.pi] = 0.0  # mod of a tiny negative rounds up to 2*pi
     elevation = np.arctan2(d[:, 2], horiz)
     return distance, heading, elevation
 
@@ -153,12 +154,13 @@ def read_connectivity(conn_dir, scans: Iterable[str] | None = None, progress: Pr
     """
     conn_dir = Path(conn_dir)
     scans = list_scans(conn_dir) if scans is None else list(scans)
+    for scan in scans:  # all ids before any file name is built from one
+        check_scan_id(scan, conn_dir, None, "scans")
     vparts, eparts = [], []
     for k, scan in enumerate(scans):
-        check_scan_id(scan, conn_dir, None, "scans")
         file = conn_dir / f"{scan}{CONNECTIVITY_SUFFIX}"
         if not file.is_file():
-            raise InputError(conn_dir / "scans.txt", scan, None, f"a graph file {file.name}", "missing")
+            raise InputError(file, None, None, f"the connectivity graph of scan {scan}", "no such file")
         ids, pos, height, included, unob = _parse_graph(file, scan)
         vparts.append((scan, ids, pos, height, included))
         mask = unob & included[:, None] & included[None, :]

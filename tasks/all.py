@@ -1,6 +1,8 @@
 """`All`: the whole DAG. Each issue that adds a stage adds it here."""
 import luigi
 
+from tasks.base import dataset
+
 
 class All(luigi.WrapperTask):
     """Every stage that exists, for the configured [dataset]."""
@@ -8,4 +10,9 @@ class All(luigi.WrapperTask):
     def requires(self):
         from tasks.import_dataset import ImportDataset
 
-        return [ImportDataset()]
+        reqs = [ImportDataset()]
+        if dataset().name == "synthetic":
+            from tasks.world import RenderViews
+
+            reqs.append(RenderViews())
+        return reqs

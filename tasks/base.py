@@ -142,6 +142,24 @@ def _flatten_requires(req: Any) -> dict[str, "Stage"]:
     return out
 
 
+def external_signature(paths: Iterable[Path]) -> list:
+    """(path, size, mtime_ns) of every file under the given paths; missing paths recorded as such."""
+    sig = []
+    for p in paths:
+        p = Path(p)
+        if p.is_dir():
+            files = sorted(f for f in p.rglob("*") if f.is_file())
+        else:
+            files = [p]
+        for f in files:
+            try:
+                st = f.stat()
+                sig.append([str(f), st.st_size, st.st_mtime_ns])
+            except FileNotFoundError:
+                sig.append([str(f), None, None])
+    return sig
+
+
 def read_marker(stage_dir: Path) -> dict | None:
     try:
         return json.loads((stage_dir / MARKER).read_text())
@@ -196,10 +214,17 @@ class Stage(luigi.Task):
                 "dataset": dataset().as_dict(),
                 "code": code_fingerprint(self.code_modules()),
                 "inputs": {k: t.fingerprint() for k, t in sorted(_flatten_requires(self.requires()).items())},
+                "external": external_signature(self.external_inputs()),
             }
             fp = hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()
             self.__dict__["_fp"] = fp
         return fp
+
+    def external_inputs(self) -> list[Path]:
+        """Files/directories outside the artifact tree that this stage reads (real datasets,
+        checkpoints). Their sizes and modification times are part of the fingerprint, the
+        way make treats sources."""
+        return []
 
     def provenance(self) -> dict:
         reqs = _flatten_requires(self.requires())
@@ -246,7 +271,13 @@ class Stage(luigi.Task):
             im = read_marker(t.stage_dir())
             if im is None or m.get("input_runs", {}).get(name) != im.get("run_id"):
                 return False
-        return not self._forced()
+        # dynamic requirements (shards yielded from run()): they must still be the runs we merged
+        root = dataset().dataset_dir()
+        for rel, run_id in m.get("dynamic_runs", {}).items():
+            im = read_marker(root / rel)
+            if im is None or im.get("run_id") != run_id:
+                return False
+        return True
 
     def output(self):
         return luigi.LocalTarget(str(self.stage_dir() / MARKER))
@@ -292,6 +323,7 @@ class Transaction:
         self.dir = self.final.parent / f".tmp-{self.final.name}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
         self.meta = json.dumps(task.provenance(), sort_keys=True)
         self.outputs: list[dict] = []
+        self.dynamic: list[Stage] = []  # shards yielded from run(), recorded in the marker
 
     def __enter__(self) -> "Transaction":
         _clean_stale_tmp(self.final)
@@ -304,9 +336,9 @@ class Transaction:
         p.parent.mkdir(parents=True, exist_ok=True)
         return p
 
-    def write_parquet(self, name: str, df: pd.DataFrame) -> Path:
+    def write_parquet(self, name: str, df: pd.DataFrame, schema: pa.Schema | None = None) -> Path:
         p = self.path(name)
-        table = pa.Table.from_pandas(df, preserve_index=False)
+        table = pa.Table.from_pandas(df, schema=schema, preserve_index=False)
         write_table_with_meta(table, p, self.meta)
         return p
 
@@ -343,6 +375,8 @@ class Transaction:
             "stage": self.task.stage,
             "task_id": self.task.task_id,
             "input_runs": input_runs,
+            "dynamic_runs": {str(t.stage_dir().relative_to(dataset().dataset_dir())):
+                             (read_marker(t.stage_dir()) or {}).get("run_id") for t in self.dynamic},
             "outputs": outputs,
         }
         (self.dir / MARKER).write_text(json.dumps(marker, indent=1, sort_keys=True))
@@ -461,3 +495,29 @@ def update_manifest(ds_dir: Path) -> pd.DataFrame:
         meta = json.dumps({"task": "manifest", "params": {}, "dataset": dataset().as_dict()})
         write_table_with_meta(pa.Table.from_pandas(df, preserve_index=False), ds_dir / "manifest.parquet", meta)
         return df
+
+
+class ShardedStage(Stage):
+    """A stage computed per shard (one Luigi task per scan), then merged into one artifact.
+
+    Subclasses implement ``shards()`` (the shard tasks, which may depend on upstream
+    artifacts, hence yielded as dynamic requirements from ``run``) and ``merge(out, shards)``.
+    Run shards in parallel with ``--workers N`` (or many machines against one ``luigid``).
+    The merged marker records each shard's run id, so a recomputed shard makes the merge stale.
+    """
+
+    def shards(self) -> list[Stage]:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def merge(self, out: "Transaction", shards: list[Stage]) -> None:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def run(self):
+        shards = self.shards()
+        yield shards
+        t0 = time.time()
+        with Transaction(self) as tx:
+            tx.dynamic = list(shards)
+            self.merge(tx, shards)
+        log.info("%s merged %d shards in %.1f s", self.task_id, len(shards), time.time() - t0)
+        update_manifest(dataset().dataset_dir())

@@ -336,7 +336,7 @@ def read_views(h5_path: str | os.PathLike, viewpoint: str) -> dict:
         raise RenderError(h5_path, None, None, "an existing rendered-views HDF5 file")
     with h5py.File(h5_path, "r") as f:
         if viewpoint not in f:
-            raise RenderError(h5_path, f"viewpoint {viewpoint}", None, f"a group per viewpoint (file has {len(f)} others)")
+            raise RenderError(h5_path, f"viewpoint {viewpoint}", None, f"a group for this viewpoint (the file has {len(f)} viewpoints)")
         g = f[viewpoint]
         out = {}
         for name in ("rgb", "depth", "instance"):

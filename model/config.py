@@ -1,0 +1,199 @@
+"""Configuration dataclasses for the speaker models and their training.
+
+`SpeakerConfig` holds every dimension and switch of a speaker (SAS and the two baselines);
+`TrainConfig` holds everything the training loop needs. Both are plain dataclasses that
+round-trip through JSON (`to_dict` / `from_dict`), because they are stored inside every
+checkpoint and compared on resume.
+
+Profiles:
+
+* ``SpeakerConfig()``            - small CPU default (trains in minutes on 2 cores);
+* ``SpeakerConfig.paper()``      - the paper's SAS (hidden 512, BiLSTM/QKV 768, GloVe-300
+  word embeddings, 2176-d view features, K = 6 objects per view): ~14.3M parameters;
+* ``SpeakerConfig.paper("speaker_follower" | "envdrop")`` - the baselines at the sizes
+  of their papers (hidden 512);
+* ``TrainConfig.paper()``        - AdamW, lr 5e-4, batch 8, 100k iterations, 2:1:1 losses.
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+ARCHS = ("sas", "speaker_follower", "envdrop")
+
+
+def _from_dict(cls, d: dict[str, Any]):
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = set(d) - names
+    if unknown:
+        raise ValueError(f"{cls.__name__}: unknown field(s) {sorted(unknown)}; known: {sorted(names)}")
+    kw = dict(d)
+    for f in dataclasses.fields(cls):
+        # JSON turns tuples into lists; keep the dataclass comparable after a round trip.
+        if f.name in kw and isinstance(kw[f.name], list) and isinstance(f.default, tuple):
+            kw[f.name] = tuple(kw[f.name])
+    return cls(**kw)
+
+
+@dataclass(frozen=True)
+class SpeakerConfig:
+    """Every dimension and switch of a speaker.
+
+    Feature dims (``n_views``, ``view_dim``, ``obj_dim``, ``max_objects``, ``sem_dim``) must
+    match the feature provider: use :meth:`with_dims` with ``provider.dims``.
+    """
+
+    arch: str = "sas"                 # "sas" | "speaker_follower" | "envdrop"
+    vocab_size: int = 992             # R2R train: 988 words + <PAD> <UNK> <BOS> <EOS>
+    # --- input features (from the provider) ---
+    n_views: int = 36                 # 3 elevations x 12 headings, index = 12 * row + heading step
+    view_dim: int = 64                # f_c: image feature + trailing angle feature
+    angle_dim: int = 8                # trailing part of f_c that is geometry (never feature-dropped)
+    obj_dim: int = 20                 # E_so: ROI feature + [cx, cy, size, distance]
+    obj_geo_dim: int = 4              # trailing geometric part of E_so (never feature-dropped)
+    max_objects: int = 4              # K objects per view
+    sem_dim: int = 30                 # 3 * GloVe dim (obj; rel; obj) and (obj; in; room)
+    action_dim: int = 4               # E_a = [cos e, sin e, cos h, sin h]
+    # --- sizes ---
+    action_emb: int = 16              # action embedding fed to BiLSTM_A
+    word_emb: int = 32
+    hidden: int = 64                  # LSTM_v, f_cs, gates, decoder LSTM
+    enc_hidden: int = 64              # BiLSTM output (both directions together)
+    enc_layers: int = 2               # layers of BiLSTM_A ("two-layer BiLSTM")
+    va_layers: int = 1                # layers of BiLSTM_VA
+    qkv: int = 64                     # query/key/value size of the scaled-dot attentions
+    # --- SAS switches ---
+    affinity: str = "fixed"           # view-patch affinity f_p: "fixed" (grid adjacency) | "learnt"
+    object_pool: str = "mean"         # pooling of a view's objects into E_so: "mean" | "max"
+    use_structural: bool = True       # E_so (objects) in f_cs
+    use_semantic: bool = True         # E_sm (per-view obj-rel-obj triple) in f_cs
+    use_room: bool = True             # obj-in-room encoding joined per step
+    # --- regularisation ---
+    dropout: float = 0.3              # embedding / hidden dropout
+    feat_dropout: float = 0.3         # feature dropout on image features (EnvDrop-style)
+    # --- special token ids (fixed by model.vocab) ---
+    pad_id: int = 0
+    unk_id: int = 1
+    bos_id: int = 2
+    eos_id: int = 3
+
+    def __post_init__(self):
+        if self.arch not in ARCHS:
+            raise ValueError(f"SpeakerConfig.arch: expected one of {ARCHS}, got {self.arch!r}")
+        if self.affinity not in ("fixed", "learnt"):
+            raise ValueError(f"SpeakerConfig.affinity: expected 'fixed' or 'learnt', got {self.affinity!r}")
+        if self.object_pool not in ("mean", "max"):
+            raise ValueError(f"SpeakerConfig.object_pool: expected 'mean' or 'max', got {self.object_pool!r}")
+        if self.enc_hidden % 2:
+            raise ValueError(f"SpeakerConfig.enc_hidden: expected an even size (two directions), got {self.enc_hidden}")
+        if not 0 <= self.angle_dim <= self.view_dim or not 0 <= self.obj_geo_dim <= self.obj_dim:
+            raise ValueError("SpeakerConfig: angle_dim/obj_geo_dim must not exceed view_dim/obj_dim")
+
+    @classmethod
+    def paper(cls, arch: str = "sas", vocab_size: int = 992, **overrides) -> "SpeakerConfig":
+        """The paper's sizes. SAS: ~14.3M parameters with the R2R vocabulary (992)."""
+        common = dict(arch=arch, vocab_size=vocab_size, n_views=36, view_dim=2176, angle_dim=128,
+                      obj_dim=2048 + 4, obj_geo_dim=4, max_objects=6, sem_dim=3 * 300,
+                      word_emb=300, hidden=512, dropout=0.5, feat_dropout=0.3)
+        if arch == "sas":
+            common.update(action_emb=64, enc_hidden=768, enc_layers=2, va_layers=1, qkv=768)
+        else:  # Fried et al. 2018 / Tan et al. 2019 speakers: hidden 512 throughout
+            common.update(action_emb=64, enc_hidden=512, enc_layers=1, va_layers=1, qkv=512)
+        common.update(overrides)
+        return cls(**common)
+
+    def with_dims(self, dims: dict[str, int]) -> "SpeakerConfig":
+        """Copy with the feature dims of a provider (``provider.dims``)."""
+        kw = {"n_views": dims["n_views"], "view_dim": dims["view"], "obj_dim": dims["object"],
+              "max_objects": dims["max_objects"], "sem_dim": dims["sem"]}
+        for k in ("angle", "object_geo"):
+            if k in dims:
+                kw["angle_dim" if k == "angle" else "obj_geo_dim"] = dims[k]
+        kw["angle_dim"] = min(kw.get("angle_dim", self.angle_dim), kw["view_dim"])
+        kw["obj_geo_dim"] = min(kw.get("obj_geo_dim", self.obj_geo_dim), kw["obj_dim"])
+        return dataclasses.replace(self, **kw)
+
+    def replace(self, **kw) -> "SpeakerConfig":
+        return dataclasses.replace(self, **kw)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "SpeakerConfig":
+        return _from_dict(cls, d)
+
+
+# TrainConfig fields that may differ between a checkpoint and the run resuming it: they do
+# not change what an iteration computes (only how long we run, how often we look).
+RESUME_SAFE_FIELDS = frozenset({"iterations", "val_every", "ckpt_every", "log_every", "progress_bar",
+                                "val_max_paths", "val_max_instructions"})
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Everything the training loop needs. Defaults: a small CPU run."""
+
+    iterations: int = 2000
+    batch_size: int = 16
+    lr: float = 5e-4
+    weight_decay: float = 0.01
+    betas: tuple = (0.9, 0.999)
+    schedule: str = "constant"        # "constant" | "linear" (decay to 0) | "cosine"
+    warmup: int = 0                   # linear warm-up iterations
+    grad_clip: float = 5.0            # max global grad norm; 0 disables
+    seed: int = 0
+    # --- objective: total = l_lm * L_LM + l_uls * L_ULS + l_tal * L_TAL ---
+    lambda_lm: float = 2.0
+    lambda_uls: float = 1.0
+    lambda_tal: float = 1.0
+    use_tal: bool = True
+    use_uls: bool = True
+    uls_ngram: int = 4                # n of the repeated n-grams that ULS penalises
+    uls_len: int = 32                 # greedy continuation length
+    uls_prefix_max: int = 40          # ground-truth prefix length ~ U[1, min(this, shortest instr)]
+    uls_every: int = 1                # apply ULS every k-th iteration
+    forcing: str = "teacher"          # "teacher" | "student"
+    student_mode: str = "sample"      # student forcing: "sample" | "argmax" previous token
+    # --- validation / checkpoints / logs ---
+    val_every: int = 500
+    val_max_paths: int | None = None  # decode at most this many paths per val set (None: all)
+    val_max_instructions: int | None = None  # val loss on at most this many instructions
+    val_batch_size: int = 32
+    decode_max_len: int = 80
+    best_metric: str = "bleu4"        # "bleu4" | "cider" | "loss" (first val set) or "<name>_<metric>"
+    ckpt_every: int = 500
+    log_every: int = 10
+    progress_bar: bool = True
+
+    def __post_init__(self):
+        if self.schedule not in ("constant", "linear", "cosine"):
+            raise ValueError(f"TrainConfig.schedule: expected constant/linear/cosine, got {self.schedule!r}")
+        if self.forcing not in ("teacher", "student"):
+            raise ValueError(f"TrainConfig.forcing: expected 'teacher' or 'student', got {self.forcing!r}")
+        if self.student_mode not in ("sample", "argmax"):
+            raise ValueError(f"TrainConfig.student_mode: expected 'sample' or 'argmax', got {self.student_mode!r}")
+        if self.iterations < 0 or self.batch_size < 1:
+            raise ValueError("TrainConfig: iterations must be >= 0 and batch_size >= 1")
+
+    @classmethod
+    def paper(cls, **overrides) -> "TrainConfig":
+        """The paper's schedule: AdamW lr 5e-4, batch 8, 100k iterations, 2:1:1, TF + ULS + TAL."""
+        kw = dict(iterations=100_000, batch_size=8, lr=5e-4, schedule="constant",
+                  lambda_lm=2.0, lambda_uls=1.0, lambda_tal=1.0, use_tal=True, use_uls=True,
+                  val_every=2000, ckpt_every=2000, log_every=50)
+        kw.update(overrides)
+        return cls(**kw)
+
+    def replace(self, **kw) -> "TrainConfig":
+        return dataclasses.replace(self, **kw)
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["betas"] = list(d["betas"])
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "TrainConfig":
+        return _from_dict(cls, d)

@@ -1,0 +1,326 @@
+"""Action phrases from navigation instructions: the paper's Algorithm 2 on spaCy parses.
+
+Algorithm 2 (appendix "Algorithm to extract action phrases") walks consecutive word pairs
+``(w_j, w_j+1)``; ``check_verb`` gives each word a class:
+
+    l_typ = {TRANVERB, DITRANVERB, INTRANVERB, NOUN}
+    l_pos = {ADV, ADP, INTJ, DET, INTRANVERB}
+    if class(w_j) in l_typ:
+        if class(w_j+1) in l_pos: emit "w_j w_j+1"
+        elif class(w_j) != NOUN:  emit "w_j"
+
+How spaCy's analysis maps to ``check_verb`` (the paper does not say; this is our reading):
+
+* a token is a *verb* when its coarse ``pos_`` is VERB (AUX such as "be" is not an action),
+  after the imperative correction below;
+* TRANVERB   - the verb has a direct object: a ``dobj`` child ("exit the bedroom", "take a
+  left"); for a token we re-tagged as a verb, a noun child to its right that the parser
+  attached as ``npadvmod``/``appos``/``attr`` also counts (that is how the parser misattaches
+  the object of a verb it took for a noun);
+* DITRANVERB - a direct object and a second complement: a ``dative``/``iobj``/``oprd``
+  child, or a ``prep`` child with its own ``pobj`` ("take the stairs to the second floor");
+* INTRANVERB - any other verb ("walk past the tv", "turn left", "wait");
+* NOUN / ADV / ADP / INTJ / DET - spaCy's ``pos_`` as is (PROPN counts as NOUN).
+
+Imperative correction. en_core_web_sm is trained on news text and tags sentence-initial
+imperatives wrongly ("Turn left" -> Turn/NOUN left/VERB(VBD, "leave"), "Exit the room" ->
+Exit/NOUN). We therefore parse the text with its tokens lower-cased (which fixes most of
+it; the tokenisation stays that of the text as written) and then
+re-tag (1) a word of :data:`NAV_VERBS` at the start of a clause (sentence start, or after
+punctuation, a conjunction or "then"), or followed by a direction word or an adverb ("at the
+bottom turn slightly right"), as VERB, and (2) a direction word of
+:data:`DIRECTION_WORDS` tagged VERB/ADJ/NOUN right after a verb or an adverb as ADV.
+
+Extension beyond the algorithm (kind ``"direction"``): a direction word whose syntactic
+head is a verb, or a motion preposition (to/towards) attached to a verb ("turn slightly
+left", "take a left", "turn to your right"; not "on your right", which places a landmark), and that is not already the second word of a phrase, is emitted on
+its own, because Algorithm 2 drops the direction in "turn slightly left" -> "turn slightly".
+Pass ``directions=False`` for the algorithm alone; ``nouns=False`` drops the NOUN-led
+pairs ("door on") that the algorithm emits but that are not actions.
+"""
+from __future__ import annotations
+
+import re
+
+import numpy as np
+import pandas as pd
+from spacy import symbols as S
+
+from pipeline.errors import InputError
+
+KINDS = ("tranverb", "ditranverb", "intranverb", "noun", "direction")
+# Integer class codes used inside the vectorised pass (index into KINDS for the first 4).
+TRAN, DITRAN, INTRAN, NOUN, ADV, ADP, INTJ, DET, OTHER = range(9)
+_L_TYP = np.array([TRAN, DITRAN, INTRAN, NOUN])
+_L_POS = np.array([ADV, ADP, INTJ, DET, INTRAN])
+
+NAV_VERBS = frozenset(
+    """walk go turn stop wait exit enter take leave continue make pass move head keep stand
+    follow cross proceed step start climb descend ascend veer travel bear face pause approach
+    navigate circle curve rotate pivot halt stay remain reach look come get use hang run jog
+    loop swing exit go""".split()
+)
+DIRECTION_WORDS = frozenset(
+    """left right around straight forward forwards ahead back backward backwards up down
+    upstairs downstairs""".split()
+)
+_MOTION_PREPS = ("to", "towards", "toward")
+# A word after which a new clause (and so an imperative verb) may start.
+_CLAUSE_OPENERS = frozenset("and then now please finally next also but or & so".split())
+
+OUTPUT_COLUMNS = ["instr_id", "sub_idx", "k", "phrase", "kind", "start", "end"]
+_ASCII_LETTER = re.compile(r"[A-Za-z]")
+_ANY_LETTER = re.compile(r"[^\W\d_]")
+_ATTRS = ["LOWER", "POS", "DEP", "HEAD", "SENT_START", "IS_PUNCT"]
+
+
+def _hashes(nlp, words) -> np.ndarray:
+    return np.array([nlp.vocab.strings.add(w) for w in words], dtype=np.uint64)
+
+
+def explode_instructions(instructions: pd.DataFrame) -> pd.DataFrame:
+    """Rows ``(instr_id, sub_idx, text)`` for :func:`parse_actions` from an instructions table.
+
+    Each instruction gives one row with ``sub_idx = -1`` (the whole text) and, where
+    ``sub_instructions`` is a non-empty list, one row per sub-instruction (0-based ``sub_idx``).
+    """
+    _require(instructions, ["instr_id", "text"], "explode_instructions input")
+    whole = pd.DataFrame(
+        {"instr_id": instructions["instr_id"].to_numpy(), "sub_idx": -1,
+         "text": instructions["text"].to_numpy()}
+    )
+    if "sub_instructions" not in instructions.columns:
+        return whole
+    subs = instructions[["instr_id", "sub_instructions"]].explode("sub_instructions")
+    subs = subs[subs["sub_instructions"].notna()]
+    subs = subs.assign(sub_idx=subs.groupby(level=0).cumcount()).rename(
+        columns={"sub_instructions": "text"})
+    return pd.concat([whole, subs[["instr_id", "sub_idx", "text"]]], ignore_index=True)
+
+
+def lowercase_docs(nlp, texts):
+    """Tokenise ``texts`` as written, then lower-case each token (a generator of Docs).
+
+    Lower-casing the raw string would change spaCy's tokenisation: its infix rule splits
+    "room.Walk" but not "room.walk", which would also merge two sentences. Building the Doc
+    from the original tokens keeps token indices identical to ``nlp(text)``'s.
+    """
+    from spacy.tokens import Doc
+
+    for d in nlp.tokenizer.pipe(texts, batch_size=1000):
+        yield Doc(nlp.vocab, words=[t.lower_ for t in d],
+                  spaces=[bool(t.whitespace_) for t in d])
+
+
+def _require(df, cols, what):
+    if not isinstance(df, pd.DataFrame):
+        raise InputError(what, expected="a pandas DataFrame", got=type(df).__name__)
+    missing = [c for c in cols if c not in df.columns]
+    if missing:
+        raise InputError(df.attrs.get("source", what), field=missing[0],
+                         expected=f"columns {cols}", got=list(df.columns))
+
+
+def _screen(texts: pd.Series, source: str):
+    """Split texts into parseable ones and the empty / non-English ones (by position)."""
+    bad_type = ~texts.map(lambda t: t is None or isinstance(t, str) or
+                          (isinstance(t, float) and np.isnan(t)))
+    if bad_type.any():
+        i = int(np.flatnonzero(bad_type.to_numpy())[0])
+        raise InputError(source, record=i, field="text", expected="a string",
+                         got=type(texts.iloc[i]).__name__)
+    s = texts.fillna("").astype(str)
+    empty = s.str.strip().eq("").to_numpy()
+    # Non-English: letters present but fewer than half of them ASCII (the parser is English
+    # only and would return nonsense tags for e.g. Chinese or Hindi text).
+    n_letters = s.str.count(_ANY_LETTER.pattern).to_numpy()
+    n_ascii = s.str.count(_ASCII_LETTER.pattern).to_numpy()
+    non_english = ~empty & ((n_letters == 0) | (n_ascii * 2 < n_letters))
+    return s.to_numpy(dtype=object), empty, non_english
+
+
+def _arrays(docs):
+    """Concatenate token attributes of many docs into flat arrays (one row per token)."""
+    arrs = [d.to_array(_ATTRS) for d in docs]
+    lens = np.fromiter((len(a) for a in arrs), dtype=np.int64, count=len(arrs))
+    if lens.sum() == 0:
+        z = np.zeros(0, dtype=np.int64)
+        return z.astype(np.uint64), z, z, z, z, z, lens
+    a = np.concatenate([x for x in arrs if len(x)], axis=0)
+    lower = a[:, 0]
+    sig = a.view(np.int64)
+    pos, dep, rel_head, sent_start, punct = (sig[:, i] for i in range(1, 6))
+    return lower, pos, dep, rel_head, sent_start, punct, lens
+
+
+def classify_tokens(nlp, lower, pos, dep, head, first_in_doc, sent_start, punct):
+    """Algorithm 2's ``check_verb`` for every token of a flat token array.
+
+    ``head`` holds absolute token indices into the same flat array. Returns
+    ``(cls, pos_fixed)``: the class code per token (TRAN/DITRAN/INTRAN/NOUN/ADV/ADP/INTJ/
+    DET/OTHER) and the coarse POS after the imperative correction.
+    """
+    n = len(lower)
+    pos = pos.copy()
+    prev_lower = np.roll(lower, 1)
+    prev_pos = np.roll(pos, 1)
+    prev_punct = np.roll(punct, 1).astype(bool)
+    openers = _hashes(nlp, _CLAUSE_OPENERS)
+    clause_start = (first_in_doc | (sent_start == 1) | prev_punct | (prev_pos == S.CCONJ)
+                    | np.isin(prev_lower, openers))
+    directional = np.isin(lower, _hashes(nlp, DIRECTION_WORDS))
+    nav = np.isin(lower, _hashes(nlp, NAV_VERBS))
+    # "At the bottom turn slightly right": a clause after a fronted phrase; a navigation
+    # word followed by a direction word or an adverb is a verb wherever it stands.
+    next_lower_dir = np.append(directional[1:], False) & ~np.append(first_in_doc[1:], True)
+    next_adv = np.append(pos[1:] == S.ADV, False) & ~np.append(first_in_doc[1:], True)
+    # ... unless a determiner or a direction shows it is a noun ("a left turn right after").
+    modified = np.isin(prev_pos, [S.DET, S.NUM]) | np.roll(directional, 1)
+    retagged = (nav & (clause_start | ((next_lower_dir | next_adv) & ~modified))
+                & (pos != S.VERB) & (pos != S.AUX))
+    pos[retagged] = S.VERB
+    # Direction words the tagger read as "left" = past of "leave", ADJ "right", ...
+    prev_pos = np.roll(pos, 1)
+    after_action = ~first_in_doc & ((prev_pos == S.VERB) | (prev_pos == S.ADV))
+    pos[directional & after_action & np.isin(pos, [S.VERB, S.ADJ, S.NOUN])] = S.ADV
+
+    is_verb = pos == S.VERB
+    idx = np.arange(n)
+    has_child = lambda mask: np.bincount(head[mask & (head != idx)], minlength=n) > 0  # noqa: E731
+    dep_id = lambda *names: _hashes(nlp, names)  # noqa: E731
+    dobj = has_child(np.isin(dep, dep_id("dobj")))
+    # Objects the parser misattached to a verb it thought was a noun.
+    noun_like = np.isin(pos, [S.NOUN, S.PROPN, S.PRON])
+    misattached = np.zeros(n, dtype=bool)
+    cand = noun_like & np.isin(dep, dep_id("npadvmod", "appos", "attr")) & (head < idx)
+    misattached[np.unique(head[cand])] = True
+    obj = dobj | (misattached & retagged)
+    second = has_child(np.isin(dep, dep_id("dative", "iobj", "oprd")))
+    # A prep child of the verb that itself governs a pobj: "take the stairs [to the floor]".
+    pobj_heads = head[np.isin(dep, dep_id("pobj"))]
+    prep_with_obj = np.zeros(n, dtype=bool)
+    prep_with_obj[pobj_heads] = True
+    second |= has_child(np.isin(dep, dep_id("prep")) & prep_with_obj)
+
+    cls = np.full(n, OTHER, dtype=np.int64)
+    cls[np.isin(pos, [S.NOUN, S.PROPN])] = NOUN
+    cls[pos == S.ADV] = ADV
+    cls[pos == S.ADP] = ADP
+    cls[pos == S.INTJ] = INTJ
+    cls[pos == S.DET] = DET
+    cls[is_verb] = INTRAN
+    cls[is_verb & obj] = TRAN
+    cls[is_verb & obj & second] = DITRAN
+    return cls, pos
+
+
+def parse_actions(texts: pd.DataFrame, nlp, batch_size: int = 256, n_process: int = 1,
+                  lowercase: bool = True, nouns: bool = True,
+                  directions: bool = True) -> pd.DataFrame:
+    """Run Algorithm 2 over many texts; return the ``action_phrases`` table.
+
+    ``texts``: DataFrame with columns ``instr_id``, ``sub_idx`` (-1 = whole instruction,
+    else the sub-instruction index) and ``text``; ``(instr_id, sub_idx)`` must be unique.
+    ``nlp``: a spaCy pipeline with tagger, attribute_ruler and parser
+    (:func:`pipeline.nlp.load_nlp`). Texts go through ``nlp.pipe`` in batches of
+    ``batch_size`` (``n_process`` > 1 forks spaCy workers).
+
+    Returns one row per phrase with columns ``instr_id, sub_idx, k, phrase, kind, start,
+    end``: ``k`` numbers the phrases of one text in order, ``phrase`` is lower-case,
+    ``kind`` is one of :data:`KINDS`, ``[start, end)`` is the token span in spaCy's
+    tokenisation of the text (``nlp.tokenizer(text)``; ``lowercase`` only lower-cases the
+    tokens before tagging, see :func:`lowercase_docs`). ``df.attrs["skipped"]``
+    counts texts that gave no phrase, by reason: ``empty``, ``non_english`` (neither is
+    parsed), ``no_verbs`` (parsed, no verb found: only NOUN pairs can come from it);
+    ``df.attrs["skipped_keys"]`` lists their ``(instr_id, sub_idx)`` per reason, and
+    ``df.attrs["n_texts"]`` the number of input rows.
+    """
+    source = texts.attrs.get("source", "parse_actions input") if isinstance(
+        texts, pd.DataFrame) else "parse_actions input"
+    _require(texts, ["instr_id", "sub_idx", "text"], source)
+    dup = texts.duplicated(["instr_id", "sub_idx"]).to_numpy()
+    if dup.any():
+        i = int(np.flatnonzero(dup)[0])
+        raise InputError(source, record=f"{texts['instr_id'].iloc[i]}/{texts['sub_idx'].iloc[i]}",
+                         field="instr_id, sub_idx", expected="unique (instr_id, sub_idx) pairs")
+    raw, empty, non_english = _screen(texts["text"].reset_index(drop=True), source)
+    ok = ~(empty | non_english)
+    ok_idx = np.flatnonzero(ok)
+    to_parse = raw[ok_idx]
+    if lowercase:
+        to_parse = lowercase_docs(nlp, to_parse)
+    docs = nlp.pipe(to_parse, batch_size=batch_size, n_process=n_process)
+    lower, pos, dep, rel_head, sent_start, punct, lens = _arrays(list(docs))
+
+    n = len(lower)
+    doc_of_tok = np.repeat(np.arange(len(lens)), lens)
+    offsets = np.cumsum(lens) - lens
+    local = np.arange(n) - offsets[doc_of_tok]
+    head = np.arange(n) + rel_head
+    first_in_doc = local == 0
+    cls, _ = classify_tokens(nlp, lower, pos, dep, head, first_in_doc, sent_start, punct)
+
+    # Pairs (w_j, w_j+1) within one text; the last token pairs with "nothing" (not in l_pos),
+    # so a final bare verb ("... and stop") still counts as a phrase.
+    last_in_doc = np.zeros(n, dtype=bool)
+    last_in_doc[(offsets + lens - 1)[lens > 0]] = True
+    nxt = np.where(last_in_doc, OTHER, np.append(cls[1:], OTHER)[:n])
+    typ = np.isin(cls, _L_TYP)
+    pair = typ & np.isin(nxt, _L_POS)
+    single = typ & ~pair & (cls != NOUN)
+    if not nouns:
+        pair &= cls != NOUN
+    emit = pair | single
+    starts = np.flatnonzero(emit)
+    ends = starts + np.where(pair[starts], 2, 1)
+    kinds = np.asarray(KINDS, dtype=object)[np.minimum(cls[starts], NOUN)]
+
+    if directions:
+        second_word = np.zeros(n, dtype=bool)
+        second_word[starts[pair[starts]] + 1] = True
+        verb_cls = np.isin(cls, [TRAN, DITRAN, INTRAN])
+        head_is_verb = verb_cls[head]
+        # Only motion prepositions: "on your left" locates a landmark, "to your left" is a move.
+        head_is_prep_of_verb = (np.isin(lower[head], _hashes(nlp, _MOTION_PREPS))
+                                & verb_cls[head[head]])
+        direction = (np.isin(lower, _hashes(nlp, DIRECTION_WORDS)) & ~second_word
+                     & (head != np.arange(n)) & (head_is_verb | head_is_prep_of_verb)
+                     & ~verb_cls)
+        d_idx = np.flatnonzero(direction)
+        starts = np.concatenate([starts, d_idx])
+        ends = np.concatenate([ends, d_idx + 1])
+        kinds = np.concatenate([kinds, np.full(len(d_idx), "direction", dtype=object)])
+        order = np.lexsort((ends, starts))
+        starts, ends, kinds = starts[order], ends[order], kinds[order]
+
+    # Phrase strings from the lower-case hashes, looked up once per distinct word.
+    uniq, inv = np.unique(lower, return_inverse=True)
+    words = np.array([nlp.vocab.strings[int(h)] for h in uniq], dtype=object)[inv]
+    phrase = words[starts].copy()
+    two = ends - starts == 2
+    phrase[two] = phrase[two] + " " + words[starts[two] + 1]
+
+    doc_idx = doc_of_tok[starts]
+    rows = texts.iloc[ok_idx[doc_idx]]
+    out = pd.DataFrame({
+        "instr_id": rows["instr_id"].to_numpy(),
+        "sub_idx": rows["sub_idx"].to_numpy().astype(np.int64),
+        "phrase": phrase.astype(str) if len(phrase) else np.array([], dtype=object),
+        "kind": kinds,
+        "start": (starts - offsets[doc_idx]).astype(np.int64),
+        "end": (ends - offsets[doc_idx]).astype(np.int64),
+    })
+    out.insert(2, "k", out.groupby(doc_idx).cumcount().to_numpy().astype(np.int64))
+    out = out[OUTPUT_COLUMNS].reset_index(drop=True)
+
+    has_verb = np.bincount(doc_of_tok[np.isin(cls, [TRAN, DITRAN, INTRAN])],
+                           minlength=len(lens)) > 0
+    no_verbs = np.zeros(len(raw), dtype=bool)
+    no_verbs[ok_idx[~has_verb]] = True
+    keys = list(zip(texts["instr_id"].to_numpy(), texts["sub_idx"].to_numpy()))
+    reasons = {"empty": empty, "non_english": non_english, "no_verbs": no_verbs}
+    out.attrs["skipped"] = {r: int(m.sum()) for r, m in reasons.items()}
+    out.attrs["skipped_keys"] = {r: [keys[i] for i in np.flatnonzero(m)]
+                                 for r, m in reasons.items()}
+    out.attrs["n_texts"] = len(raw)
+    return out

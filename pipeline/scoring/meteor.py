@@ -1,0 +1,120 @@
+"""One long-lived METEOR 1.5 process, spoken to with pycocoevalcap's stdio protocol.
+
+Starting METEOR costs ~9-15 s (JVM + the 60 MB paraphrase table) against a few seconds
+of actual scoring, so a run keeps one process for all its splits and models. The protocol
+is stateless per request (``SCORE`` lines give sufficient statistics, ``EVAL`` aggregates
+them), so reuse cannot change a result.
+"""
+from __future__ import annotations
+
+import subprocess
+import tempfile
+import threading
+import weakref
+from pathlib import Path
+from typing import Sequence
+
+from ._java import ScoringError, base_java_args, java_executable, pycocoevalcap_dir, tail
+
+METEOR_JAR = "meteor-1.5.jar"
+
+
+def _clean_hyp(text: str) -> str:
+    # Exactly pycocoevalcap's hypothesis sanitising, so values match a fresh Meteor().
+    return text.replace("|||", "").replace("  ", " ").replace("\n", " ")
+
+
+def _clean_ref(text: str) -> str:
+    # pycocoevalcap leaves references alone; a '|||' in one would corrupt the request.
+    return text.replace("|||", "").replace("\n", " ")
+
+
+def _stop(proc: subprocess.Popen, log) -> None:
+    if proc.poll() is None:
+        try:
+            proc.stdin.close()
+            proc.wait(timeout=5)
+        except (OSError, subprocess.TimeoutExpired):
+            proc.kill()
+            proc.wait()
+    for f in (proc.stdout, log):
+        try:
+            f.close()
+        except OSError:
+            pass
+
+
+class MeteorProcess:
+    """``java -jar meteor-1.5.jar - - -stdio -l en -norm``, run from ``workdir``.
+
+    ``corpus_score(hyps, refs)`` returns METEOR's corpus-level score (the ``EVAL``
+    aggregate of all segments' statistics, as pycocoevalcap reports it).
+    """
+
+    def __init__(self, workdir: Path | None = None, memory: str = "2G",
+                 resources_dir: Path | None = None):
+        jar = Path(resources_dir or pycocoevalcap_dir()) / "meteor" / METEOR_JAR
+        if not jar.is_file():
+            raise ScoringError(f"METEOR jar not found: {jar}")
+        self.workdir = Path(workdir or tempfile.gettempdir())
+        self._log_path = Path(tempfile.mkstemp(prefix="meteor-", suffix=".log", dir=self.workdir)[1])
+        log = open(self._log_path, "wb")  # a file, not a pipe: an unread pipe could block Java
+        cmd = base_java_args(java_executable(), self.workdir, memory) + [
+            "-jar", str(jar), "-", "-", "-stdio", "-l", "en", "-norm"]
+        self._proc = subprocess.Popen(cmd, cwd=self.workdir, stdin=subprocess.PIPE,
+                                      stdout=subprocess.PIPE, stderr=log)
+        self._lock = threading.Lock()
+        self._finalizer = weakref.finalize(self, _stop, self._proc, log)
+
+    @property
+    def alive(self) -> bool:
+        return self._proc.poll() is None
+
+    def close(self) -> None:
+        self._finalizer()
+        self._log_path.unlink(missing_ok=True)
+
+    def _died(self, what: str) -> ScoringError:
+        self._proc.poll()
+        return ScoringError(f"METEOR process {what} (exit code {self._proc.returncode}); "
+                            f"its stderr: {tail(self._log_path) or '(empty)'}")
+
+    def _readline(self) -> str:
+        line = self._proc.stdout.readline()
+        if not line:
+            raise self._died("closed its output")
+        return line.decode("utf-8").strip()
+
+    def _write(self, payload: bytes, errors: list) -> None:
+        try:
+            self._proc.stdin.write(payload)
+            self._proc.stdin.flush()
+        except OSError as exc:  # broken pipe: reported by the reader as a dead process
+            errors.append(exc)
+
+    def corpus_score(self, hyps: Sequence[str], refs: Sequence[Sequence[str]]) -> float:
+        if len(hyps) != len(refs) or not hyps:
+            raise ValueError("corpus_score needs as many reference lists as hypotheses (>= 1)")
+        requests = "".join(
+            "SCORE ||| " + " ||| ".join(_clean_ref(r) for r in rs) + " ||| " + _clean_hyp(h) + "\n"
+            for h, rs in zip(hyps, refs)).encode("utf-8")
+        with self._lock:
+            if not self.alive:
+                raise self._died("is not running")
+            # Stream all requests from a thread while reading answers here: writing them
+            # all first could fill both pipes and deadlock.
+            errors: list = []
+            writer = threading.Thread(target=self._write, args=(requests, errors), daemon=True)
+            writer.start()
+            try:
+                stats = [self._readline() for _ in hyps]
+            finally:
+                writer.join()
+            self._write(("EVAL ||| " + " ||| ".join(stats) + "\n").encode("utf-8"), errors)
+            for _ in hyps:  # per-segment scores: not needed for the corpus figure
+                self._readline()
+            final = self._readline()
+        try:
+            return float(final)
+        except ValueError:
+            raise ScoringError(f"METEOR answered {final!r} where a score was expected") from None
