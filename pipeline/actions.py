@@ -41,6 +41,7 @@ pairs ("door on") that the algorithm emits but that are not actions.
 from __future__ import annotations
 
 import re
+from dataclasses import dataclass, field
 
 import numpy as np
 import pandas as pd
@@ -71,7 +72,7 @@ _CLAUSE_OPENERS = frozenset("and then now please finally next also but or & so".
 OUTPUT_COLUMNS = ["instr_id", "sub_idx", "k", "phrase", "kind", "start", "end"]
 _ASCII_LETTER = re.compile(r"[A-Za-z]")
 _ANY_LETTER = re.compile(r"[^\W\d_]")
-_ATTRS = ["LOWER", "POS", "DEP", "HEAD", "SENT_START", "IS_PUNCT"]
+_ATTRS = ["LOWER", "POS", "DEP", "HEAD", "SENT_START", "IS_PUNCT", "IS_SPACE", "IS_STOP", "IDX"]
 
 
 def _hashes(nlp, words) -> np.ndarray:
@@ -121,36 +122,108 @@ def _require(df, cols, what):
                          expected=f"columns {cols}", got=list(df.columns))
 
 
-def _screen(texts: pd.Series, source: str):
+def _screen(texts: pd.Series, keys, source: str):
     """Split texts into parseable ones and the empty / non-English ones (by position)."""
     bad_type = ~texts.map(lambda t: t is None or isinstance(t, str) or
-                          (isinstance(t, float) and np.isnan(t)))
+                          (isinstance(t, float) and np.isnan(t))).to_numpy()
     if bad_type.any():
-        i = int(np.flatnonzero(bad_type.to_numpy())[0])
-        raise InputError(source, record=i, field="text", expected="a string",
+        i = int(np.flatnonzero(bad_type)[0])
+        raise InputError(source, record=keys[i], field="text", expected="a string",
                          got=type(texts.iloc[i]).__name__)
     s = texts.fillna("").astype(str)
     empty = s.str.strip().eq("").to_numpy()
-    # Non-English: letters present but fewer than half of them ASCII (the parser is English
-    # only and would return nonsense tags for e.g. Chinese or Hindi text).
+    # Non-English: no letters, or fewer than half of them ASCII (the parser is English only
+    # and returns nonsense tags for e.g. Chinese or Hindi text).
     n_letters = s.str.count(_ANY_LETTER.pattern).to_numpy()
     n_ascii = s.str.count(_ASCII_LETTER.pattern).to_numpy()
     non_english = ~empty & ((n_letters == 0) | (n_ascii * 2 < n_letters))
     return s.to_numpy(dtype=object), empty, non_english
 
 
-def _arrays(docs):
-    """Concatenate token attributes of many docs into flat arrays (one row per token)."""
-    arrs = [d.to_array(_ATTRS) for d in docs]
+@dataclass
+class TokenTable:
+    """All tokens of many parsed texts as flat arrays (row = token), plus per-text bookkeeping.
+
+    ``texts`` are all input texts; only ``ok_idx`` of them were parsed (doc ``d`` is input
+    text ``ok_idx[d]``). ``head`` is an absolute index into the flat arrays; ``idx`` is the
+    character offset of a token in its text; ``pos`` is spaCy's coarse POS after the
+    imperative correction and ``cls`` Algorithm 2's word class (see :func:`classify_tokens`).
+    """
+
+    texts: np.ndarray
+    empty: np.ndarray
+    non_english: np.ndarray
+    ok_idx: np.ndarray
+    lens: np.ndarray
+    lower: np.ndarray
+    pos: np.ndarray
+    dep: np.ndarray
+    head: np.ndarray
+    sent_start: np.ndarray
+    punct: np.ndarray
+    space: np.ndarray
+    stop: np.ndarray
+    idx: np.ndarray
+    cls: np.ndarray = field(default=None)
+
+    @property
+    def offsets(self) -> np.ndarray:
+        return np.cumsum(self.lens) - self.lens
+
+    @property
+    def doc_of_tok(self) -> np.ndarray:
+        return np.repeat(np.arange(len(self.lens)), self.lens)
+
+    @property
+    def first_in_doc(self) -> np.ndarray:
+        m = np.zeros(len(self.lower), dtype=bool)
+        m[self.offsets[self.lens > 0]] = True
+        return m
+
+    @property
+    def last_in_doc(self) -> np.ndarray:
+        m = np.zeros(len(self.lower), dtype=bool)
+        m[(self.offsets + self.lens - 1)[self.lens > 0]] = True
+        return m
+
+    def words(self, nlp) -> np.ndarray:
+        """Lower-case token strings, looked up once per distinct word."""
+        uniq, inv = np.unique(self.lower, return_inverse=True)
+        table = np.empty(len(uniq), dtype=object)
+        table[:] = [nlp.vocab.strings[int(h)] for h in uniq]
+        return table[inv]
+
+
+def parse_table(texts, nlp, keys=None, source="texts", batch_size=256, n_process=1,
+                lowercase=True) -> TokenTable:
+    """Screen, parse (``nlp.pipe``) and flatten ``texts`` (a sequence/Series of str).
+
+    ``keys`` (one per text) only name records in errors. Empty and non-English texts are not
+    parsed (see :class:`TokenTable`); a text that is neither a string nor missing raises
+    :class:`~pipeline.errors.InputError`.
+    """
+    texts = pd.Series(list(texts) if not isinstance(texts, pd.Series) else texts.to_list(),
+                      dtype=object)
+    keys = list(range(len(texts))) if keys is None else list(keys)
+    raw, empty, non_english = _screen(texts, keys, source)
+    ok_idx = np.flatnonzero(~(empty | non_english))
+    to_parse = raw[ok_idx].tolist()
+    if lowercase:
+        to_parse = lowercase_docs(nlp, to_parse)
+    arrs = [d.to_array(_ATTRS) for d in nlp.pipe(to_parse, batch_size=batch_size,
+                                                  n_process=n_process)]
     lens = np.fromiter((len(a) for a in arrs), dtype=np.int64, count=len(arrs))
-    if lens.sum() == 0:
-        z = np.zeros(0, dtype=np.int64)
-        return z.astype(np.uint64), z, z, z, z, z, lens
-    a = np.concatenate([x for x in arrs if len(x)], axis=0)
-    lower = a[:, 0]
+    a = (np.concatenate(arrs, axis=0) if arrs else np.zeros((0, len(_ATTRS)), np.uint64))
     sig = a.view(np.int64)
-    pos, dep, rel_head, sent_start, punct = (sig[:, i] for i in range(1, 6))
-    return lower, pos, dep, rel_head, sent_start, punct, lens
+    n = len(a)
+    tt = TokenTable(texts=raw, empty=empty, non_english=non_english, ok_idx=ok_idx, lens=lens,
+                    lower=a[:, 0].copy(), pos=sig[:, 1].copy(), dep=sig[:, 2].copy(),
+                    head=np.arange(n) + sig[:, 3], sent_start=sig[:, 4].copy(),
+                    punct=sig[:, 5].astype(bool), space=sig[:, 6].astype(bool),
+                    stop=sig[:, 7].astype(bool), idx=sig[:, 8].copy())
+    tt.cls, tt.pos = classify_tokens(nlp, tt.lower, tt.pos, tt.dep, tt.head, tt.first_in_doc,
+                                     tt.sent_start, tt.punct)
+    return tt
 
 
 def classify_tokens(nlp, lower, pos, dep, head, first_in_doc, sent_start, punct):
@@ -214,64 +287,23 @@ def classify_tokens(nlp, lower, pos, dep, head, first_in_doc, sent_start, punct)
     return cls, pos
 
 
-def parse_actions(texts: pd.DataFrame, nlp, batch_size: int = 256, n_process: int = 1,
-                  lowercase: bool = True, nouns: bool = True,
-                  directions: bool = True) -> pd.DataFrame:
-    """Run Algorithm 2 over many texts; return the ``action_phrases`` table.
+def extract_phrases(tt: TokenTable, nlp, nouns: bool = True, directions: bool = True):
+    """Algorithm 2 (plus direction words) over a :class:`TokenTable`.
 
-    ``texts``: DataFrame with columns ``instr_id``, ``sub_idx`` (-1 = whole instruction,
-    else the sub-instruction index) and ``text``; ``(instr_id, sub_idx)`` must be unique.
-    ``nlp``: a spaCy pipeline with tagger, attribute_ruler and parser
-    (:func:`pipeline.nlp.load_nlp`). Texts go through ``nlp.pipe`` in batches of
-    ``batch_size`` (``n_process`` > 1 forks spaCy workers).
-
-    Returns one row per phrase with columns ``instr_id, sub_idx, k, phrase, kind, start,
-    end``: ``k`` numbers the phrases of one text in order, ``phrase`` is lower-case,
-    ``kind`` is one of :data:`KINDS`, ``[start, end)`` is the token span in spaCy's
-    tokenisation of the text (``nlp.tokenizer(text)``; ``lowercase`` only lower-cases the
-    tokens before tagging, see :func:`lowercase_docs`). ``df.attrs["skipped"]``
-    counts texts that gave no phrase, by reason: ``empty``, ``non_english`` (neither is
-    parsed), ``no_verbs`` (parsed, no verb found: only NOUN pairs can come from it);
-    ``df.attrs["skipped_keys"]`` lists their ``(instr_id, sub_idx)`` per reason, and
-    ``df.attrs["n_texts"]`` the number of input rows.
+    Returns flat arrays ``(doc, start, end, kind, phrase)`` sorted by doc then start, with
+    ``start``/``end`` token indices local to each doc (end exclusive).
     """
-    source = texts.attrs.get("source", "parse_actions input") if isinstance(
-        texts, pd.DataFrame) else "parse_actions input"
-    _require(texts, ["instr_id", "sub_idx", "text"], source)
-    dup = texts.duplicated(["instr_id", "sub_idx"]).to_numpy()
-    if dup.any():
-        i = int(np.flatnonzero(dup)[0])
-        raise InputError(source, record=f"{texts['instr_id'].iloc[i]}/{texts['sub_idx'].iloc[i]}",
-                         field="instr_id, sub_idx", expected="unique (instr_id, sub_idx) pairs")
-    raw, empty, non_english = _screen(texts["text"].reset_index(drop=True), source)
-    ok = ~(empty | non_english)
-    ok_idx = np.flatnonzero(ok)
-    to_parse = raw[ok_idx]
-    if lowercase:
-        to_parse = lowercase_docs(nlp, to_parse)
-    docs = nlp.pipe(to_parse, batch_size=batch_size, n_process=n_process)
-    lower, pos, dep, rel_head, sent_start, punct, lens = _arrays(list(docs))
-
-    n = len(lower)
-    doc_of_tok = np.repeat(np.arange(len(lens)), lens)
-    offsets = np.cumsum(lens) - lens
-    local = np.arange(n) - offsets[doc_of_tok]
-    head = np.arange(n) + rel_head
-    first_in_doc = local == 0
-    cls, _ = classify_tokens(nlp, lower, pos, dep, head, first_in_doc, sent_start, punct)
-
-    # Pairs (w_j, w_j+1) within one text; the last token pairs with "nothing" (not in l_pos),
-    # so a final bare verb ("... and stop") still counts as a phrase.
-    last_in_doc = np.zeros(n, dtype=bool)
-    last_in_doc[(offsets + lens - 1)[lens > 0]] = True
-    nxt = np.where(last_in_doc, OTHER, np.append(cls[1:], OTHER)[:n])
+    cls, lower, head = tt.cls, tt.lower, tt.head
+    n = len(cls)
+    # Pairs (w_j, w_j+1) within one text; the last token pairs with "nothing" (not in
+    # l_pos), so a final bare verb ("... and stop") still counts as a phrase.
+    nxt = np.where(tt.last_in_doc, OTHER, np.append(cls[1:], OTHER)[:n])
     typ = np.isin(cls, _L_TYP)
     pair = typ & np.isin(nxt, _L_POS)
     single = typ & ~pair & (cls != NOUN)
     if not nouns:
         pair &= cls != NOUN
-    emit = pair | single
-    starts = np.flatnonzero(emit)
+    starts = np.flatnonzero(pair | single)
     ends = starts + np.where(pair[starts], 2, 1)
     kinds = np.asarray(KINDS, dtype=object)[np.minimum(cls[starts], NOUN)]
 
@@ -279,12 +311,11 @@ def parse_actions(texts: pd.DataFrame, nlp, batch_size: int = 256, n_process: in
         second_word = np.zeros(n, dtype=bool)
         second_word[starts[pair[starts]] + 1] = True
         verb_cls = np.isin(cls, [TRAN, DITRAN, INTRAN])
-        head_is_verb = verb_cls[head]
-        # Only motion prepositions: "on your left" locates a landmark, "to your left" is a move.
+        # Only motion prepositions: "on your left" places a landmark, "to your left" moves.
         head_is_prep_of_verb = (np.isin(lower[head], _hashes(nlp, _MOTION_PREPS))
                                 & verb_cls[head[head]])
         direction = (np.isin(lower, _hashes(nlp, DIRECTION_WORDS)) & ~second_word
-                     & (head != np.arange(n)) & (head_is_verb | head_is_prep_of_verb)
+                     & (head != np.arange(n)) & (verb_cls[head] | head_is_prep_of_verb)
                      & ~verb_cls)
         d_idx = np.flatnonzero(direction)
         starts = np.concatenate([starts, d_idx])
@@ -293,34 +324,68 @@ def parse_actions(texts: pd.DataFrame, nlp, batch_size: int = 256, n_process: in
         order = np.lexsort((ends, starts))
         starts, ends, kinds = starts[order], ends[order], kinds[order]
 
-    # Phrase strings from the lower-case hashes, looked up once per distinct word.
-    uniq, inv = np.unique(lower, return_inverse=True)
-    words = np.array([nlp.vocab.strings[int(h)] for h in uniq], dtype=object)[inv]
+    words = tt.words(nlp)
     phrase = words[starts].copy()
     two = ends - starts == 2
     phrase[two] = phrase[two] + " " + words[starts[two] + 1]
+    doc = tt.doc_of_tok[starts]
+    off = tt.offsets[doc]
+    return doc, starts - off, ends - off, kinds, phrase
 
-    doc_idx = doc_of_tok[starts]
-    rows = texts.iloc[ok_idx[doc_idx]]
+
+def parse_actions(texts: pd.DataFrame, nlp, batch_size: int = 256, n_process: int = 1,
+                  lowercase: bool = True, nouns: bool = True,
+                  directions: bool = True) -> pd.DataFrame:
+    """Run Algorithm 2 over many texts; return the ``action_phrases`` table.
+
+    ``texts``: DataFrame with columns ``instr_id``, ``sub_idx`` (-1 = whole instruction,
+    else the sub-instruction index) and ``text``; ``(instr_id, sub_idx)`` must be unique
+    (:func:`explode_instructions` builds it from an instructions table). ``nlp``: a spaCy
+    pipeline with tagger, attribute_ruler and parser (:func:`pipeline.nlp.load_nlp`).
+    Texts go through ``nlp.pipe`` in batches of ``batch_size`` (``n_process`` > 1 forks
+    spaCy workers).
+
+    Returns one row per phrase with columns ``instr_id, sub_idx, k, phrase, kind, start,
+    end``: ``k`` numbers the phrases of one text in order, ``phrase`` is lower-case,
+    ``kind`` is one of :data:`KINDS`, ``[start, end)`` is the token span in spaCy's
+    tokenisation of the text (``nlp.tokenizer(text)``; ``lowercase`` only lower-cases the
+    tokens before tagging, see :func:`lowercase_docs`). ``df.attrs["skipped"]`` counts
+    texts that gave no action, by reason: ``empty``, ``non_english`` (neither is parsed),
+    ``no_verbs`` (parsed, no verb found: only NOUN pairs can come from it);
+    ``df.attrs["skipped_keys"]`` lists their ``(instr_id, sub_idx)`` per reason, and
+    ``df.attrs["n_texts"]`` the number of input rows.
+    """
+    source = (texts.attrs.get("source", "parse_actions input")
+              if isinstance(texts, pd.DataFrame) else "parse_actions input")
+    _require(texts, ["instr_id", "sub_idx", "text"], source)
+    keys = list(zip(texts["instr_id"].to_numpy(), texts["sub_idx"].to_numpy()))
+    dup = texts.duplicated(["instr_id", "sub_idx"]).to_numpy()
+    if dup.any():
+        i = int(np.flatnonzero(dup)[0])
+        raise InputError(source, record=f"{keys[i][0]}/{keys[i][1]}", field="instr_id, sub_idx",
+                         expected="unique (instr_id, sub_idx) pairs")
+    tt = parse_table(texts["text"], nlp, keys=[f"{a}/{b}" for a, b in keys], source=source,
+                     batch_size=batch_size, n_process=n_process, lowercase=lowercase)
+    doc, start, end, kind, phrase = extract_phrases(tt, nlp, nouns=nouns, directions=directions)
+
+    rows = texts.iloc[tt.ok_idx[doc]]
     out = pd.DataFrame({
         "instr_id": rows["instr_id"].to_numpy(),
         "sub_idx": rows["sub_idx"].to_numpy().astype(np.int64),
-        "phrase": phrase.astype(str) if len(phrase) else np.array([], dtype=object),
-        "kind": kinds,
-        "start": (starts - offsets[doc_idx]).astype(np.int64),
-        "end": (ends - offsets[doc_idx]).astype(np.int64),
-    })
-    out.insert(2, "k", out.groupby(doc_idx).cumcount().to_numpy().astype(np.int64))
-    out = out[OUTPUT_COLUMNS].reset_index(drop=True)
+        "k": pd.Series(doc).groupby(doc).cumcount().to_numpy().astype(np.int64),
+        "phrase": phrase.astype(object),
+        "kind": kind.astype(object),
+        "start": start.astype(np.int64),
+        "end": end.astype(np.int64),
+    })[OUTPUT_COLUMNS]
 
-    has_verb = np.bincount(doc_of_tok[np.isin(cls, [TRAN, DITRAN, INTRAN])],
-                           minlength=len(lens)) > 0
-    no_verbs = np.zeros(len(raw), dtype=bool)
-    no_verbs[ok_idx[~has_verb]] = True
-    keys = list(zip(texts["instr_id"].to_numpy(), texts["sub_idx"].to_numpy()))
-    reasons = {"empty": empty, "non_english": non_english, "no_verbs": no_verbs}
+    has_verb = np.bincount(tt.doc_of_tok[np.isin(tt.cls, [TRAN, DITRAN, INTRAN])],
+                           minlength=len(tt.lens)) > 0
+    no_verbs = np.zeros(len(tt.texts), dtype=bool)
+    no_verbs[tt.ok_idx[~has_verb]] = True
+    reasons = {"empty": tt.empty, "non_english": tt.non_english, "no_verbs": no_verbs}
     out.attrs["skipped"] = {r: int(m.sum()) for r, m in reasons.items()}
     out.attrs["skipped_keys"] = {r: [keys[i] for i in np.flatnonzero(m)]
                                  for r, m in reasons.items()}
-    out.attrs["n_texts"] = len(raw)
+    out.attrs["n_texts"] = len(tt.texts)
     return out

@@ -429,12 +429,15 @@ def _walk_batch(U: _Units, rng: np.random.Generator, n_walks: int, cfg: dict):
 
 
 def _row_hash(a: np.ndarray) -> np.ndarray:
-    """64-bit polynomial hash of each row (wrapping uint64 arithmetic is intended)."""
+    """64-bit hash of each row's non-negative entries in order (pads, -1, are skipped, so
+    rows of different widths compare equal when their contents are)."""
     h = np.full(a.shape[0], np.uint64(1469598103934665603))
     with np.errstate(over="ignore"):
         for j in range(a.shape[1]):
-            h = (h ^ (a[:, j].astype(np.int64) + 2).astype(np.uint64)) * _HASH_MUL
-            h ^= h >> np.uint64(29)
+            x = a[:, j].astype(np.int64)
+            g = (h ^ (x + 1).astype(np.uint64)) * _HASH_MUL
+            g ^= g >> np.uint64(29)
+            h = np.where(x >= 0, g, h)
     return h
 
 
@@ -523,9 +526,7 @@ def mix_paths(paths: pd.DataFrame, instructions: pd.DataFrame, viewpoints: pd.Da
             stats["finished_walks"] += len(segs)
             if require_new_trajectory and len(segs):
                 nrows, _ = _node_rows(U, segs)
-                pad = np.full((len(nrows), max(P.shape[1] - nrows.shape[1], 0)), -1, np.int64)
-                nh = _row_hash(np.concatenate([nrows, pad], 1)[:, :max(P.shape[1], nrows.shape[1])])
-                is_src = np.isin(nh, src_hash) if nrows.shape[1] <= P.shape[1] else np.zeros(len(segs), bool)
+                is_src = np.isin(_row_hash(nrows), src_hash)
                 stats["source_trajectory"] += int(is_src.sum())
                 segs = segs[~is_src]
             # Criterion (4): a random text (micro-instruction) for every unit.

@@ -28,6 +28,8 @@ object overall; view = -1.
 """
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pandas as pd
 
@@ -135,11 +137,17 @@ def all_triples(objects, knowledge, rooms) -> pd.DataFrame:
 def encode_triples(triples: pd.DataFrame, glove) -> pd.DataFrame:
     """Selected triples -> their encoding G(subj); G(rel); G(obj) as a (3D,) float32 per row."""
     sel = triples[triples["selected"]].reset_index(drop=True)
-    enc = np.concatenate([glove.encode(sel["subj"].tolist()), glove.encode(sel["rel"].tolist()),
+    rel_words = [relation_words(r) for r in sel["rel"]]
+    enc = np.concatenate([glove.encode(sel["subj"].tolist()), glove.encode(rel_words),
                           glove.encode(sel["obj"].tolist())], axis=1)
     sel = sel.copy()
     sel["encoding"] = list(enc)
     return sel
+
+
+def relation_words(rel: str) -> str:
+    """'AtLocation' -> 'at location' (GloVe has the words, not ConceptNet's CamelCase)."""
+    return re.sub(r"(?<=[a-z])(?=[A-Z])", " ", rel).lower()
 
 
 def _empty() -> pd.DataFrame:

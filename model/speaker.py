@@ -1,0 +1,393 @@
+"""The Spatially-Aware Speaker (SAS) and two baseline speakers, in one file.
+
+Paper section 4. Shapes: B batch, T trajectory steps (one per viewpoint), V = 36 views,
+K objects per view, L tokens. A batch is the dict of ``model.data.collate``.
+
+SAS (``arch="sas"``)::
+
+    a_t    = tanh(W_e E_a)                                  action embedding
+    h^a    = BiLSTM_A(a)                                    (B,T,E) two layers
+    f_cs   = W [f_c ; E_sm ; E_so] (+ W_r e_room)           per view, E_so = pooled objects
+    alpha  = softmax(Q(h^a_t) K(f_cs)^T / sqrt(d))          over the 36 views of step t
+    c_t    = sum_i alpha_i (f_p f_cs)_i                     f_p: 36x36 view-patch affinity
+    g_t    = tanh(W_g [c_t ; h^a_t]);  h^v = LSTM_v(g)      (B,T,H)
+    alpha_w= softmax(Q_a(h^a) K_v(h^v)^T / sqrt(d))         over steps (B,T,T)
+    c_w    = alpha_w h^v;  h~ = tanh(W [c_w ; h^v]);  h^va = BiLSTM_VA(h~)   (B,T,E)
+    decoder: h^X = LSTM_X(emb(w_<t)) from the encoder's final state; scaled-dot
+             attention A_D = softmax(Q_X(h^X) h^va^T / sqrt(d)) over steps, values
+             F_v(h^va); logits = W_o tanh(W_c [ctx ; h^X]).
+
+Reading of the paper where it is loose:
+
+* The paper's values ``V = F_v(h^X)`` would come from the query side; we take the values
+  from the vision-action context ``F_v(h^va)`` (the keys are ``h^va`` itself, as written).
+* ``c_w = sum alpha_w h^a`` reads as attention *values* from the action state; we use the
+  panoramic state h^v as values (the text: "attention to the panoramic feature").
+* ``BiLSTM_VA(c_w, h~)`` is fed h~ (which already mixes c_w and h^v).
+* Objects are pooled per view with a masked **mean** (``object_pool="max"``: masked max)
+  of the raw encodings [f_o, cx, cy, s_o, d_o]; views without objects give zeros.
+* The room encoding is one vector per step: ``W_r e_room`` is the same for all 36 views,
+  so it shifts every key equally (no effect on alpha) and enters through the values.
+* f_p: ``affinity="fixed"`` is the row-normalised 8-neighbourhood (+ self) of the 3x12
+  view grid, headings wrapping around; ``"learnt"`` is a softmax over learnt 36x36 logits
+  initialised to that neighbourhood.
+
+Speed: f_cs is linear in its inputs, so keys and values are folded through W instead of
+projecting 36 views per step: scores = x . (W^T K^T q) and c = W (sum_j beta_j x_j) with
+beta = alpha f_p. That is exactly the formula above (tested against the direct form) at
+O(V D) instead of O(V D d) per step. Nothing loops over views or tokens in training; the
+decoder runs nn.LSTM once over the whole teacher-forced sequence.
+
+Baselines:
+
+* ``speaker_follower`` (Fried et al. 2018): views + actions only; soft-dot attention over
+  the views with the action embedding as query (not the recurrent state, so all steps are
+  batched), LSTM encoder over [action ; attended view], attention decoder.
+* ``envdrop`` (Tan et al. 2019): BiLSTM over actions, feature dropout on the views,
+  soft-dot attention over views with the BiLSTM state as query, second BiLSTM,
+  attention decoder.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from .config import SpeakerConfig
+
+NEG_INF = float("-inf")
+
+
+# ---------------------------------------------------------------------------- helpers
+def view_adjacency(n_views: int = 36, n_headings: int = 12) -> torch.Tensor:
+    """(V,V) 0/1 adjacency of the view grid: 8-neighbourhood and self, headings wrap."""
+    if n_views % n_headings:
+        n_headings = n_views  # not a grid: one ring
+    rows = n_views // n_headings
+    r = torch.arange(n_views) // n_headings
+    h = torch.arange(n_views) % n_headings
+    dr = (r[:, None] - r[None, :]).abs()
+    dh = (h[:, None] - h[None, :]).abs()
+    dh = torch.minimum(dh, n_headings - dh)
+    adj = (dr <= 1) & (dh <= 1)
+    if rows == 1:
+        adj = dh <= 1
+    return adj.float()
+
+
+def feature_dropout(x: torch.Tensor, p: float, keep_tail: int, training: bool) -> torch.Tensor:
+    """Dropout on the leading (appearance) part of the last dim; the tail (geometry) is kept."""
+    if not training or p <= 0:
+        return x
+    if keep_tail <= 0:
+        return F.dropout(x, p, True)
+    d = x.shape[-1] - keep_tail
+    return torch.cat([F.dropout(x[..., :d], p, True), x[..., d:]], -1)
+
+
+def run_lstm(lstm: nn.LSTM, x: torch.Tensor, lengths: torch.Tensor, state=None):
+    """Run an LSTM over padded (B,T,D) with per-item lengths; returns (out (B,T,H), (h_n, c_n))."""
+    T = x.shape[1]
+    lengths = lengths.to("cpu")
+    if bool((lengths == T).all()):  # no padding: skip packing (and keep h_n exact)
+        return lstm(x, state)
+    packed = nn.utils.rnn.pack_padded_sequence(x, lengths, batch_first=True, enforce_sorted=False)
+    out, (h, c) = lstm(packed, state)
+    out, _ = nn.utils.rnn.pad_packed_sequence(out, batch_first=True, total_length=T)
+    return out, (h, c)
+
+
+def final_state(h: torch.Tensor, bidirectional: bool) -> torch.Tensor:
+    """Last layer's final state of nn.LSTM's h_n/c_n -> (B, H * directions)."""
+    return torch.cat([h[-2], h[-1]], -1) if bidirectional else h[-1]
+
+
+def pool_objects(objects: torch.Tensor, mask: torch.Tensor, how: str) -> torch.Tensor:
+    """(B,T,V,K,D) objects with (B,T,V,K) mask -> (B,T,V,D) masked mean or max (zeros if none)."""
+    if how == "mean":
+        m = mask.to(objects.dtype)
+        s = torch.matmul(m.unsqueeze(-2), objects).squeeze(-2)
+        return s / m.sum(-1, keepdim=True).clamp(min=1.0)
+    x = objects.masked_fill(~mask.unsqueeze(-1), NEG_INF).amax(-2)
+    return torch.where(mask.any(-1, keepdim=True), x, torch.zeros((), dtype=x.dtype))
+
+
+@dataclass
+class Encoded:
+    """Encoder output the decoder attends to: ``ctx`` (B,T,C), ``mask`` (B,T) bool,
+    initial decoder ``state`` ((1,B,H), (1,B,H)), attention ``keys``/``values`` (B,T,Q)."""
+
+    ctx: torch.Tensor
+    mask: torch.Tensor
+    state: tuple[torch.Tensor, torch.Tensor]
+    keys: torch.Tensor | None = None
+    values: torch.Tensor | None = None
+
+    def index_select(self, idx: torch.Tensor) -> "Encoded":
+        return Encoded(self.ctx[idx], self.mask[idx], (self.state[0][:, idx], self.state[1][:, idx]),
+                       None if self.keys is None else self.keys[idx],
+                       None if self.values is None else self.values[idx])
+
+    def detach(self) -> "Encoded":
+        d = lambda t: None if t is None else t.detach()  # noqa: E731
+        return Encoded(self.ctx.detach(), self.mask, (self.state[0].detach(), self.state[1].detach()),
+                       d(self.keys), d(self.values))
+
+
+# ---------------------------------------------------------------------------- SAS encoder
+class PanoramicRoomObjectAttention(nn.Module):
+    """f_cs = W[f_c; E_sm; E_so] (+ room), scaled-dot attention from h^a, affinity f_p, tanh gate."""
+
+    def __init__(self, cfg: SpeakerConfig):
+        super().__init__()
+        H, E, Q = cfg.hidden, cfg.enc_hidden, cfg.qkv
+        self.cfg = cfg
+        # W acting on the concatenation is kept as one block per input: the same linear map.
+        self.w_view = nn.Linear(cfg.view_dim, H)
+        self.w_sem = nn.Linear(cfg.sem_dim, H, bias=False) if cfg.use_semantic else None
+        self.w_obj = nn.Linear(cfg.obj_dim, H, bias=False) if cfg.use_structural else None
+        self.w_room = nn.Linear(cfg.sem_dim, H, bias=False) if cfg.use_room else None
+        self.query = nn.Linear(E, Q)
+        self.key = nn.Linear(H, Q)
+        self.gate = nn.Linear(H + E, H)
+        adj = view_adjacency(cfg.n_views)
+        if cfg.affinity == "fixed":
+            self.register_buffer("affinity_fixed", adj / adj.sum(1, keepdim=True), persistent=False)
+            self.affinity_logits = None
+        else:
+            self.affinity_logits = nn.Parameter(torch.where(adj > 0, 0.0, -4.0))
+
+    def affinity(self) -> torch.Tensor:
+        """(V,V) row-stochastic f_p: values_i = sum_j f_p[i, j] f_cs_j."""
+        if self.affinity_logits is None:
+            return self.affinity_fixed
+        return torch.softmax(self.affinity_logits, -1)
+
+    def inputs(self, b: dict) -> list[tuple[torch.Tensor, nn.Linear]]:
+        """The per-view inputs of f_cs with their block of W: [(x (B,T,V,D), W_block)]."""
+        cfg = self.cfg
+        parts = [(feature_dropout(b["views"], cfg.feat_dropout, cfg.angle_dim, self.training), self.w_view)]
+        if self.w_sem is not None:
+            parts.append((b["view_sem"], self.w_sem))
+        if self.w_obj is not None:
+            pooled = pool_objects(b["objects"], b["object_mask"], cfg.object_pool)
+            parts.append((feature_dropout(pooled, cfg.feat_dropout, cfg.obj_geo_dim, self.training), self.w_obj))
+        return parts
+
+    def forward(self, h_a: torch.Tensor, b: dict) -> tuple[torch.Tensor, torch.Tensor]:
+        """h^a (B,T,E) -> gated panoramic feature g (B,T,H) and view attention alpha (B,T,V)."""
+        parts = self.inputs(b)
+        q = self.query(h_a)                                    # (B,T,Q)
+        u = q @ self.key.weight                                # K^T q, (B,T,H)
+        # q . K(W x + b) = (W^T K^T q) . x + const(view): the const drops out of the softmax.
+        scores = sum(torch.matmul(x, (u @ w.weight).unsqueeze(-1)).squeeze(-1) for x, w in parts)
+        alpha = torch.softmax(scores / math.sqrt(q.shape[-1]), -1)     # (B,T,V)
+        beta = alpha @ self.affinity()                         # rows sum to 1, so W's bias passes through
+        c = sum(w(torch.matmul(beta.unsqueeze(-2), x).squeeze(-2)) for x, w in parts)
+        if self.w_room is not None:
+            c = c + self.w_room(b["room_sem"])
+        g = torch.tanh(self.gate(torch.cat([c, h_a], -1)))
+        return g, alpha
+
+    def forward_direct(self, h_a: torch.Tensor, b: dict) -> torch.Tensor:
+        """The unfolded formula (f_cs materialised for every view); reference for tests."""
+        parts = self.inputs(b)
+        f_cs = sum(w(x) for x, w in parts)
+        if self.w_room is not None:
+            f_cs = f_cs + self.w_room(b["room_sem"]).unsqueeze(-2)
+        q = self.query(h_a).unsqueeze(-2)                      # (B,T,1,Q)
+        k = self.key(f_cs)                                     # (B,T,V,Q)
+        alpha = torch.softmax((q * k).sum(-1) / math.sqrt(q.shape[-1]), -1)
+        values = torch.einsum("ij,btjd->btid", self.affinity(), f_cs)
+        c = (alpha.unsqueeze(-1) * values).sum(-2)
+        return torch.tanh(self.gate(torch.cat([c, h_a], -1)))
+
+
+class SASEncoder(nn.Module):
+    def __init__(self, cfg: SpeakerConfig):
+        super().__init__()
+        H, E, Q = cfg.hidden, cfg.enc_hidden, cfg.qkv
+        self.action = nn.Sequential(nn.Linear(cfg.action_dim, cfg.action_emb), nn.Tanh())
+        self.bilstm_a = nn.LSTM(cfg.action_emb, E // 2, num_layers=cfg.enc_layers, bidirectional=True,
+                                batch_first=True, dropout=cfg.dropout if cfg.enc_layers > 1 else 0.0)
+        self.pano = PanoramicRoomObjectAttention(cfg)
+        self.lstm_v = nn.LSTM(H, H, batch_first=True)
+        self.q_a = nn.Linear(E, Q)
+        self.k_v = nn.Linear(H, Q)
+        self.fuse = nn.Linear(2 * H, H)
+        self.bilstm_va = nn.LSTM(H, E // 2, num_layers=cfg.va_layers, bidirectional=True, batch_first=True,
+                                 dropout=cfg.dropout if cfg.va_layers > 1 else 0.0)
+        self.init_h = nn.Linear(E, H)
+        self.init_c = nn.Linear(E, H)
+        self.drop = nn.Dropout(cfg.dropout)
+        self.out_dim = E
+
+    def forward(self, b: dict) -> Encoded:
+        mask, n = b["step_mask"], b["n_steps"]
+        h_a, _ = run_lstm(self.bilstm_a, self.action(b["actions"]), n)
+        g, _ = self.pano(h_a, b)
+        h_v, _ = run_lstm(self.lstm_v, self.drop(g), n)
+        s = self.q_a(h_a) @ self.k_v(h_v).transpose(1, 2) / math.sqrt(self.q_a.out_features)
+        alpha_w = torch.softmax(s.masked_fill(~mask.unsqueeze(1), NEG_INF), -1)   # (B,T,T)
+        c_w = alpha_w @ h_v
+        h_t = torch.tanh(self.fuse(torch.cat([c_w, h_v], -1)))
+        h_va, (hn, cn) = run_lstm(self.bilstm_va, self.drop(h_t), n)
+        state = (torch.tanh(self.init_h(final_state(hn, True))).unsqueeze(0),
+                 self.init_c(final_state(cn, True)).unsqueeze(0))
+        return Encoded(h_va, mask, state)
+
+
+# ---------------------------------------------------------------------------- baselines
+class SpeakerFollowerEncoder(nn.Module):
+    def __init__(self, cfg: SpeakerConfig):
+        super().__init__()
+        H = cfg.hidden
+        self.action = nn.Sequential(nn.Linear(cfg.action_dim, cfg.action_emb), nn.Tanh())
+        self.att_q = nn.Linear(cfg.action_emb, cfg.view_dim)
+        self.lstm = nn.LSTM(cfg.action_emb + cfg.view_dim, H, batch_first=True)
+        self.init_h = nn.Linear(H, H)
+        self.init_c = nn.Linear(H, H)
+        self.drop = nn.Dropout(cfg.dropout)
+        self.out_dim = H
+
+    def forward(self, b: dict) -> Encoded:
+        x, n = b["views"], b["n_steps"]
+        a = self.action(b["actions"])
+        alpha = torch.softmax(torch.matmul(x, self.att_q(a).unsqueeze(-1)).squeeze(-1), -1)
+        ctx = torch.matmul(alpha.unsqueeze(-2), x).squeeze(-2)              # (B,T,Dv)
+        out, (hn, cn) = run_lstm(self.lstm, self.drop(torch.cat([a, ctx], -1)), n)
+        state = (torch.tanh(self.init_h(hn[-1])).unsqueeze(0), self.init_c(cn[-1]).unsqueeze(0))
+        return Encoded(out, b["step_mask"], state)
+
+
+class EnvDropEncoder(nn.Module):
+    def __init__(self, cfg: SpeakerConfig):
+        super().__init__()
+        H = cfg.hidden
+        self.cfg = cfg
+        self.action = nn.Sequential(nn.Linear(cfg.action_dim, cfg.action_emb), nn.Tanh())
+        self.lstm = nn.LSTM(cfg.action_emb, H // 2, bidirectional=True, batch_first=True)
+        self.att_q = nn.Linear(H, cfg.view_dim)
+        self.att_out = nn.Linear(cfg.view_dim + H, H)
+        self.post = nn.LSTM(H, H // 2, bidirectional=True, batch_first=True)
+        self.init_h = nn.Linear(H, H)
+        self.init_c = nn.Linear(H, H)
+        self.drop = nn.Dropout(cfg.dropout)
+        self.out_dim = H
+
+    def forward(self, b: dict) -> Encoded:
+        cfg, n = self.cfg, b["n_steps"]
+        h_a, _ = run_lstm(self.lstm, self.action(b["actions"]), n)
+        x = feature_dropout(b["views"], cfg.feat_dropout, cfg.angle_dim, self.training)
+        alpha = torch.softmax(torch.matmul(x, self.att_q(h_a).unsqueeze(-1)).squeeze(-1), -1)
+        ctx = torch.matmul(alpha.unsqueeze(-2), x).squeeze(-2)
+        att = torch.tanh(self.att_out(torch.cat([ctx, h_a], -1)))
+        out, (hn, cn) = run_lstm(self.post, self.drop(att), n)
+        state = (torch.tanh(self.init_h(final_state(hn, True))).unsqueeze(0),
+                 self.init_c(final_state(cn, True)).unsqueeze(0))
+        return Encoded(out, b["step_mask"], state)
+
+
+# ---------------------------------------------------------------------------- decoder
+class InstructionDecoder(nn.Module):
+    """LSTM_X over word embeddings + scaled-dot attention over the encoder steps."""
+
+    def __init__(self, cfg: SpeakerConfig, ctx_dim: int, attn_dim: int):
+        super().__init__()
+        H = cfg.hidden
+        self.embedding = nn.Embedding(cfg.vocab_size, cfg.word_emb, padding_idx=cfg.pad_id)
+        self.lstm = nn.LSTM(cfg.word_emb, H, batch_first=True)
+        self.query = nn.Linear(H, attn_dim)
+        self.key = nn.Identity() if ctx_dim == attn_dim else nn.Linear(ctx_dim, attn_dim)
+        self.value = nn.Linear(ctx_dim, attn_dim)
+        self.combine = nn.Linear(attn_dim + H, H)
+        self.out = nn.Linear(H, cfg.vocab_size)
+        self.drop = nn.Dropout(cfg.dropout)
+        self.scale = 1.0 / math.sqrt(attn_dim)
+
+    def memory(self, enc: Encoded) -> Encoded:
+        if enc.keys is None:
+            enc.keys, enc.values = self.key(enc.ctx), self.value(enc.ctx)
+        return enc
+
+    def forward(self, tokens: torch.Tensor, enc: Encoded, state=None):
+        """tokens (B,L) -> logits (B,L,vocab), attention A_D (B,L,T), final LSTM state."""
+        enc = self.memory(enc)
+        h, state = self.lstm(self.drop(self.embedding(tokens)), enc.state if state is None else state)
+        s = (self.query(self.drop(h)) @ enc.keys.transpose(1, 2)) * self.scale
+        attn = torch.softmax(s.masked_fill(~enc.mask.unsqueeze(1), NEG_INF), -1)
+        ctx = attn @ enc.values
+        o = torch.tanh(self.combine(torch.cat([ctx, h], -1)))
+        return self.out(self.drop(o)), attn, state
+
+
+# ---------------------------------------------------------------------------- speaker
+class Speaker(nn.Module):
+    """Encoder (by ``cfg.arch``) + instruction decoder."""
+
+    def __init__(self, cfg: SpeakerConfig):
+        super().__init__()
+        self.cfg = cfg
+        if cfg.arch == "sas":
+            self.encoder = SASEncoder(cfg)
+            attn_dim = cfg.qkv
+        elif cfg.arch == "speaker_follower":
+            self.encoder = SpeakerFollowerEncoder(cfg)
+            attn_dim = cfg.hidden
+        else:
+            self.encoder = EnvDropEncoder(cfg)
+            attn_dim = cfg.hidden
+        self.decoder = InstructionDecoder(cfg, self.encoder.out_dim, attn_dim)
+
+    def num_parameters(self, trainable: bool = True) -> int:
+        return sum(p.numel() for p in self.parameters() if p.requires_grad or not trainable)
+
+    def encode(self, b: dict) -> Encoded:
+        return self.decoder.memory(self.encoder(b))
+
+    def decode(self, tokens: torch.Tensor, enc: Encoded, state=None):
+        """Teacher-forced: tokens (B,L) -> logits (B,L,V), attention (B,L,T), state."""
+        return self.decoder(tokens, enc, state)
+
+    def step(self, tok: torch.Tensor, enc: Encoded, state):
+        """One decoding step: tok (B,) -> logits (B,V), attention (B,T), state."""
+        logits, attn, state = self.decoder(tok.unsqueeze(1), enc, state)
+        return logits[:, 0], attn[:, 0], state
+
+    def forward(self, b: dict):
+        """Teacher forcing over ``b["tokens_in"]``: logits (B,L,V) and decoder attention (B,L,T)."""
+        logits, attn, _ = self.decode(b["tokens_in"], self.encode(b))
+        return logits, attn
+
+    def forward_student(self, b: dict, mode: str = "sample", generator: torch.Generator | None = None,
+                        enc: Encoded | None = None):
+        """Student forcing: the previous *predicted* token (sampled or argmax) is the next input."""
+        enc = self.encode(b) if enc is None else enc
+        cfg = self.cfg
+        tok = b["tokens_in"][:, 0]
+        state, logits_all, attn_all = enc.state, [], []
+        banned = torch.tensor([cfg.pad_id, cfg.unk_id, cfg.bos_id])
+        for _ in range(b["tokens_in"].shape[1]):
+            logits, attn, state = self.step(tok, enc, state)
+            logits_all.append(logits)
+            attn_all.append(attn)
+            with torch.no_grad():
+                masked = logits.detach().index_fill(-1, banned, NEG_INF)
+                if mode == "sample":
+                    tok = torch.multinomial(torch.softmax(masked, -1), 1, generator=generator).squeeze(1)
+                else:
+                    tok = masked.argmax(-1)
+        return torch.stack(logits_all, 1), torch.stack(attn_all, 1)
+
+
+def build_speaker(cfg: SpeakerConfig) -> Speaker:
+    return Speaker(cfg)
+
+
+if __name__ == "__main__":  # print the parameter counts of the paper profiles
+    for arch in ("sas", "speaker_follower", "envdrop"):
+        m = Speaker(SpeakerConfig.paper(arch))
+        print(f"{arch:18s} {m.num_parameters() / 1e6:7.3f}M parameters")

@@ -1,0 +1,70 @@
+"""View-feature backends: the R2R TSV reader, HDF5 import, the render descriptor, ResNet errors."""
+import base64
+
+import h5py
+import numpy as np
+import pytest
+
+from pipeline import features
+from pipeline.errors import InputError
+
+
+def test_tsv_reader_on_a_file_in_the_real_format(tmp_path):
+    rng = np.random.default_rng(0)
+    items = [("17DRP5sb8fy", "10c252c90fa24ef3b698c6f54d984c5c", rng.random((36, 2048), np.float32)),
+             ("17DRP5sb8fy", "0e92a69a50414253a23043758f111cec", rng.random((36, 2048), np.float32))]
+    f = tmp_path / "ResNet-152-imagenet.tsv"
+    features.write_tsv(f, items)
+    # the real file has exactly these 6 tab-separated fields and no header
+    first = f.read_text().splitlines()[0].split("\t")
+    assert first[:5] == ["17DRP5sb8fy", "10c252c90fa24ef3b698c6f54d984c5c", "640", "480", "60"]
+    got = list(features.read_tsv(f))
+    assert [(s, v) for s, v, _ in got] == [(s, v) for s, v, _ in items]
+    np.testing.assert_array_equal(got[1][2], items[1][2])
+
+
+def test_tsv_reader_rejects_wrong_size_and_columns(tmp_path):
+    f = tmp_path / "bad.tsv"
+    f.write_text("scan\tvp\t640\t480\t60\t" + base64.b64encode(np.zeros(10, np.float32).tobytes()).decode() + "\n")
+    with pytest.raises(InputError, match=r"bad.tsv.*line 1.*features.*36x2048"):
+        list(features.read_tsv(f))
+    f.write_text("scan\tvp\t640\n")
+    with pytest.raises(InputError, match=r"line 1.*columns"):
+        list(features.read_tsv(f))
+
+
+def test_h5_import_checks_shape(tmp_path):
+    f = tmp_path / "feats.h5"
+    with h5py.File(f, "w") as h:
+        h["s_v1"] = np.ones((36, 8), np.float32)
+    assert [k for k, _ in features.read_h5(f)] == ["s_v1"]
+    with h5py.File(f, "a") as h:
+        h["s_v2"] = np.ones((12, 8), np.float32)
+    with pytest.raises(InputError, match=r"s_v2.*shape"):
+        list(features.read_h5(f))
+
+
+def test_descriptor_is_deterministic_and_sees_colour_and_depth():
+    rng = np.random.default_rng(1)
+    rgb = rng.integers(0, 255, (2, 24, 32, 3), dtype=np.uint8)
+    depth = rng.random((2, 24, 32)).astype(np.float32) * 4
+    a = features.descriptor(rgb, depth)
+    assert a.shape == (2, features.DESCRIPTOR_DIM) and a.dtype == np.float32
+    np.testing.assert_array_equal(a, features.descriptor(rgb, depth))
+    red = np.zeros_like(rgb)
+    red[..., 0] = 255
+    blue = np.zeros_like(rgb)
+    blue[..., 2] = 255
+    assert not np.allclose(features.descriptor(red, depth), features.descriptor(blue, depth))
+    assert not np.allclose(features.descriptor(red, depth), features.descriptor(red, depth * 2))
+
+
+def test_resnet_backend_requires_a_weights_file(tmp_path):
+    with pytest.raises(FileNotFoundError, match="no.*hub|never downloads"):
+        features.ResNetFeatures(tmp_path / "missing.pth")
+
+
+def test_angle_features_layout():
+    a = features.angle_features(128)
+    assert a.shape == (36, 128)
+    np.testing.assert_allclose(a[12, :4], [0, 1, 0, 1], atol=1e-6)  # heading 0, elevation 0

@@ -1,0 +1,272 @@
+"""The evaluation library against pycocoevalcap itself, hand-computed BLEU, and bad inputs."""
+import json
+import math
+import os
+import shutil
+import stat
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+from pipeline.errors import InputError
+from pipeline.scoring import (CORENLP_JARS, CORENLP_URL, METRICS, SCORES_COLUMNS, Scorer,
+                              hypotheses_from_generations, ptb_tokenize, r2r_join,
+                              references_from_instructions, score_corpus, scores_frame)
+from pipeline.scoring._java import pycocoevalcap_dir
+
+DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+HAVE_JAVA = shutil.which("java") is not None
+needs_java = pytest.mark.skipif(not HAVE_JAVA, reason="java not on PATH")
+
+# A small corpus with capitals, punctuation and repeated words, so tokenisers matter.
+REFS = {
+    101: ["Walk past the sofa and stop at the door.", "Go past the couch, then wait by the door!",
+          "Walk by the sofa; stop near the doorway."],
+    102: ["Turn left at the kitchen and go up the stairs.", "Exit the kitchen to the left, climb the stairs."],
+    103: ["Go straight down the hallway and enter the bedroom on the right.",
+          "Walk down the hall. Enter the second bedroom on your right.",
+          "Head down the hallway, then turn right into the bedroom."],
+    104: ["Stop in front of the bathroom sink.", "Wait at the sink in the bathroom.",
+          "Don't pass the bathroom's sink-cabinet."],
+    105: ["Walk out of the bedroom, turn right, and stop at the top of the stairs.",
+          "Leave the bedroom and wait at the top of the stairs."],
+}
+HYPS = {
+    101: "Walk past the sofa and wait at the door.",
+    102: "Turn left, go up the stairs, the stairs.",
+    103: "Walk down the hallway and turn right into the bedroom.",
+    104: "Don't go past the bathroom's sink-cabinet.",
+    105: "Exit the bedroom and stop at the stairs.",
+}
+
+
+def _coco_style(texts_by_id):
+    """What COCOEvalCap.evaluate hands its tokenizer: coco.imgToAnns-like dicts."""
+    return {i: [{"image_id": i, "caption": t} for t in (ts if isinstance(ts, list) else [ts])]
+            for i, ts in texts_by_id.items()}
+
+
+def _snapshot(root: Path):
+    return sorted((str(p.relative_to(root)), p.stat().st_size, p.stat().st_mtime_ns)
+                  for p in root.rglob("*"))
+
+
+# --- BLEU by hand ------------------------------------------------------------------------
+
+def test_bleu_matches_hand_computation():
+    # r2r tokens: h1 = turn left at the door door (6), h2 = walk past sofa (3)
+    hyps = {"a": "Turn left at the DOOR, door.", "b": "walk past sofa"}
+    refs = {"a": ["Turn left at the stairs.", "go left at the door now"],
+            "b": ["Walk past the sofa and stop"]}
+    result = score_corpus(hyps, refs, metrics=["BLEU"])
+    # clipped n-gram matches / guesses over the corpus:
+    p1 = 8 / 9   # 'door' counted once in h1 (max 1 in any ref); all of h2
+    p2 = 5 / 7   # h1: turn left, left at, at the, the door (not door door); h2: walk past
+    p3 = 3 / 5   # h1: turn left at, left at the, at the door; h2: none
+    p4 = 2 / 3   # h1: turn left at the, left at the door; h2 has no 4-gram
+    # closest reference lengths: 6 (ties broken shortest) and 6 -> r = 12, c = 9
+    bp = math.exp(1 - 12 / 9)
+    expected = [bp * p1, bp * (p1 * p2) ** 0.5, bp * (p1 * p2 * p3) ** (1 / 3),
+                bp * (p1 * p2 * p3 * p4) ** 0.25]
+    got = [result[f"BLEU-{k}"].value for k in range(1, 5)]
+    assert got == pytest.approx(expected, rel=1e-7)
+    assert result.n == 2 and result.n_refs == 3 and result.tokenizer == "r2r"
+    assert all("tokenizer=r2r" in result[f"BLEU-{k}"].note for k in range(1, 5))
+    assert list(result) == ["BLEU-1", "BLEU-2", "BLEU-3", "BLEU-4"]  # only what was asked
+
+
+def test_r2r_tokenisation_lowercases_and_drops_punctuation():
+    assert r2r_join(["Turn LEFT, then stop.", "don't  go"]) == ["turn left then stop", "don t go"]
+
+
+# --- equality with pycocoevalcap's own pipeline -------------------------------------------
+
+@needs_java
+def test_ptb_python_metrics_equal_cocoevalcap(tmp_path):
+    pkg = pycocoevalcap_dir()
+    if not os.access(pkg / "tokenizer", os.W_OK):
+        pytest.skip("pycocoevalcap's PTBTokenizer (the reference) needs a writable package dir")
+    from pycocoevalcap.bleu.bleu import Bleu
+    from pycocoevalcap.cider.cider import Cider
+    from pycocoevalcap.rouge.rouge import Rouge
+    from pycocoevalcap.tokenizer.ptbtokenizer import PTBTokenizer
+
+    # The reference: COCOEvalCap.evaluate's tokenisation and scorer calls, minus METEOR/SPICE.
+    gts = PTBTokenizer().tokenize(_coco_style(REFS))
+    res = PTBTokenizer().tokenize(_coco_style(HYPS))
+    bleu, _ = Bleu(4).compute_score(gts, res, verbose=0)
+    rouge, _ = Rouge().compute_score(gts, res)
+    cider, _ = Cider().compute_score(gts, res)
+
+    result = score_corpus(HYPS, REFS, metrics=["BLEU", "ROUGE-L", "CIDEr"], tokenizer="ptb")
+    for k in range(4):
+        assert result[f"BLEU-{k + 1}"].value == pytest.approx(bleu[k], rel=1e-12)
+    assert result["ROUGE-L"].value == pytest.approx(rouge, rel=1e-12)
+    assert result["CIDEr"].value == pytest.approx(cider, rel=1e-12)
+    assert "tokenizer=ptb" in result["CIDEr"].note
+    # Our tokenizer client returns exactly pycocoevalcap's strings, including an all-punct line.
+    texts = REFS[101] + [HYPS[102], "...", ""]
+    ours = ptb_tokenize(texts, workdir=tmp_path)
+    theirs = PTBTokenizer().tokenize({0: [{"caption": t} for t in texts]})[0]
+    assert ours == theirs
+    # The two tokenisers really differ on this corpus (otherwise the option would be moot).
+    r2r = score_corpus(HYPS, REFS, metrics=["CIDEr"])
+    assert r2r["CIDEr"].value != pytest.approx(cider, rel=1e-6)
+
+
+@needs_java
+def test_meteor_equals_fresh_meteor_reuses_process_and_reads_only(tmp_path):
+    from pycocoevalcap.meteor.meteor import Meteor
+    from pycocoevalcap.tokenizer.ptbtokenizer import PTBTokenizer
+
+    fresh = Meteor()  # starts loading now, in parallel with ours
+    # A read-only copy of the jars our scorer needs; it must leave the copy untouched.
+    pkg = pycocoevalcap_dir()
+    ro = tmp_path / "pycocoevalcap"
+    for sub in ("meteor", "tokenizer"):
+        shutil.copytree(pkg / sub, ro / sub, ignore=shutil.ignore_patterns("__pycache__"))
+    for p in [ro, *ro.rglob("*")]:
+        p.chmod(p.stat().st_mode & ~(stat.S_IWUSR | stat.S_IWGRP | stat.S_IWOTH))
+    before = _snapshot(ro)
+    second_hyps = {101: "Go past the couch and wait.", 104: "Wait at the bathroom sink."}
+    second_refs = {k: REFS[k] for k in second_hyps}
+    try:
+        with Scorer(["METEOR"], tokenizer="ptb", resources_dir=ro) as scorer:
+            first = scorer.score(HYPS, REFS)
+            pid = scorer._meteor._proc.pid
+            second = scorer.score(second_hyps, second_refs)
+            assert scorer._meteor._proc.pid == pid and scorer._meteor.alive  # one process
+            again = scorer.score(HYPS, REFS)
+            proc = scorer._meteor._proc
+        assert proc.poll() is not None  # closed with the context
+        want = []
+        for h, r in ((HYPS, REFS), (second_hyps, second_refs)):
+            gts = PTBTokenizer().tokenize(_coco_style(r))
+            res = PTBTokenizer().tokenize(_coco_style(h))
+            want.append(fresh.compute_score(gts, res)[0])
+    finally:
+        for p in [ro, *ro.rglob("*")]:
+            p.chmod(p.stat().st_mode | stat.S_IWUSR)
+    assert first["METEOR"].value == pytest.approx(want[0], abs=1e-12)
+    assert second["METEOR"].value == pytest.approx(want[1], abs=1e-12)
+    assert again["METEOR"].value == first["METEOR"].value
+    assert 0 < first["METEOR"].value < 1 and first["METEOR"].value != second["METEOR"].value
+    assert _snapshot(ro) == before  # nothing written into the package folder
+
+
+# --- SPICE when CoreNLP is missing --------------------------------------------------------
+
+def test_spice_missing_is_none_with_actionable_note(tmp_path, monkeypatch):
+    fake_pkg = tmp_path / "pkg"            # stands in for pycocoevalcap: no spice/lib jars
+    mine, env = tmp_path / "corenlp", tmp_path / "env"
+    mine.mkdir(), env.mkdir()
+    monkeypatch.setenv("SAS_CORENLP_DIR", str(env))
+    with Scorer(["SPICE", "BLEU-4"], corenlp_dir=mine, resources_dir=fake_pkg) as scorer:
+        result = scorer.score(HYPS, REFS)
+        value, note = result["SPICE"]
+        assert value is None
+        for piece in (*CORENLP_JARS, str(mine), str(env), str(fake_pkg / "spice" / "lib"),
+                      CORENLP_URL, "get_stanford_models"):
+            assert piece in note
+        assert result["BLEU-4"].value > 0  # the other metrics are unaffected
+        assert scorer.spice_status() == (False, note.split("; ", 2)[-1])
+        # One jar present: the note names only the other one.
+        (mine / CORENLP_JARS[0]).write_bytes(b"")
+        note = scorer.score(HYPS, REFS)["SPICE"].note
+        assert f"missing {CORENLP_JARS[1]} " in note and f"missing {CORENLP_JARS[0]}" not in note
+    frame = scores_frame([("sas", "val_seen", result)])
+    assert list(frame.columns) == list(SCORES_COLUMNS)
+    spice = frame.set_index("metric").loc["SPICE"]
+    assert math.isnan(spice["value"]) and spice["n"] == len(HYPS) and "CoreNLP" in spice["note"]
+
+
+# --- bad input ----------------------------------------------------------------------------
+
+def test_generation_without_references_is_an_error():
+    with pytest.raises(InputError, match=r"gen\.parquet: record 999: field 'path_id'"):
+        score_corpus({**HYPS, 999: "walk"}, REFS, metrics=["BLEU"], hyps_source="gen.parquet")
+
+
+def test_duplicate_path_ids_are_an_error():
+    pairs = list(HYPS.items()) + [(102, "another one")]
+    with pytest.raises(InputError, match="record 102.*given twice"):
+        score_corpus(pairs, REFS, metrics=["BLEU"])
+    # 102 and "102" are the same path once ids are normalised (Parquet int vs JSON str).
+    with pytest.raises(InputError, match="given twice"):
+        score_corpus({**HYPS, "102": "x"}, REFS, metrics=["BLEU"])
+    gens = pd.DataFrame({"model": "m", "split": "s", "path_id": [1, 2, 2],
+                         "decoding": ["greedy", "greedy", "beam"], "text": ["a", "b", "c"]})
+    with pytest.raises(InputError, match="record 2.*filter by decoding"):
+        hypotheses_from_generations(gens, "m", "s")
+    assert hypotheses_from_generations(gens, "m", "s", decoding="greedy") == {1: "a", 2: "b"}
+
+
+def test_missing_generations_error_unless_allowed():
+    partial = {k: HYPS[k] for k in (101, 102, 103)}
+    with pytest.raises(InputError, match="2 have none.*allow_missing"):
+        score_corpus(partial, REFS, metrics=["BLEU"])
+    result = score_corpus(partial, REFS, metrics=["BLEU"], allow_missing=True)
+    assert result.n == 3 and "2 of 5 reference paths had no generation" in result["BLEU-4"].note
+    full = score_corpus(partial, {k: REFS[k] for k in partial}, metrics=["BLEU"])
+    assert result["BLEU-4"].value == full["BLEU-4"].value
+
+
+def test_empty_generation_is_scored_and_counted():
+    hyps = {**HYPS, 104: "", 105: " ... "}
+    result = score_corpus(hyps, REFS, metrics=["BLEU", "ROUGE-L", "CIDEr"])
+    assert result.n == 5 and "2 empty generations scored as empty" in result["CIDEr"].note
+    fine = score_corpus(HYPS, REFS, metrics=["BLEU", "ROUGE-L", "CIDEr"])
+    assert 0 < result["ROUGE-L"].value < fine["ROUGE-L"].value
+    assert 0 <= result["CIDEr"].value < fine["CIDEr"].value
+
+
+@pytest.mark.parametrize("refs, field", [
+    ({**REFS, 103: []}, "references"),
+    ({**REFS, 103: "one string"}, "references"),
+    ({**REFS, 103: ["ok", "  "]}, r"references\[1\]"),
+    ({**REFS, 103: ["ok", None]}, r"references\[1\]"),
+])
+def test_bad_references_are_errors(refs, field):
+    with pytest.raises(InputError, match=rf"refs\.parquet: record 103: field '{field}'"):
+        score_corpus(HYPS, refs, metrics=["BLEU"], refs_source="refs.parquet")
+
+
+def test_bad_arguments():
+    with pytest.raises(InputError, match="string"):
+        score_corpus({**HYPS, 101: None}, REFS, metrics=["BLEU"])
+    with pytest.raises(InputError, match="at least one generation"):
+        score_corpus({}, REFS, metrics=["BLEU"], allow_missing=True)
+    with pytest.raises(ValueError, match="unknown metric"):
+        Scorer(["BLEU-5"])
+    with pytest.raises(ValueError, match="tokenizer"):
+        Scorer(["BLEU"], tokenizer="spacy")
+    assert set(METRICS) == {"BLEU-1", "BLEU-2", "BLEU-3", "BLEU-4", "METEOR", "ROUGE-L",
+                            "CIDEr", "SPICE"}
+
+
+# --- real R2R -----------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def val_unseen():
+    path = DATA / "R2R" / "R2R_val_unseen.json"
+    if not path.exists():
+        pytest.skip(f"{path} absent")
+    return json.loads(path.read_text())
+
+
+def test_real_split_tables_and_self_reference(val_unseen):
+    instructions = pd.DataFrame(
+        [{"split": "val_unseen", "path_id": p["path_id"], "instr_id": f"{p['path_id']}_{k}",
+          "text": t} for p in val_unseen for k, t in enumerate(p["instructions"])])
+    refs = references_from_instructions(instructions, "val_unseen")
+    assert len(refs) == 783 and sum(map(len, refs.values())) == 2349
+    # A generation equal to one of its own references: BLEU and ROUGE-L are exactly 1.
+    hyps = {pid: rs[0] for pid, rs in refs.items()}
+    result = score_corpus(hyps, refs, metrics=["BLEU-4", "ROUGE-L"])
+    assert result["BLEU-4"].value == pytest.approx(1.0, abs=1e-9)
+    assert result["ROUGE-L"].value == pytest.approx(1.0, abs=1e-12)
+    # Another path's instruction scores far lower.
+    ids = list(refs)
+    shifted = {pid: refs[ids[(i + 1) % len(ids)]][0] for i, pid in enumerate(ids)}
+    assert score_corpus(shifted, refs, metrics=["BLEU-4"])["BLEU-4"].value < 0.2
