@@ -358,7 +358,7 @@ def parse_actions(texts: pd.DataFrame, nlp, batch_size: int = 256, n_process: in
     source = (texts.attrs.get("source", "parse_actions input")
               if isinstance(texts, pd.DataFrame) else "parse_actions input")
     _require(texts, ["instr_id", "sub_idx", "text"], source)
-    keys = list(zip(texts["instr_id"].to_numpy(), texts["sub_idx"].to_numpy()))
+    keys = list(zip(texts["instr_id"].tolist(), texts["sub_idx"].tolist()))
     dup = texts.duplicated(["instr_id", "sub_idx"]).to_numpy()
     if dup.any():
         i = int(np.flatnonzero(dup)[0])

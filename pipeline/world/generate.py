@@ -165,8 +165,10 @@ def _split_rects(rng, rects: list[tuple], k: int, step: float = 0.05) -> list[tu
             if not axes:
                 continue
             long_axis = "x" if w >= h else "y"
-            axis = long_axis if long_axis in axes and (len(axes) == 1 or rng.random() < 0.8) else axes[-1] \
-                if axes[-1] != long_axis else axes[0]
+            if len(axes) == 1:
+                axis = axes[0]
+            else:  # mostly across the long side, so rooms stay compact
+                axis = long_axis if rng.random() < 0.8 else ("y" if long_axis == "x" else "x")
             lo, hi = (x0, x1) if axis == "x" else (y0, y1)
             f = rng.uniform(0.35, 0.65)
             cut = round((lo + f * (hi - lo)) / step) * step
@@ -190,8 +192,8 @@ def _layout(rng, n_rooms: int, cfg: WorldConfig) -> tuple[list[tuple], int | Non
     ox = round(rng.uniform(-8, 8) / 0.05) * 0.05
     oy = round(rng.uniform(-8, 8) / 0.05) * 0.05
     hall = None
-    if n_rooms >= 5 and rng.random() < cfg.hallway_prob and D >= 2 * MIN_ROOM_SIDE + 1.5:
-        hw = round(rng.uniform(1.5, 2.0) / 0.05) * 0.05
+    hw = round(rng.uniform(1.5, 2.0) / 0.05) * 0.05
+    if n_rooms >= 5 and rng.random() < cfg.hallway_prob and D >= 2 * MIN_ROOM_SIDE + hw:
         c = round(rng.uniform(MIN_ROOM_SIDE + hw / 2, D - MIN_ROOM_SIDE - hw / 2) / 0.05) * 0.05
         south, north = (0.0, 0.0, W, c - hw / 2), (0.0, c + hw / 2, W, D)
         rest = n_rooms - 1
@@ -769,8 +771,7 @@ def _viewpoints(rng, house: House, cfg: WorldConfig) -> bool:
 
     # Repair: join components along the shortest clear line between them, through new
     # viewpoints on free floor where the gap is longer than an edge may be.
-    stand_walls = np.concatenate([obs.stand, _rects([w for w in house.walls if w.lo[2] < 1.8],
-                                                    t / 2 * 0 + VIEW_WALL_MARGIN)])
+    stand_walls = np.concatenate([obs.stand, _rects([w for w in house.walls if w.lo[2] < 1.8], VIEW_WALL_MARGIN)])
     for _ in range(4 * len(xy) + 10):
         g = nx.Graph()
         g.add_nodes_from(range(len(xy)))
@@ -850,6 +851,8 @@ def generate_house(rng: np.random.Generator, scan_id: str, config: WorldConfig) 
     for _ in range(config.max_attempts):
         n_rooms = int(rng.integers(config.rooms_per_house[0], config.rooms_per_house[1] + 1))
         rects, hall = _layout(rng, n_rooms, config)
+        if len(rects) < config.rooms_per_house[0]:
+            continue  # the footprint could not be cut into enough rooms
         types = _room_types(rng, rects, hall)
         doors = _doors(rng, rects, types, config)
         if doors is None:

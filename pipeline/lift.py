@@ -1,0 +1,127 @@
+"""LiftBoxes: detected 2-D boxes + depth -> 3-D position, distance, extent and size.
+
+Per view, the depth image is back-projected with its pinhole intrinsics (VFOV 60 at the
+view's resolution) into a pixel-aligned point cloud with open3d
+(``PointCloud.create_from_depth_image(..., project_valid_depth_only=False)``; a numpy
+back-projection gives identical points and is the fallback/benchmark twin). Points are then
+rotated into the **agent's egocentric frame** at the viewpoint: x right, y forward, z up,
+levelled, with y along the panorama's heading 0 (the viewpoint's base heading), origin at the
+camera. That frame is the same for all 36 views of a viewpoint, so boxes of different views
+are comparable, and on Matterport data it is world-axis aligned like the houses.
+
+For each box, outliers are rejected robustly (the common failure is background seen behind
+or around a thin object, and floor seen below it):
+1. floor points (less than ``FLOOR_EPS`` above the floor, from the camera height) are dropped;
+2. a seed range is the median range of the box's central window (objects fill the centre of
+   their box), and only points within a tolerance of it are kept, the tolerance scaled with
+   the box's metric width (objects are about as deep as they are wide), clipped to
+   [``TOL_MIN``, ``TOL_MAX``]; the seed is re-estimated on the inliers once;
+3. the extent is the 2nd..98th percentile range of the inliers along each axis.
+Distance = |centre| (camera to the centre of the inliers' bounding box), size = the volume
+of that box (m^3). A box is ``valid = False`` with a ``reason`` when depth is missing/NaN
+over the box (``no_depth``), fewer than ``min_points`` inliers remain (``too_few_points``), or
+the box is degenerate/outside the image (``bad_box``).
+
+A single view sees only the near faces of an object, so depth extent is underestimated
+for objects seen face-on at eye level; the camera at 1.5 m sees the tops of most furniture,
+which bounds this error in practice (measured against ground truth by the stage).
+"""
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+
+from pipeline import camera
+
+FLOOR_EPS = 0.06
+TOL_MIN, TOL_MAX, TOL_SCALE = 0.25, 1.5, 0.75
+CENTRAL = 0.4  # central window fraction (per axis) used for the seed range
+OUT_COLUMNS = ["cx", "cy", "pos_x", "pos_y", "pos_z", "distance", "size", "extent_x", "extent_y", "extent_z",
+               "n_points", "valid", "reason"]
+
+
+def view_points(depth: np.ndarray, K: np.ndarray, backend: str = "open3d") -> np.ndarray:
+    """(H, W) z-depth -> (H, W, 3) camera-frame points (OpenCV axes), NaN where depth <= 0/NaN."""
+    d = np.ascontiguousarray(depth, np.float32)
+    bad = ~np.isfinite(d) | (d <= 0)
+    if backend == "open3d":
+        from pipeline.o3d import import_open3d
+
+        o3d = import_open3d()
+        h, w = d.shape
+        intr = o3d.camera.PinholeCameraIntrinsic(w, h, K[0, 0], K[1, 1], K[0, 2] - 0.5, K[1, 2] - 0.5)
+        # open3d puts pixel centres at integer coordinates: shift the principal point by half a pixel
+        pcd = o3d.geometry.PointCloud.create_from_depth_image(
+            o3d.geometry.Image(np.where(bad, 0, d)), intr, depth_scale=1.0, depth_trunc=1e6, stride=1,
+            project_valid_depth_only=False)
+        pts = np.asarray(pcd.points, dtype=np.float32).reshape(h, w, 3)
+    elif backend == "numpy":
+        pts = camera.backproject(np.where(bad, 0, d), K).reshape(*d.shape, 3).astype(np.float32)
+    else:
+        raise ValueError(f"backend must be 'open3d' or 'numpy', got {backend!r}")
+    pts[bad] = np.nan
+    return pts
+
+
+def to_agent_frame(pts_cam: np.ndarray, heading: float, elevation: float) -> np.ndarray:
+    """Camera-frame points -> agent frame (x right, y forward, z up at panorama heading 0)."""
+    R = camera.camera_rotation(heading, elevation).astype(np.float32)  # world-from-camera
+    return pts_cam @ R.T
+
+
+def lift_view(depth: np.ndarray, boxes: np.ndarray, K: np.ndarray, heading: float, elevation: float,
+              camera_height: float = 1.5, min_points: int = 20, backend: str = "open3d") -> pd.DataFrame:
+    """Lift the (N, 4) xyxy pixel boxes of one view. Returns one row per box (OUT_COLUMNS)."""
+    h, w = depth.shape
+    boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
+    pts = to_agent_frame(view_points(depth, K, backend), heading, elevation)
+    # floor rejection: height above floor = z + camera height
+    floor = pts[..., 2] + camera_height < FLOOR_EPS
+    rng = np.linalg.norm(pts, axis=-1)
+    rng[floor] = np.nan
+    f = K[1, 1]
+    out = np.full((len(boxes), 10), np.nan)
+    n_pts = np.zeros(len(boxes), np.int64)
+    reason = np.array(["ok"] * len(boxes), dtype=object)
+    x1 = np.clip(np.floor(boxes[:, 0]), 0, w).astype(int)
+    y1 = np.clip(np.floor(boxes[:, 1]), 0, h).astype(int)
+    x2 = np.clip(np.ceil(boxes[:, 2]), 0, w).astype(int)
+    y2 = np.clip(np.ceil(boxes[:, 3]), 0, h).astype(int)
+    out[:, 0] = (boxes[:, 0] + boxes[:, 2]) / 2 / w
+    out[:, 1] = (boxes[:, 1] + boxes[:, 3]) / 2 / h
+    for i in range(len(boxes)):  # a handful of numpy calls per box; boxes per view are few
+        if x2[i] <= x1[i] or y2[i] <= y1[i]:
+            reason[i] = "bad_box"
+            continue
+        r = rng[y1[i]:y2[i], x1[i]:x2[i]]
+        bw, bh = x2[i] - x1[i], y2[i] - y1[i]
+        mx, my = int(bw * (1 - CENTRAL) / 2), int(bh * (1 - CENTRAL) / 2)
+        centre = r[my:bh - my, mx:bw - mx]
+        finite_c = centre[np.isfinite(centre)]
+        if finite_c.size == 0:
+            finite_c = r[np.isfinite(r)]
+            if finite_c.size == 0:
+                reason[i] = "no_depth"
+                continue
+        seed = np.median(finite_c)
+        tol = np.clip(TOL_SCALE * bw * seed / f, TOL_MIN, TOL_MAX)
+        with np.errstate(invalid="ignore"):
+            keep = np.abs(r - seed) < tol
+            seed = np.median(r[keep]) if keep.any() else seed
+            keep = np.abs(r - seed) < tol
+        p = pts[y1[i]:y2[i], x1[i]:x2[i]][keep]
+        n_pts[i] = len(p)
+        if len(p) < min_points:
+            reason[i] = "too_few_points"
+            continue
+        lo, hi = np.percentile(p, [2, 98], axis=0)
+        c, ext = (lo + hi) / 2, np.maximum(hi - lo, 1e-3)
+        out[i, 2:5] = c
+        out[i, 5] = np.linalg.norm(c)
+        out[i, 6] = ext.prod()
+        out[i, 7:10] = ext
+    df = pd.DataFrame(out, columns=OUT_COLUMNS[:10])
+    df["n_points"] = n_pts
+    df["valid"] = reason == "ok"
+    df["reason"] = reason
+    return df
