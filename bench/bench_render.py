@@ -11,8 +11,6 @@ writes, as views/s (36 views per viewpoint) and MB of HDF5 per viewpoint.
 from __future__ import annotations
 
 import argparse
-import dataclasses
-import inspect
 import os
 import tempfile
 import time
@@ -69,21 +67,12 @@ def hand_built_house(rng: np.random.Generator, n_viewpoints: int) -> House:
 
 
 def generated_house(rng: np.random.Generator) -> House | None:
-    """A house from the project's generator, if it exists and can be called with defaults."""
+    """A house from the project's generator with its default config, if the module exists."""
     try:
-        from pipeline.world import generate  # noqa: PLC0415
+        from pipeline.world.generate import WorldConfig, generate_house  # noqa: PLC0415
     except ImportError:
         return None
-    fn = getattr(generate, "generate_house", None)
-    if fn is None:
-        return None
-    params = inspect.signature(fn).parameters
-    if "config" in params and params["config"].default is inspect.Parameter.empty:
-        cfgs = [v for k, v in vars(generate).items() if k.endswith("Config") and dataclasses.is_dataclass(v)]
-        if not cfgs:
-            return None
-        return fn(rng, "benchhouse1", cfgs[0]())
-    return fn(rng, "benchhouse1")
+    return generate_house(rng, "benchhouse1", WorldConfig())
 
 
 def best(fn, repeat):

@@ -97,7 +97,7 @@ class SpeakerConfig:
                       obj_dim=2048 + 4, obj_geo_dim=4, max_objects=6, sem_dim=3 * 300,
                       word_emb=300, hidden=512, dropout=0.5, feat_dropout=0.3)
         if arch == "sas":
-            common.update(action_emb=64, enc_hidden=768, enc_layers=2, va_layers=1, qkv=768)
+            common.update(action_emb=64, enc_hidden=512, enc_layers=1, va_layers=1, qkv=768)
         else:  # Fried et al. 2018 / Tan et al. 2019 speakers: hidden 512 throughout
             common.update(action_emb=64, enc_hidden=512, enc_layers=1, va_layers=1, qkv=512)
         common.update(overrides)

@@ -78,14 +78,21 @@ def view_adjacency(n_views: int = 36, n_headings: int = 12) -> torch.Tensor:
     return adj.float()
 
 
-def feature_dropout(x: torch.Tensor, p: float, keep_tail: int, training: bool) -> torch.Tensor:
-    """Dropout on the leading (appearance) part of the last dim; the tail (geometry) is kept."""
+def channel_dropout_mask(x: torch.Tensor, p: float, keep_tail: int, training: bool) -> torch.Tensor | None:
+    """Feature-dropout mask for (B,T,V,D) view features, shared by the V views of a step.
+
+    EnvDrop-style: the same image channels are dropped in every view of a viewpoint, and the
+    trailing ``keep_tail`` channels (angle / box geometry) are never dropped. Shape (B,T,1,D),
+    already scaled by 1/(1-p); None when there is nothing to drop. Because it is constant
+    over views it can be applied after the view attention has folded x away.
+    """
     if not training or p <= 0:
-        return x
-    if keep_tail <= 0:
-        return F.dropout(x, p, True)
-    d = x.shape[-1] - keep_tail
-    return torch.cat([F.dropout(x[..., :d], p, True), x[..., d:]], -1)
+        return None
+    B, T, D = x.shape[0], x.shape[1], x.shape[-1]
+    m = torch.empty(B, T, 1, D - keep_tail, dtype=x.dtype).bernoulli_(1.0 - p).div_(1.0 - p)
+    if keep_tail > 0:
+        m = torch.cat([m, torch.ones(B, T, 1, keep_tail, dtype=x.dtype)], -1)
+    return m
 
 
 def run_lstm(lstm: nn.LSTM, x: torch.Tensor, lengths: torch.Tensor, state=None):
@@ -113,6 +120,21 @@ def pool_objects(objects: torch.Tensor, mask: torch.Tensor, how: str) -> torch.T
         return s / m.sum(-1, keepdim=True).clamp(min=1.0)
     x = objects.masked_fill(~mask.unsqueeze(-1), NEG_INF).amax(-2)
     return torch.where(mask.any(-1, keepdim=True), x, torch.zeros((), dtype=x.dtype))
+
+
+class StateBridge(nn.Module):
+    """Encoder final (h, c) -> decoder initial state: as is when the sizes match (the
+    paper: the decoder starts from the encoder's final state), else a tanh/linear map."""
+
+    def __init__(self, enc_dim: int, hidden: int):
+        super().__init__()
+        self.h = None if enc_dim == hidden else nn.Linear(enc_dim, hidden)
+        self.c = None if enc_dim == hidden else nn.Linear(enc_dim, hidden)
+
+    def forward(self, h: torch.Tensor, c: torch.Tensor):
+        if self.h is not None:
+            h, c = torch.tanh(self.h(h)), self.c(c)
+        return h.unsqueeze(0).contiguous(), c.unsqueeze(0).contiguous()
 
 
 @dataclass
@@ -166,15 +188,17 @@ class PanoramicRoomObjectAttention(nn.Module):
             return self.affinity_fixed
         return torch.softmax(self.affinity_logits, -1)
 
-    def inputs(self, b: dict) -> list[tuple[torch.Tensor, nn.Linear]]:
-        """The per-view inputs of f_cs with their block of W: [(x (B,T,V,D), W_block)]."""
-        cfg = self.cfg
-        parts = [(feature_dropout(b["views"], cfg.feat_dropout, cfg.angle_dim, self.training), self.w_view)]
+    def inputs(self, b: dict) -> list[tuple[torch.Tensor, nn.Linear, torch.Tensor | None]]:
+        """Per-view inputs of f_cs with their block of W and feature-dropout mask:
+        [(x (B,T,V,D), W_block, mask (B,T,1,D) or None)]."""
+        cfg, tr = self.cfg, self.training
+        x = b["views"]
+        parts = [(x, self.w_view, channel_dropout_mask(x, cfg.feat_dropout, cfg.angle_dim, tr))]
         if self.w_sem is not None:
-            parts.append((b["view_sem"], self.w_sem))
+            parts.append((b["view_sem"], self.w_sem, None))
         if self.w_obj is not None:
             pooled = pool_objects(b["objects"], b["object_mask"], cfg.object_pool)
-            parts.append((feature_dropout(pooled, cfg.feat_dropout, cfg.obj_geo_dim, self.training), self.w_obj))
+            parts.append((pooled, self.w_obj, channel_dropout_mask(pooled, cfg.feat_dropout, cfg.obj_geo_dim, tr)))
         return parts
 
     def forward(self, h_a: torch.Tensor, b: dict) -> tuple[torch.Tensor, torch.Tensor]:
@@ -182,11 +206,17 @@ class PanoramicRoomObjectAttention(nn.Module):
         parts = self.inputs(b)
         q = self.query(h_a)                                    # (B,T,Q)
         u = q @ self.key.weight                                # K^T q, (B,T,H)
-        # q . K(W x + b) = (W^T K^T q) . x + const(view): the const drops out of the softmax.
-        scores = sum(torch.matmul(x, (u @ w.weight).unsqueeze(-1)).squeeze(-1) for x, w in parts)
+        # q . K(W (m*x) + b) = (m * W^T K^T q) . x + const(view): the const drops out of the softmax.
+        scores = 0
+        for x, w, m in parts:
+            v = (u @ w.weight).unsqueeze(-1)                   # (B,T,D,1)
+            scores = scores + torch.matmul(x, v if m is None else v * m.transpose(-1, -2)).squeeze(-1)
         alpha = torch.softmax(scores / math.sqrt(q.shape[-1]), -1)     # (B,T,V)
-        beta = alpha @ self.affinity()                         # rows sum to 1, so W's bias passes through
-        c = sum(w(torch.matmul(beta.unsqueeze(-2), x).squeeze(-2)) for x, w in parts)
+        beta = (alpha @ self.affinity()).unsqueeze(-2)          # rows sum to 1: W's bias passes through
+        c = 0
+        for x, w, m in parts:
+            z = torch.matmul(beta, x)                          # (B,T,1,D) = sum_j beta_j x_j
+            c = c + w((z if m is None else z * m).squeeze(-2))
         if self.w_room is not None:
             c = c + self.w_room(b["room_sem"])
         g = torch.tanh(self.gate(torch.cat([c, h_a], -1)))
@@ -195,7 +225,7 @@ class PanoramicRoomObjectAttention(nn.Module):
     def forward_direct(self, h_a: torch.Tensor, b: dict) -> torch.Tensor:
         """The unfolded formula (f_cs materialised for every view); reference for tests."""
         parts = self.inputs(b)
-        f_cs = sum(w(x) for x, w in parts)
+        f_cs = sum(w(x if m is None else x * m) for x, w, m in parts)
         if self.w_room is not None:
             f_cs = f_cs + self.w_room(b["room_sem"]).unsqueeze(-2)
         q = self.query(h_a).unsqueeze(-2)                      # (B,T,1,Q)
@@ -220,8 +250,7 @@ class SASEncoder(nn.Module):
         self.fuse = nn.Linear(2 * H, H)
         self.bilstm_va = nn.LSTM(H, E // 2, num_layers=cfg.va_layers, bidirectional=True, batch_first=True,
                                  dropout=cfg.dropout if cfg.va_layers > 1 else 0.0)
-        self.init_h = nn.Linear(E, H)
-        self.init_c = nn.Linear(E, H)
+        self.init = StateBridge(E, H)
         self.drop = nn.Dropout(cfg.dropout)
         self.out_dim = E
 
@@ -235,9 +264,7 @@ class SASEncoder(nn.Module):
         c_w = alpha_w @ h_v
         h_t = torch.tanh(self.fuse(torch.cat([c_w, h_v], -1)))
         h_va, (hn, cn) = run_lstm(self.bilstm_va, self.drop(h_t), n)
-        state = (torch.tanh(self.init_h(final_state(hn, True))).unsqueeze(0),
-                 self.init_c(final_state(cn, True)).unsqueeze(0))
-        return Encoded(h_va, mask, state)
+        return Encoded(h_va, mask, self.init(final_state(hn, True), final_state(cn, True)))
 
 
 # ---------------------------------------------------------------------------- baselines
@@ -248,8 +275,7 @@ class SpeakerFollowerEncoder(nn.Module):
         self.action = nn.Sequential(nn.Linear(cfg.action_dim, cfg.action_emb), nn.Tanh())
         self.att_q = nn.Linear(cfg.action_emb, cfg.view_dim)
         self.lstm = nn.LSTM(cfg.action_emb + cfg.view_dim, H, batch_first=True)
-        self.init_h = nn.Linear(H, H)
-        self.init_c = nn.Linear(H, H)
+        self.init = StateBridge(H, H)
         self.drop = nn.Dropout(cfg.dropout)
         self.out_dim = H
 
@@ -259,8 +285,7 @@ class SpeakerFollowerEncoder(nn.Module):
         alpha = torch.softmax(torch.matmul(x, self.att_q(a).unsqueeze(-1)).squeeze(-1), -1)
         ctx = torch.matmul(alpha.unsqueeze(-2), x).squeeze(-2)              # (B,T,Dv)
         out, (hn, cn) = run_lstm(self.lstm, self.drop(torch.cat([a, ctx], -1)), n)
-        state = (torch.tanh(self.init_h(hn[-1])).unsqueeze(0), self.init_c(cn[-1]).unsqueeze(0))
-        return Encoded(out, b["step_mask"], state)
+        return Encoded(out, b["step_mask"], self.init(hn[-1], cn[-1]))
 
 
 class EnvDropEncoder(nn.Module):
@@ -273,22 +298,22 @@ class EnvDropEncoder(nn.Module):
         self.att_q = nn.Linear(H, cfg.view_dim)
         self.att_out = nn.Linear(cfg.view_dim + H, H)
         self.post = nn.LSTM(H, H // 2, bidirectional=True, batch_first=True)
-        self.init_h = nn.Linear(H, H)
-        self.init_c = nn.Linear(H, H)
+        self.init = StateBridge(H, H)
         self.drop = nn.Dropout(cfg.dropout)
         self.out_dim = H
 
     def forward(self, b: dict) -> Encoded:
         cfg, n = self.cfg, b["n_steps"]
         h_a, _ = run_lstm(self.lstm, self.action(b["actions"]), n)
-        x = feature_dropout(b["views"], cfg.feat_dropout, cfg.angle_dim, self.training)
-        alpha = torch.softmax(torch.matmul(x, self.att_q(h_a).unsqueeze(-1)).squeeze(-1), -1)
-        ctx = torch.matmul(alpha.unsqueeze(-2), x).squeeze(-2)
+        x = b["views"]
+        m = channel_dropout_mask(x, cfg.feat_dropout, cfg.angle_dim, self.training)
+        q = self.att_q(h_a).unsqueeze(-1)                                   # (B,T,Dv,1)
+        alpha = torch.softmax(torch.matmul(x, q if m is None else q * m.transpose(-1, -2)).squeeze(-1), -1)
+        ctx = torch.matmul(alpha.unsqueeze(-2), x)
+        ctx = (ctx if m is None else ctx * m).squeeze(-2)                   # (B,T,Dv)
         att = torch.tanh(self.att_out(torch.cat([ctx, h_a], -1)))
         out, (hn, cn) = run_lstm(self.post, self.drop(att), n)
-        state = (torch.tanh(self.init_h(final_state(hn, True))).unsqueeze(0),
-                 self.init_c(final_state(cn, True)).unsqueeze(0))
-        return Encoded(out, b["step_mask"], state)
+        return Encoded(out, b["step_mask"], self.init(final_state(hn, True), final_state(cn, True)))
 
 
 # ---------------------------------------------------------------------------- decoder

@@ -210,8 +210,24 @@ def parse_table(texts, nlp, keys=None, source="texts", batch_size=256, n_process
     to_parse = raw[ok_idx].tolist()
     if lowercase:
         to_parse = lowercase_docs(nlp, to_parse)
-    arrs = [d.to_array(_ATTRS) for d in nlp.pipe(to_parse, batch_size=batch_size,
-                                                  n_process=n_process)]
+    docs = nlp.pipe(to_parse, batch_size=batch_size, n_process=n_process)
+    return table_from_docs(docs, nlp, raw, empty, non_english, ok_idx)
+
+
+def table_from_docs(docs, nlp, texts=None, empty=None, non_english=None,
+                    ok_idx=None) -> TokenTable:
+    """Flatten already parsed Docs (tagger + parser run) into a :class:`TokenTable`.
+
+    Without ``texts`` etc. every doc counts as one parsed text (``doc.text``).
+    """
+    docs = list(docs)
+    if texts is None:
+        texts = np.array([d.text for d in docs], dtype=object)
+        empty = np.zeros(len(docs), dtype=bool)
+        non_english = empty.copy()
+        ok_idx = np.arange(len(docs))
+    raw = texts
+    arrs = [d.to_array(_ATTRS) for d in docs]
     lens = np.fromiter((len(a) for a in arrs), dtype=np.int64, count=len(arrs))
     a = (np.concatenate(arrs, axis=0) if arrs else np.zeros((0, len(_ATTRS)), np.uint64))
     sig = a.view(np.int64)

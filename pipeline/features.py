@@ -167,3 +167,27 @@ def angle_features(dim: int = 128) -> np.ndarray:
     h, e = camera.view_angles()
     base = np.stack([np.sin(h), np.cos(h), np.sin(e), np.cos(e)], 1)
     return np.tile(base, (1, dim // 4)).astype(np.float32)
+
+
+def navigability_features(viewpoints, edges) -> dict[str, np.ndarray]:
+    """Blind features from the graph alone (no imagery): per view, whether a navigable
+    neighbour lies in that view's 30-degree heading sector and elevation band, the distance
+    to the nearest one and how many: (36, 3) per viewpoint, keyed {scan}_{viewpoint}.
+
+    This is what a speaker can "see" on R2R when the licensed Matterport images/features are
+    not available: where one can go from here, not what is there.
+    """
+    import pandas as pd
+
+    h, e = edges["heading"].to_numpy(), edges["elevation"].to_numpy()
+    step = np.round(h / np.deg2rad(camera.HEADING_STEP_DEG)).astype(int) % camera.N_HEADINGS
+    row = np.digitize(e, np.deg2rad([-15.0, 15.0]))  # -30 / 0 / +30 bands
+    df = pd.DataFrame({"k": edges["scan"].astype(str) + "_" + edges["src"].astype(str),
+                       "view": row * camera.N_HEADINGS + step, "d": edges["distance"].to_numpy()})
+    keys = (viewpoints["scan"].astype(str) + "_" + viewpoints["viewpoint"].astype(str)).tolist()
+    out = {k: np.zeros((camera.N_VIEWS, 3), np.float32) for k in keys}
+    agg = df.groupby(["k", "view"])["d"].agg(["min", "size"]).reset_index()
+    for k, v, dmin, n in agg.itertuples(index=False):
+        if k in out:
+            out[k][v] = (1.0, dmin / 3.0, n)
+    return out

@@ -31,9 +31,6 @@ per output row only when the final tables are assembled.
 """
 from __future__ import annotations
 
-import json
-import os
-import tempfile
 from pathlib import Path
 from typing import Callable, Sequence
 
@@ -156,6 +153,8 @@ def build_micro_instructions(paths: pd.DataFrame, instructions: pd.DataFrame,
     keep = keep_u[inv] & np.array([len(t) > 0 for t in texts])
     counts["micro_pos_dropped"] = int((~keep).sum())
 
+    m_path, m_scan, m_pid = m["path"].to_numpy(object), m["scan"].to_numpy(object), m["path_id"].to_numpy(object)
+    m_iid, m_head = m["instr_id"].to_numpy(object), m["heading"].to_numpy(float)
     # Fold zero-edge spans into the neighbour that ends (else starts) at their viewpoint.
     out = []
     i = 0
@@ -184,10 +183,9 @@ def build_micro_instructions(paths: pd.DataFrame, instructions: pd.DataFrame,
             pending = []
             units.append([parts + [t], s, e, spans + [[s, e]]])
         counts["micro_stop_unattached"] += len(pending)
-        row = m.iloc[r]
-        path = list(row["path"])
+        path = list(m_path[r])
         for parts, s, e, spans in units:
-            out.append((row["scan"], row["path_id"], row["instr_id"], float(row["heading"]),
+            out.append((m_scan[r], m_pid[r], m_iid[r], float(m_head[r]),
                         " ".join(parts), s, e, len(path), tuple(path[s - 1:e]), spans))
         i = j
     micro = pd.DataFrame(out, columns=_MICRO_COLUMNS)
@@ -240,6 +238,19 @@ class _NodeIndex:
     def ids(self, scan: str, nodes: Sequence[str]) -> np.ndarray:
         return self.keys.get_indexer([f"{scan}/{v}" for v in nodes])
 
+    def padded_ids(self, scans: Sequence[str], node_lists: Sequence[Sequence[str]]) -> np.ndarray:
+        """(len, max length) global ids of ragged viewpoint lists, -1 padded (and -1 where unknown)."""
+        lens = np.fromiter((len(x) for x in node_lists), np.int64, len(node_lists))
+        width = int(lens.max()) if len(lens) else 1
+        out = np.full((len(lens), max(width, 1)), -1, np.int64)
+        if lens.sum() == 0:
+            return out
+        flat = np.concatenate([np.asarray(x, dtype=object) for x in node_lists if len(x)])
+        scan_rep = np.repeat(np.asarray(scans, dtype=object), lens)
+        ids = self.keys.get_indexer(pd.Index(scan_rep + "/" + flat.astype(object)))
+        out[np.arange(width)[None, :] < lens[:, None]] = ids  # row-major fill = list order
+        return out
+
     def edge_lookup(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
         """Row into the edge arrays for node pairs (a, b), -1 where no edge."""
         q = a.astype(np.int64) * self.n + b.astype(np.int64)
@@ -280,8 +291,8 @@ class _Units:
         lens = self.micro["e"].to_numpy() - self.micro["s"].to_numpy() + 1
         L = int(lens.max()) if n_micro else 2
         nodes = np.full((n_micro, L), -1, np.int64)
-        for i, (scan, nd) in enumerate(zip(self.micro["scan"], self.micro["nodes"])):
-            nodes[i, :len(nd)] = index.ids(scan, nd)
+        got = index.padded_ids(self.micro["scan"].to_numpy(object), self.micro["nodes"].tolist())
+        nodes[:, :got.shape[1]] = got
         if (nodes[np.arange(L)[None, :] < lens[:, None]] < 0).any():
             r = int(np.nonzero(((nodes < 0) & (np.arange(L)[None, :] < lens[:, None])).any(1))[0][0])
             raise InputError("paths", self.micro.at[r, "path_id"], "path",
@@ -501,19 +512,17 @@ def mix_paths(paths: pd.DataFrame, instructions: pd.DataFrame, viewpoints: pd.Da
     cfg = dict(min_length=min_length, max_length=max_length, max_turn_deg=max_turn_deg,
                candidates=candidates, max_segments=max_segments)
     kept = []
+    U = None
     if len(micro):
         U = _Units(micro, index, max_step)
         stats["units"] = {"start": int((U.role == START).sum()), "transition": int((U.role == TRANS).sum()),
                           "end": int((U.role == END).sum())}
-    if len(micro) and len(U.starts) and n_pairs > 0:
+    if U is not None and len(U.starts) and n_pairs > 0:
         # Hashes of the source trajectories (criterion: new data, not a relabelled source path).
         src_rows = paths[["scan", "path"]]
         src_hash = np.empty(0, np.uint64)
         if require_new_trajectory:
-            plens = src_rows["path"].map(len).to_numpy()
-            P = np.full((len(src_rows), int(plens.max()) if len(plens) else 1), -1, np.int64)
-            for i, (scan, pl) in enumerate(zip(src_rows["scan"], src_rows["path"])):
-                P[i, :len(pl)] = index.ids(scan, list(pl))
+            P = index.padded_ids(src_rows["scan"].to_numpy(object), [list(x) for x in src_rows["path"]])
             src_hash = np.unique(_row_hash(P))
         seen = np.empty(0, np.uint64)
         got = 0
@@ -554,7 +563,7 @@ def mix_paths(paths: pd.DataFrame, instructions: pd.DataFrame, viewpoints: pd.Da
         stats["exhausted"] = got < n_pairs
     S = max_segments
     micro_ids = np.concatenate(kept) if kept else np.full((0, S), -1, np.int64)
-    pdf, idf = _assemble(U if len(micro) else None, micro, micro_ids, split, id_offset)
+    pdf, idf = _assemble(U, micro, micro_ids, split, id_offset)
     stats["pairs"] = int(len(pdf))
     stats["summary"] = mix_stats(pdf, idf)
     return pdf, idf, stats
@@ -568,29 +577,15 @@ def _assemble(U, micro: pd.DataFrame, micro_ids: np.ndarray, split: str, id_offs
                 pd.DataFrame({c: pd.Series(dtype=object) for c in INSTRUCTION_COLUMNS + MIX_INSTR_EXTRA}))
     valid = micro_ids >= 0
     mi = np.maximum(micro_ids, 0)
-    nn = (micro["e"].to_numpy() - micro["s"].to_numpy() + 1)[mi]
-    nn = np.where(valid, nn, 1)
-    # Node ids per micro-instruction via its unit (all micro-instructions of a unit share
-    # its viewpoint sequence; one in two pools maps to either, with the same nodes).
-    L = U.nodes.shape[1]
+    # A micro-instruction's unit (one in two pools, start and end, maps to either: same nodes).
     unit_of_micro = np.full(len(micro), -1, np.int64)
     unit_of_micro[U.pool_micro] = np.repeat(np.arange(len(U.text_off)), U.text_cnt)
-    mnodes = U.nodes[np.maximum(unit_of_micro, 0)]
-    seg_len = U.length[np.maximum(unit_of_micro, 0)]
+    units = np.where(valid, unit_of_micro[mi], -1)
+    rows, total = _node_rows(U, units)
+    nn = np.where(valid, U.nn[np.maximum(units, 0)], 1)
     take = np.where(valid, nn - 1, 0)
-    take[:, 0] = np.where(valid[:, 0], nn[:, 0], 0)
-    total = take.sum(1)
+    take[:, 0] = nn[:, 0]
     off = np.cumsum(take, 1) - take
-    H = int(total.max())
-    rows = np.full((M, H), -1, np.int64)
-    for j in range(micro_ids.shape[1]):
-        for t in range(L):
-            src = t if j == 0 else t + 1
-            if src >= L:
-                continue
-            m = valid[:, j] & (t < take[:, j])
-            if m.any():
-                rows[np.nonzero(m)[0], off[m, j] + t] = mnodes[mi[m, j], src]
     names = U.index.keys.str.split("/", n=1).str[1].to_numpy(object)
     scans = U.index.keys.str.split("/", n=1).str[0].to_numpy(object)
     # chunk_view on the new path: unit j covers viewpoints [b_j, b_j + nn_j - 1] (1-based).
@@ -601,9 +596,10 @@ def _assemble(U, micro: pd.DataFrame, micro_ids: np.ndarray, split: str, id_offs
     minstr = micro["instr_id"].to_numpy(object)
     mspans = micro["spans"].to_numpy(object)
     head = U.micro_heading[mi[:, 0]]
-    dist = np.where(valid, seg_len[mi], 0.0).sum(1)
+    dist = np.where(valid, U.length[np.maximum(units, 0)], 0.0).sum(1)
     path_ids = np.arange(id_offset, id_offset + M, dtype=np.int64)
     nseg = valid.sum(1)
+    begin_l, end_l = begin.tolist(), end.tolist()
     path_col, sub_col, cv_col, sp_col, si_col, ss_col, text_col = [], [], [], [], [], [], []
     for r in range(M):
         k = nseg[r]
@@ -612,7 +608,7 @@ def _assemble(U, micro: pd.DataFrame, micro_ids: np.ndarray, split: str, id_offs
         subs = texts[ids].tolist()
         sub_col.append(subs)
         text_col.append(" ".join(subs))
-        cv_col.append(np.stack([begin[r, :k], end[r, :k]], 1).tolist())
+        cv_col.append([[b, e] for b, e in zip(begin_l[r][:k], end_l[r][:k])])
         sp_col.append(mpath[ids].tolist())
         si_col.append(minstr[ids].tolist())
         ss_col.append(mspans[ids].tolist())
@@ -655,34 +651,12 @@ def stats_table(summary: dict) -> pd.DataFrame:
 # ------------------------------------------------------------------------------- export
 
 def write_r2r_json(paths_df: pd.DataFrame, instructions_df: pd.DataFrame, file) -> Path:
-    """Write mixed pairs as an FGR2R-style JSON list (atomic: temp file + rename).
+    """Mixed pairs as an FGR2R-style JSON (R2R keys + new_instructions + chunk_view), atomically.
 
-    Per path: distance, scan, path_id, path, heading, instructions (texts), and FGR2R's
-    ``new_instructions`` (a Python-literal string of token lists) and ``chunk_view`` so the
-    file reads back through the FGR2R importer; plus ``source_path_ids``.
+    Delegates to :func:`pipeline.r2r_io.write_r2r` with ``with_chunks=True``, so the file
+    reads back with ``read_fgr2r`` and R2R followers load it as-is; the provenance columns
+    stay in the Parquet tables only.
     """
-    file = Path(file)
-    by_path = {pid: g for pid, g in instructions_df.groupby("path_id", sort=False)}
-    recs = []
-    for r in paths_df.itertuples(index=False):
-        g = by_path.get(r.path_id)
-        texts = g["text"].tolist() if g is not None else []
-        subs = [[s.split() for s in ss] for ss in g["sub_instructions"]] if g is not None else []
-        cvs = [[list(map(int, sp)) for sp in cv] for cv in g["chunk_view"]] if g is not None else []
-        rec = {"distance": float(r.distance), "scan": r.scan, "path_id": int(r.path_id), "path": list(r.path),
-               "heading": float(r.heading), "instructions": texts, "new_instructions": repr(subs),
-               "chunk_view": cvs}
-        if hasattr(r, "source_path_ids"):
-            rec["source_path_ids"] = [int(x) if isinstance(x, (int, np.integer)) else x for x in r.source_path_ids]
-        recs.append(rec)
-    file.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=file.name + ".", suffix=".tmp", dir=file.parent)
-    try:
-        with os.fdopen(fd, "w") as fh:
-            json.dump(recs, fh)
-        os.replace(tmp, file)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return file
+    from .r2r_io import write_r2r
+
+    return write_r2r(paths_df, instructions_df, file, with_chunks=True)

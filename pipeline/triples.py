@@ -1,10 +1,12 @@
 """Knowledge triples per view (obj_i - rel_j - obj_k) and per viewpoint (obj - in - room),
 and their GloVe encodings: the paper's semantic encoding E_sm.
 
-Input: ``objects`` = detections joined with lifted boxes, one row per (scan, viewpoint, view,
-det) with class_name, score, valid, and the box in the view's *levelled* camera frame
-(``pos_x`` right, ``pos_y`` forward, ``pos_z`` up, metres, relative to the camera; extents
-``extent_x/y/z`` along the same axes) — as written by LiftBoxes.
+Input: ``objects`` = detections joined with lifted boxes (LiftBoxes' ``objects3d``), one row
+per (scan, viewpoint, view, det) with class_name, score, valid, and the box in the agent's
+egocentric frame (``pos_x`` right, ``pos_y`` forward, ``pos_z`` up at the panorama's heading 0,
+metres from the camera; extents ``extent_x/y/z`` along the same axes). Relations are judged
+as seen *in the view*: positions are first rotated by the view's heading (its bounding-box
+extents with them, as the box's extent along the rotated axes).
 
 Geometric relations between two valid boxes A, B of one view (thresholds in metres; the
 values are chosen for room-scale objects and documented here, not tuned):
@@ -39,9 +41,20 @@ COLUMNS = ["scan", "viewpoint", "view", "k", "subj", "rel", "obj", "source", "we
 GEOMETRY_RELATIONS = ("on top of", "under", "next to", "in front of", "behind", "left of", "right of")
 
 
+def to_view_frame(objects: pd.DataFrame) -> pd.DataFrame:
+    """Agent frame (heading 0) -> the levelled frame of each row's view (x right, y forward)."""
+    h = np.deg2rad((objects["view"].to_numpy() % 12) * 30.0)
+    c, s = np.cos(h), np.sin(h)
+    x, y = objects["pos_x"].to_numpy(), objects["pos_y"].to_numpy()
+    ex, ey = objects["extent_x"].to_numpy(), objects["extent_y"].to_numpy()
+    return objects.assign(pos_x=x * c - y * s, pos_y=x * s + y * c,
+                          extent_x=np.abs(c) * ex + np.abs(s) * ey, extent_y=np.abs(s) * ex + np.abs(c) * ey)
+
+
 def _pairs(objects: pd.DataFrame) -> pd.DataFrame:
-    """All ordered pairs (A, B), A != B, of valid objects in the same view (vectorised self-merge)."""
-    o = objects[objects["valid"]].copy()
+    """All ordered pairs (A, B), A != B, of valid objects in the same view (vectorised self-merge),
+    in the view's frame."""
+    o = to_view_frame(objects[objects["valid"]])
     cols = KEY + ["det", "class_name", "score", "pos_x", "pos_y", "pos_z", "extent_x", "extent_y", "extent_z"]
     o = o[cols]
     p = o.merge(o, on=KEY, suffixes=("_a", "_b"))

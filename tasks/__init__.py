@@ -16,5 +16,7 @@ if os.pathsep in _paths:
             luigi.configuration.add_config_path(_p)
 
 from tasks.base import Stage, dataset  # noqa: E402,F401
+from tasks.world import BuildWorld, RenderViews, RenderViewsScan  # noqa: E402,F401
 from tasks.import_dataset import ImportDataset  # noqa: E402,F401
+from tasks.perception import ViewFeatures, ViewFeaturesScan  # noqa: E402,F401
 from tasks.all import All  # noqa: E402,F401

@@ -113,3 +113,17 @@ def test_conceptnet_and_room_triples_and_encoding():
     assert all(e.shape == (150,) for e in enc.encoding)
     assert triples.relation_words("LocatedNear") == "located near"
     assert enc.groupby(["scan", "viewpoint", "view"]).size().max() == 1
+
+
+def test_relations_are_judged_in_the_view_frame():
+    # the same nightstand/lamp/bed scene seen in view 15 (heading 90 deg, looking along agent +x):
+    # rotate the agent-frame positions so that, in the view, the layout is the one of view 12.
+    def rot(x, y):  # view frame (heading 90) -> agent frame: x_a = y_v, y_a = -x_v
+        return y, -x
+    rows = []
+    for det, (cls, score, x, y, z, ex, ey, ez) in enumerate([
+            ("nightstand", 0.9, 0.0, 3.0, -1.2, 0.5, 0.5, 0.6), ("bed", 0.95, 1.8, 3.2, -1.2, 2.0, 2.0, 0.6)]):
+        xa, ya = rot(x, y)
+        rows.append(["s", "v", 15, det, cls, score, True, xa, ya, z, ey, ex, ez])
+    t = triples.geometry_triples(_objects(rows))
+    assert ("nightstand", "left of", "bed") in set(map(tuple, t[["subj", "rel", "obj"]].values))

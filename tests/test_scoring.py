@@ -11,6 +11,7 @@ import pytest
 
 from pipeline.errors import InputError
 from pipeline.scoring import (CORENLP_JARS, CORENLP_URL, METRICS, SCORES_COLUMNS, Scorer,
+                              ScoringError,
                               hypotheses_from_generations, ptb_tokenize, r2r_join,
                               references_from_instructions, score_corpus, scores_frame)
 from pipeline.scoring._java import pycocoevalcap_dir
@@ -50,6 +51,22 @@ def _coco_style(texts_by_id):
 def _snapshot(root: Path):
     return sorted((str(p.relative_to(root)), p.stat().st_size, p.stat().st_mtime_ns)
                   for p in root.rglob("*"))
+
+
+def _read_only_copy(tmp_path, *subdirs):
+    """A chmod -w copy of parts of pycocoevalcap, to run the scorer from (as root the
+    bits do not stop writes, hence the snapshot comparison in the tests)."""
+    pkg, ro = pycocoevalcap_dir(), tmp_path / "pycocoevalcap"
+    for sub in subdirs:
+        shutil.copytree(pkg / sub, ro / sub, ignore=shutil.ignore_patterns("__pycache__"))
+    for p in [ro, *ro.rglob("*")]:
+        p.chmod(p.stat().st_mode & ~(stat.S_IWUSR | stat.S_IWGRP | stat.S_IWOTH))
+    return ro
+
+
+def _writable_again(root):
+    for p in [root, *root.rglob("*")]:
+        p.chmod(p.stat().st_mode | stat.S_IWUSR)
 
 
 # --- BLEU by hand ------------------------------------------------------------------------
@@ -99,7 +116,14 @@ def test_ptb_python_metrics_equal_cocoevalcap(tmp_path):
     rouge, _ = Rouge().compute_score(gts, res)
     cider, _ = Cider().compute_score(gts, res)
 
-    result = score_corpus(HYPS, REFS, metrics=["BLEU", "ROUGE-L", "CIDEr"], tokenizer="ptb")
+    ro = _read_only_copy(tmp_path, "tokenizer")
+    before = _snapshot(ro)
+    try:
+        result = score_corpus(HYPS, REFS, metrics=["BLEU", "ROUGE-L", "CIDEr"], tokenizer="ptb",
+                              resources_dir=ro)
+    finally:
+        _writable_again(ro)
+    assert _snapshot(ro) == before  # the PTB input file went to a private folder
     for k in range(4):
         assert result[f"BLEU-{k + 1}"].value == pytest.approx(bleu[k], rel=1e-12)
     assert result["ROUGE-L"].value == pytest.approx(rouge, rel=1e-12)
@@ -118,21 +142,14 @@ def test_ptb_python_metrics_equal_cocoevalcap(tmp_path):
 @needs_java
 def test_meteor_equals_fresh_meteor_reuses_process_and_reads_only(tmp_path):
     from pycocoevalcap.meteor.meteor import Meteor
-    from pycocoevalcap.tokenizer.ptbtokenizer import PTBTokenizer
 
     fresh = Meteor()  # starts loading now, in parallel with ours
-    # A read-only copy of the jars our scorer needs; it must leave the copy untouched.
-    pkg = pycocoevalcap_dir()
-    ro = tmp_path / "pycocoevalcap"
-    for sub in ("meteor", "tokenizer"):
-        shutil.copytree(pkg / sub, ro / sub, ignore=shutil.ignore_patterns("__pycache__"))
-    for p in [ro, *ro.rglob("*")]:
-        p.chmod(p.stat().st_mode & ~(stat.S_IWUSR | stat.S_IWGRP | stat.S_IWOTH))
+    ro = _read_only_copy(tmp_path, "meteor")
     before = _snapshot(ro)
     second_hyps = {101: "Go past the couch and wait.", 104: "Wait at the bathroom sink."}
     second_refs = {k: REFS[k] for k in second_hyps}
     try:
-        with Scorer(["METEOR"], tokenizer="ptb", resources_dir=ro) as scorer:
+        with Scorer(["METEOR"], resources_dir=ro) as scorer:
             first = scorer.score(HYPS, REFS)
             pid = scorer._meteor._proc.pid
             second = scorer.score(second_hyps, second_refs)
@@ -140,14 +157,14 @@ def test_meteor_equals_fresh_meteor_reuses_process_and_reads_only(tmp_path):
             again = scorer.score(HYPS, REFS)
             proc = scorer._meteor._proc
         assert proc.poll() is not None  # closed with the context
-        want = []
-        for h, r in ((HYPS, REFS), (second_hyps, second_refs)):
-            gts = PTBTokenizer().tokenize(_coco_style(r))
-            res = PTBTokenizer().tokenize(_coco_style(h))
-            want.append(fresh.compute_score(gts, res)[0])
+        with pytest.raises(ScoringError, match="closed"):
+            scorer.score(HYPS, REFS)
+        # The reference: pycocoevalcap's Meteor on the same (r2r-tokenised) strings.
+        want = [fresh.compute_score({k: r2r_join(r[k]) for k in h},
+                                    {k: r2r_join([h[k]]) for k in h})[0]
+                for h, r in ((HYPS, REFS), (second_hyps, second_refs))]
     finally:
-        for p in [ro, *ro.rglob("*")]:
-            p.chmod(p.stat().st_mode | stat.S_IWUSR)
+        _writable_again(ro)
     assert first["METEOR"].value == pytest.approx(want[0], abs=1e-12)
     assert second["METEOR"].value == pytest.approx(want[1], abs=1e-12)
     assert again["METEOR"].value == first["METEOR"].value

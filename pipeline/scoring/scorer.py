@@ -22,6 +22,7 @@ import shutil
 import tempfile
 import threading
 import time
+import weakref
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import NamedTuple
@@ -177,11 +178,17 @@ class Scorer:
         self._lock = threading.Lock()
         if "METEOR" in self.metrics or "SPICE" in self.metrics or tokenizer == "ptb":
             java_executable()  # fail now, not after the cheap metrics
+        # Private folder for every file a Java scorer writes: parallel Scorers never meet.
         self._workdir = Path(tempfile.mkdtemp(prefix="sas-scoring-"))
+        self._cleanup = weakref.finalize(self, shutil.rmtree, self._workdir, True)
         self._meteor = None
         if "METEOR" in self.metrics:
             # Started now so its ~10 s start-up overlaps tokenising and the Python metrics.
-            self._meteor = MeteorProcess(self._workdir, meteor_memory, self.resources_dir)
+            try:
+                self._meteor = MeteorProcess(self._workdir, meteor_memory, self.resources_dir)
+            except BaseException:
+                self._cleanup()
+                raise
 
     # -- lifetime -----------------------------------------------------------------------
     def __enter__(self) -> "Scorer":
@@ -195,7 +202,7 @@ class Scorer:
         if self._meteor is not None:
             self._meteor.close()
             self._meteor = None
-        shutil.rmtree(self._workdir, ignore_errors=True)
+        self._cleanup()
 
     def spice_status(self) -> tuple[bool, str]:
         """(True, where) if the CoreNLP jars were found, else (False, the missing-note)."""

@@ -269,12 +269,25 @@ def _doors(rng, rects, types, cfg) -> list[Door] | None:
             u = parent[u]
         return u
 
+    # Bathrooms are leaves (one door, never a room one walks through): join the other
+    # rooms first, then hang each bathroom on its cheapest non-bathroom neighbour.
+    leaf = [t == "bathroom" for t in types]
     chosen = []
     for k in np.argsort(weights, kind="stable"):
         i, j = cands[k][:2]
+        if leaf[i] or leaf[j]:
+            continue
         ri, rj = find(i), find(j)
         if ri != rj:
             parent[ri] = rj
+            chosen.append(k)
+    for u in range(len(rects)):
+        if leaf[u]:
+            opts = [k for k, c in enumerate(cands) if u in c[:2] and not leaf[c[0] + c[1] - u]]
+            if not opts:
+                return None
+            k = min(opts, key=lambda k: (weights[k], k))
+            parent[find(u)] = find(cands[k][0] + cands[k][1] - u)
             chosen.append(k)
     if len({find(u) for u in range(len(rects))}) != 1:
         return None
@@ -290,10 +303,13 @@ def _doors(rng, rects, types, cfg) -> list[Door] | None:
             width = rng.uniform(1.2, min(2.2, avail))
         else:
             width = rng.uniform(0.85, min(1.0, avail))
-        width = _mm2(round(width / 0.05) * 0.05)
-        u = rng.uniform(lo + 0.3 + width / 2, hi - 0.3 - width / 2)
-        u = _mm(round(u / 0.05) * 0.05)
-        u = min(max(u, lo + 0.3 + width / 2), hi - 0.3 - width / 2)
+        width = _mm2(min(round(width / 0.05) * 0.05, avail))
+        u_lo, u_hi = lo + 0.3 + width / 2, hi - 0.3 - width / 2
+        if u_hi - u_lo > 0.05:
+            u = min(max(round(rng.uniform(u_lo, u_hi) / 0.05) * 0.05, u_lo), u_hi)
+        else:
+            u = (lo + hi) / 2
+        u = _mm(u)
         x, y = (c, u) if axis == "y" else (u, c)
         doors.append(Door(len(doors), i, j, _mm(x), _mm(y), width, axis))
     return doors
@@ -902,7 +918,10 @@ def sample_paths(rng, house: House, counts: dict[str, int], config: WorldConfig)
         for dst in sorted(paths):
             if dst > src and lo_n <= len(paths[dst]) <= hi_n and lo_d <= dist[dst] <= hi_d:
                 pool.append((paths[dst], dist[dst]))
-    order = rng.permutation(len(pool))
+    # R2R paths are mostly 5-7 viewpoints; uniform pairs would favour the shortest.
+    hops = np.array([len(p) for p, _ in pool])
+    w = np.interp(hops, [lo_n, lo_n + 1, hi_n], [1.0, 2.0, 2.5])
+    order = rng.choice(len(pool), len(pool), replace=False, p=w / w.sum()) if pool else np.zeros(0, int)
     out, k = {}, 0
     for split, n in counts.items():
         picked = []

@@ -9,7 +9,7 @@ Per pixel outputs:
 - ``depth``: z-depth (float32, metres), 0 for a miss;
 - ``instance``: ``Obj.object_id`` of the hit object, 0 for structure (floor, ceiling,
   walls), -1 for a miss (only possible where the house is open to the outside);
-- ``rgb``: flat-shaded colour = base colour x (ambient + two Lambertian lights on the face
+- ``rgb``: flat-shaded colour = base colour x (ambient + three Lambertian lights on the face
   normal) x a deterministic procedural texture (a pattern in face coordinates chosen per
   class), so the images carry edges and texture a detector can use, not just flat colour.
 """
@@ -35,12 +35,14 @@ FLOOR_COLOR = (150, 118, 88)
 CEILING_COLOR = (232, 230, 224)
 WALL_COLOR = (196, 190, 178)
 
-# Two fixed lights (a key light from above and a weaker fill from the opposite side) so
-# that faces of different orientation get visibly different brightness.
+# Fixed directional lights (a key light from above, a weaker fill from the opposite side,
+# light bounced up from the floor so the ceiling is not just ambient) so that faces of
+# different orientation get visibly different brightness.
 _AMBIENT = 0.38
 _LIGHTS = (
     (np.array([0.35, 0.55, 0.76]), 0.50),
     (np.array([-0.6, -0.35, 0.4]), 0.22),
+    (np.array([0.0, 0.0, -1.0]), 0.30),
 )
 
 # Texture kinds: pattern over a face's two in-plane coordinates (p, q).

@@ -80,7 +80,7 @@ CLASSES: dict[str, ClassSpec] = {c.name: c for c in [
     _c("couch", (2.0, 0.9, 0.84), 1.0, ("couch", "sofa")),
     _c("cushion", (0.44, 0.16, 0.4), 0.2, ("cushion",)),
     _c("coffee table", (1.1, 0.6, 0.44), 0.8, ("coffee table",)),
-    _c("rug", (2.0, 1.4, 0.02), 0.4, ("rug", "carpet")),
+    _c("rug", (2.0, 1.4, 0.02), 0.3, ("rug", "carpet")),
     _c("tv stand", (1.4, 0.44, 0.5), 0.6, ("tv stand", "tv cabinet")),
     _c("television", (1.1, 0.12, 0.66), 0.9, ("tv", "television")),
     _c("armchair", (0.86, 0.86, 0.9), 0.8, ("armchair", "easy chair")),

@@ -1,0 +1,150 @@
+"""Training objectives of the speaker (paper section 5.2).
+
+    total = lambda_LM * L_LM + lambda_ULS * L_ULS + lambda_TAL * L_TAL     (default 2 : 1 : 1)
+
+* ``L_LM``  token-level negative log-likelihood of the ground truth (mean over tokens).
+* ``L_ULS`` sequence-level unlikelihood (Welleck et al. 2020): from a ground-truth prefix of
+  k words (k ~ U[1, min(uls_prefix_max, shortest instruction)], one k per batch) the current
+  model (eval mode, no grad) decodes a greedy continuation of ``uls_len`` tokens; a
+  continuation token is a negative candidate when it completes an n-gram (n = 4) that
+  already occurred earlier in prefix + continuation; the loss is -log(1 - p(candidate))
+  with p from the model in training mode, summed over candidates and divided by the
+  number of continuation tokens (so it is a per-token rate, not a per-candidate mean).
+* ``L_TAL`` binary cross-entropy between the decoder's attention over trajectory steps A_D
+  (B,L,T) and the gold token -> viewpoint-span alignment A_GT, over tokens that have an
+  alignment and real steps.
+
+Teacher forcing by default; ``forcing="student"`` feeds the model's own previous token
+(sampled or argmax) for L_LM / L_TAL.
+"""
+from __future__ import annotations
+
+from contextlib import contextmanager
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from .config import TrainConfig
+from .speaker import NEG_INF, Encoded, Speaker
+from .vocab import EOS, PAD
+
+
+def lm_loss(logits: torch.Tensor, targets: torch.Tensor, pad_id: int = PAD) -> torch.Tensor:
+    """Mean token NLL; logits (B,L,V), targets (B,L) with ``pad_id`` ignored."""
+    return F.cross_entropy(logits.flatten(0, 1), targets.flatten(), ignore_index=pad_id)
+
+
+def tal_loss(attn: torch.Tensor, tal: torch.Tensor, tal_mask: torch.Tensor, step_mask: torch.Tensor,
+             eps: float = 1e-6) -> torch.Tensor:
+    """BCE(A_D, A_GT) over aligned tokens x real steps. attn/tal (B,L,T), masks (B,L), (B,T)."""
+    cell = (tal_mask.unsqueeze(-1) & step_mask.unsqueeze(1)).to(attn.dtype)
+    n = cell.sum()
+    if n == 0:
+        return attn.sum() * 0.0
+    a = attn.clamp(eps, 1.0 - eps)
+    bce = -(tal * torch.log(a) + (1.0 - tal) * torch.log1p(-a))
+    return (bce * cell).sum() / n
+
+
+def repeated_ngram_mask(seq: torch.Tensor, valid: torch.Tensor, n: int = 4) -> torch.Tensor:
+    """(B,S) bool: token t completes an n-gram (tokens t-n+1..t, all valid) seen ending earlier."""
+    B, S = seq.shape
+    out = torch.zeros(B, S, dtype=torch.bool)
+    if S < n:
+        return out
+    grams = seq.unfold(1, n, 1)                                   # (B, S-n+1, n): gram ending at t = i+n-1
+    ok = valid.unfold(1, n, 1).all(-1)                            # (B, S-n+1)
+    same = (grams.unsqueeze(2) == grams.unsqueeze(1)).all(-1)     # (B, G, G): gram i == gram j
+    earlier = torch.ones(same.shape[1], same.shape[1], dtype=torch.bool).tril(-1)
+    rep = (same & earlier & ok.unsqueeze(1) & ok.unsqueeze(2)).any(-1)
+    out[:, n - 1:] = rep
+    return out
+
+
+@contextmanager
+def eval_mode(model: torch.nn.Module):
+    was = model.training
+    model.train(False)
+    try:
+        yield
+    finally:
+        model.train(was)
+
+
+def uls_loss(model: Speaker, enc: Encoded, tokens_in: torch.Tensor, state_k, k: int, n: int = 4,
+             cont_len: int = 32) -> tuple[torch.Tensor, dict]:
+    """Sequence-level unlikelihood from the decoder state after [<BOS>, w_1..w_{k-1}].
+
+    ``state_k``: decoder (h, c) after those k inputs (with grad, from the LM pass);
+    ``tokens_in[:, k]`` is w_k, the last prefix word.
+    """
+    cfg = model.cfg
+    B = tokens_in.shape[0]
+    banned = torch.tensor([cfg.pad_id, cfg.unk_id, cfg.bos_id])
+    with torch.no_grad(), eval_mode(model):
+        tok, st = tokens_in[:, k], (state_k[0].detach(), state_k[1].detach())
+        encd = enc.detach()
+        cont = []
+        for _ in range(cont_len):
+            logits, _, st = model.step(tok, encd, st)
+            tok = logits.index_fill(-1, banned, NEG_INF).argmax(-1)
+            cont.append(tok)
+        cont = torch.stack(cont, 1)                                          # (B, N)
+    # Valid continuation: up to and including the first <EOS>.
+    is_eos = cont == cfg.eos_id
+    after_eos = (is_eos.cumsum(1) - is_eos.long()) > 0
+    cont_valid = ~after_eos
+    # p(c_i) with grad: feed [w_k, c_1..c_{N-1}] from the prefix state.
+    inp = torch.cat([tokens_in[:, k:k + 1], cont[:, :-1]], 1)
+    logits, _, _ = model.decode(inp, enc, state_k)
+    logp = torch.log_softmax(logits, -1).gather(-1, cont.unsqueeze(-1)).squeeze(-1)   # (B, N)
+    prefix = tokens_in[:, 1:k + 1]                                                   # w_1..w_k
+    seq = torch.cat([prefix, cont], 1)
+    valid = torch.cat([torch.ones_like(prefix, dtype=torch.bool), cont_valid], 1)
+    cand = repeated_ngram_mask(seq, valid, n)[:, k:] & cont_valid & ~is_eos
+    one_minus = (1.0 - logp.exp()).clamp(min=1e-5)
+    n_tok = cont_valid.sum().clamp(min=1)
+    loss = -(torch.log(one_minus) * cand).sum() / n_tok
+    return loss, {"uls_candidates": float(cand.sum()) / B, "uls_rep_rate": float(cand.sum() / n_tok)}
+
+
+def speaker_loss(model: Speaker, batch: dict, cfg: TrainConfig, rng: np.random.Generator | None = None,
+                 iteration: int = 0, generator: torch.Generator | None = None) -> tuple[torch.Tensor, dict]:
+    """Total objective of one batch -> (loss, {"lm", "uls", "tal", ...} floats)."""
+    enc = model.encode(batch)
+    tokens_in, targets = batch["tokens_in"], batch["targets"]
+    n_words = (targets != PAD).sum(1) - 1                     # words per item (the <EOS> target excluded)
+    do_uls = cfg.use_uls and cfg.lambda_uls > 0 and iteration % max(cfg.uls_every, 1) == 0
+    k = None
+    if do_uls:
+        hi = int(min(cfg.uls_prefix_max, int(n_words.min())))
+        if hi >= 1:
+            k = int((rng if rng is not None else np.random.default_rng(iteration)).integers(1, hi + 1))
+    state_k = None
+    if cfg.forcing == "teacher":
+        if k is None:
+            logits, attn, _ = model.decode(tokens_in, enc)
+        else:  # two segments so the state after the prefix is at hand for ULS (same result)
+            l1, a1, state_k = model.decode(tokens_in[:, :k], enc)
+            l2, a2, _ = model.decode(tokens_in[:, k:], enc, state_k)
+            logits, attn = torch.cat([l1, l2], 1), torch.cat([a1, a2], 1)
+    else:
+        logits, attn = model.forward_student(batch, cfg.student_mode, generator=generator, enc=enc)
+        if k is not None:
+            _, _, state_k = model.decode(tokens_in[:, :k], enc)
+    stats: dict[str, float] = {}
+    l_lm = lm_loss(logits, targets, model.cfg.pad_id)
+    total = cfg.lambda_lm * l_lm
+    stats["lm"] = l_lm.item()
+    if cfg.use_tal and cfg.lambda_tal > 0:
+        l_tal = tal_loss(attn, batch["tal"], batch["tal_mask"], batch["step_mask"])
+        total = total + cfg.lambda_tal * l_tal
+        stats["tal"] = l_tal.item()
+    if k is not None:
+        l_uls, s = uls_loss(model, enc, tokens_in, state_k, k, cfg.uls_ngram, cfg.uls_len)
+        total = total + cfg.lambda_uls * l_uls
+        stats["uls"] = l_uls.item()
+        stats.update(s)
+    stats["loss"] = total.item()
+    return total, stats

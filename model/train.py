@@ -1,0 +1,440 @@
+"""Speaker training loop with exact checkpoint/resume, validation and logs.
+
+``train_speaker(cfg, model_cfg, train_ds, val_ds, out_dir)`` trains with AdamW and an lr
+schedule, validates every ``cfg.val_every`` iterations (teacher-forced loss, and greedy
+decoding of one instruction per path scored with a quick corpus BLEU-4 and CIDEr-D), keeps
+the best checkpoint by ``cfg.best_metric`` and writes ``out_dir/``:
+
+* ``last.pt``  - everything needed to continue: model, optimiser, scheduler, RNG states
+  (python, numpy global, torch, the loop's numpy Generator), data order (epoch, cursor),
+  iteration, vocabulary JSON, model and train configs, the log and the best-so-far;
+* ``best.pt``  - same format, at the best validation (the final model when no val set);
+* ``learning_curve.png``.
+
+All writes are atomic (temp file + ``os.replace``). Calling ``train_speaker`` again with
+the same ``out_dir`` resumes from ``last.pt`` and, on CPU with the same seed, reaches
+bit-for-bit the parameters of an uninterrupted run. Resuming with another vocabulary,
+model config, train config (apart from :data:`RESUME_SAFE_FIELDS` such as ``iterations``)
+or training set size raises ``InputError`` naming the checkpoint and the field.
+
+The scores here are for model selection only; the reported metrics come from the scoring
+stage (pycocoevalcap).
+"""
+from __future__ import annotations
+
+import math
+import os
+import random
+import tempfile
+import time
+from collections import Counter
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Mapping, Sequence
+
+import numpy as np
+import pandas as pd
+import torch
+
+from pipeline.errors import InputError
+
+from .config import RESUME_SAFE_FIELDS, SpeakerConfig, TrainConfig
+from .data import SpeakerDataset, collate
+from .decode import greedy_decode
+from .losses import eval_mode, lm_loss, speaker_loss, tal_loss
+from .speaker import Speaker
+from .vocab import Vocab
+
+CKPT_FORMAT = "sas-speaker-checkpoint/1"
+
+
+# ---------------------------------------------------------------------------- quick metrics
+def _ngrams(words: Sequence[str], n: int) -> Counter:
+    return Counter(tuple(words[i:i + n]) for i in range(len(words) - n + 1))
+
+
+def quick_bleu4(hyps: Sequence[Sequence[str]], refs: Sequence[Sequence[Sequence[str]]]) -> float:
+    """Corpus BLEU-4 (Papineni et al.), clipped counts over all references, brevity penalty
+    with the closest reference length (as pycocoevalcap), no smoothing beyond 1e-9."""
+    match = np.zeros(4)
+    total = np.zeros(4)
+    hyp_len = ref_len = 0
+    for h, rs in zip(hyps, refs):
+        hyp_len += len(h)
+        ref_len += min((abs(len(r) - len(h)), len(r)) for r in rs)[1]
+        for n in range(1, 5):
+            hc = _ngrams(h, n)
+            best: Counter = Counter()
+            for r in rs:
+                best |= _ngrams(r, n)
+            match[n - 1] += sum(min(c, best[g]) for g, c in hc.items())
+            total[n - 1] += max(len(h) - n + 1, 0)
+    if hyp_len == 0:
+        return 0.0
+    tiny = 1e-9
+    logp = np.log((match + tiny) / (total + tiny)).mean()
+    bp = 1.0 if hyp_len >= ref_len else math.exp(1.0 - ref_len / hyp_len)
+    return float(bp * math.exp(logp))
+
+
+def quick_cider(hyps: Sequence[Sequence[str]], refs: Sequence[Sequence[Sequence[str]]], sigma: float = 6.0) -> float:
+    """Corpus CIDEr-D (Vedantam et al.): tf-idf n-grams 1..4 with document frequencies from
+    the references of this corpus, clipped hypothesis tf, Gaussian length penalty, x10."""
+    N = len(hyps)
+    if N == 0:
+        return 0.0
+    df: Counter = Counter()
+    ref_counts = []
+    for rs in refs:
+        rc = [[_ngrams(r, n) for n in range(1, 5)] for r in rs]
+        ref_counts.append(rc)
+        df.update({g for r in rc for c in r for g in c})
+    log_n = math.log(float(N))
+
+    def vec(counts):
+        v = [{g: tf * (log_n - math.log(max(1.0, df[g]))) for g, tf in c.items()} for c in counts]
+        return v, [math.sqrt(sum(x * x for x in d.values())) for d in v]
+
+    score = 0.0
+    for h, rc, rs in zip(hyps, ref_counts, refs):
+        hv, hn = vec([_ngrams(h, n) for n in range(1, 5)])
+        s = np.zeros(4)
+        for r, counts in zip(rs, rc):
+            rv, rn = vec(counts)
+            pen = math.exp(-((len(h) - len(r)) ** 2) / (2 * sigma ** 2))
+            for n in range(4):
+                val = sum(min(x, rv[n][g]) * rv[n][g] for g, x in hv[n].items() if g in rv[n])
+                if hn[n] and rn[n]:
+                    s[n] += val / (hn[n] * rn[n]) * pen
+        score += s.mean() / len(rs) * 10.0
+    return float(score / N)
+
+
+# ---------------------------------------------------------------------------- data order
+class EpochSampler:
+    """Batches of indices from a fresh permutation per epoch (rng = [seed, epoch]); the
+    state (epoch, cursor) is all a checkpoint needs to replay the same order."""
+
+    def __init__(self, n: int, seed: int):
+        if n <= 0:
+            raise ValueError("EpochSampler: empty training set")
+        self.n, self.seed, self.epoch, self.cursor = n, seed, 0, 0
+        self._perm = self._make()
+
+    def _make(self) -> np.ndarray:
+        return np.random.default_rng([self.seed, self.epoch]).permutation(self.n)
+
+    def next(self, k: int) -> np.ndarray:
+        out = []
+        while k > 0:
+            take = min(k, self.n - self.cursor)
+            out.append(self._perm[self.cursor:self.cursor + take])
+            self.cursor += take
+            k -= take
+            if self.cursor == self.n:
+                self.epoch, self.cursor = self.epoch + 1, 0
+                self._perm = self._make()
+        return np.concatenate(out)
+
+    def state_dict(self) -> dict:
+        return {"n": self.n, "seed": self.seed, "epoch": self.epoch, "cursor": self.cursor}
+
+    def load_state_dict(self, d: dict) -> None:
+        self.epoch, self.cursor = int(d["epoch"]), int(d["cursor"])
+        self._perm = self._make()
+
+
+def lr_lambda(cfg: TrainConfig) -> Callable[[int], float]:
+    def f(step: int) -> float:
+        if cfg.warmup and step < cfg.warmup:
+            return (step + 1) / cfg.warmup
+        if cfg.schedule == "constant":
+            return 1.0
+        span = max(cfg.iterations - cfg.warmup, 1)
+        frac = min(max(step - cfg.warmup, 0) / span, 1.0)
+        return 1.0 - frac if cfg.schedule == "linear" else 0.5 * (1.0 + math.cos(math.pi * frac))
+    return f
+
+
+# ---------------------------------------------------------------------------- checkpoints
+def _atomic_torch_save(obj: Any, path: Path) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    os.close(fd)
+    try:
+        torch.save(obj, tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _rng_states(train_rng: np.random.Generator) -> dict:
+    np_state = np.random.get_state()
+    py_state = random.getstate()
+    return {"torch": torch.get_rng_state(),
+            "numpy_global": [np_state[0], torch.from_numpy(np_state[1].astype(np.int64)), *np_state[2:]],
+            "python": [py_state[0], list(py_state[1]), py_state[2]],
+            "train_rng": train_rng.bit_generator.state}
+
+
+def _set_rng_states(d: dict, train_rng: np.random.Generator) -> None:
+    torch.set_rng_state(d["torch"])
+    g = d["numpy_global"]
+    np.random.set_state((g[0], g[1].numpy().astype(np.uint32), *g[2:]))
+    p = d["python"]
+    random.setstate((p[0], tuple(p[1]), p[2]))
+    train_rng.bit_generator.state = d["train_rng"]
+
+
+def load_checkpoint(path: str | Path) -> dict:
+    path = Path(path)
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except FileNotFoundError:
+        raise
+    except Exception as e:  # truncated / foreign file
+        raise InputError(path, None, None, f"a speaker checkpoint ({CKPT_FORMAT})", f"unreadable: {e}") from e
+    if not isinstance(ckpt, dict) or ckpt.get("format") != CKPT_FORMAT:
+        raise InputError(path, None, "format", CKPT_FORMAT,
+                         ckpt.get("format") if isinstance(ckpt, dict) else type(ckpt).__name__)
+    return ckpt
+
+
+def check_checkpoint(ckpt: dict, path, vocab: Vocab | None = None, model_cfg: SpeakerConfig | None = None,
+                     train_cfg: TrainConfig | None = None, n_train: int | None = None) -> None:
+    """Raise InputError when a checkpoint does not belong to this vocabulary / config / data."""
+    if vocab is not None:
+        theirs = Vocab.from_json(ckpt["vocab"])
+        if theirs != vocab:
+            diff = next((i for i, (a, b) in enumerate(zip(theirs.itos, vocab.itos)) if a != b),
+                        min(len(theirs), len(vocab)))
+            raise InputError(path, None, "vocab", f"the vocabulary of this run ({len(vocab)} entries, "
+                             f"fingerprint {vocab.fingerprint()[:8]})",
+                             f"{len(theirs)} entries, fingerprint {theirs.fingerprint()[:8]}, first "
+                             f"difference at id {diff}")
+    if model_cfg is not None:
+        mine, theirs = model_cfg.to_dict(), ckpt["model_config"]
+        for k in sorted(set(mine) | set(theirs)):
+            if mine.get(k) != theirs.get(k):
+                raise InputError(path, None, f"model_config.{k}", repr(mine.get(k)), theirs.get(k))
+    if train_cfg is not None:
+        mine, theirs = train_cfg.to_dict(), ckpt["train_config"]
+        for k in sorted(set(mine) | set(theirs)):
+            if k not in RESUME_SAFE_FIELDS and mine.get(k) != theirs.get(k):
+                raise InputError(path, None, f"train_config.{k}", repr(mine.get(k)), theirs.get(k))
+    if n_train is not None and ckpt["data_order"]["n"] != n_train:
+        raise InputError(path, None, "data_order.n", f"a training set of {n_train} items",
+                         ckpt["data_order"]["n"])
+
+
+def load_speaker(path: str | Path, vocab: Vocab | None = None, model_cfg: SpeakerConfig | None = None
+                 ) -> tuple[Speaker, Vocab, SpeakerConfig]:
+    """A trained speaker from a checkpoint, in eval mode -> (model, vocab, config).
+    ``vocab`` / ``model_cfg`` given: checked against the checkpoint (InputError if not the same)."""
+    ckpt = load_checkpoint(path)
+    check_checkpoint(ckpt, path, vocab, model_cfg)
+    cfg = SpeakerConfig.from_dict(ckpt["model_config"])
+    model = Speaker(cfg)
+    model.load_state_dict(ckpt["model"])
+    model.eval()
+    return model, Vocab.from_json(ckpt["vocab"]), cfg
+
+
+# ---------------------------------------------------------------------------- validation
+@torch.no_grad()
+def evaluate(model: Speaker, ds: SpeakerDataset, cfg: TrainConfig) -> dict[str, float]:
+    """Teacher-forced loss (LM, TAL) and greedy-decoding BLEU-4 / CIDEr-D on one val set."""
+    with eval_mode(model):
+        n = len(ds) if cfg.val_max_instructions is None else min(len(ds), cfg.val_max_instructions)
+        lm_sum = tal_sum = 0.0
+        tokens = 0
+        for s in range(0, n, cfg.val_batch_size):
+            b = collate([ds[i] for i in range(s, min(n, s + cfg.val_batch_size))])
+            logits, attn = model(b)
+            k = int((b["targets"] != model.cfg.pad_id).sum())
+            lm_sum += lm_loss(logits, b["targets"], model.cfg.pad_id).item() * k
+            tal_sum += tal_loss(attn, b["tal"], b["tal_mask"], b["step_mask"]).item() * k
+            tokens += k
+        idx = ds.first_item_per_path()
+        if cfg.val_max_paths is not None:
+            idx = idx[: cfg.val_max_paths]
+        refs_by_path = ds.references()
+        hyps, refs = [], []
+        for s in range(0, len(idx), cfg.val_batch_size):
+            items = [ds[int(i)] for i in idx[s:s + cfg.val_batch_size]]
+            ids, _ = greedy_decode(model, collate(items), cfg.decode_max_len)
+            hyps += [ds.vocab.decode(x) for x in ids]
+            refs += [refs_by_path[it["path_id"]] for it in items]
+    return {"loss": lm_sum / max(tokens, 1), "tal": tal_sum / max(tokens, 1),
+            "bleu4": quick_bleu4(hyps, refs), "cider": quick_cider(hyps, refs)}
+
+
+def _val_sets(val_ds) -> dict[str, SpeakerDataset]:
+    if val_ds is None:
+        return {}
+    if isinstance(val_ds, SpeakerDataset):
+        return {"val": val_ds}
+    if isinstance(val_ds, Mapping):
+        return dict(val_ds)
+    return {d.name: d for d in val_ds}
+
+
+def _resolve_metric(name: str, sets: Sequence[str]) -> str | None:
+    if not sets:
+        return None
+    if any(name.startswith(f"{s}_") for s in sets):
+        return name
+    return f"{sets[0]}_{name}"
+
+
+def plot_learning_curve(log: pd.DataFrame, path: Path, title: str = "") -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4))
+    for col in ("loss", "lm", "tal", "uls"):
+        if col in log and log[col].notna().any():
+            a.plot(log["iteration"], log[col], label=col)
+    a.set_xlabel("iteration"), a.set_ylabel("training loss"), a.legend(), a.grid(alpha=0.3)
+    val = [c for c in log.columns if c.endswith(("_bleu4", "_cider", "_loss")) and c != "loss"]
+    for col in val:
+        d = log[["iteration", col]].dropna()
+        if len(d):
+            b.plot(d["iteration"], d[col], marker="o", label=col)
+    b.set_xlabel("iteration"), b.set_ylabel("validation"), b.grid(alpha=0.3)
+    if val:
+        b.legend()
+    fig.suptitle(title)
+    fig.tight_layout()
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".png")
+    os.close(fd)
+    try:
+        fig.savefig(tmp, dpi=100)
+        os.replace(tmp, path)
+    finally:
+        plt.close(fig)
+        Path(tmp).unlink(missing_ok=True)
+
+
+# ---------------------------------------------------------------------------- training
+@dataclass
+class TrainResult:
+    model: Speaker                    # the model after the last iteration
+    vocab: Vocab
+    model_cfg: SpeakerConfig
+    train_log: pd.DataFrame           # iteration, loss, lm, tal, uls, lr, sec_per_it, <val>_<metric>
+    best_metric: str | None
+    best_value: float | None
+    best_iteration: int | None
+    last_checkpoint: Path
+    best_checkpoint: Path
+    learning_curve: Path
+    resumed_from: int                 # iteration the run resumed from (0: fresh)
+
+
+def train_speaker(cfg: TrainConfig, model_cfg: SpeakerConfig, train_ds: SpeakerDataset,
+                  val_ds: SpeakerDataset | Mapping[str, SpeakerDataset] | Sequence[SpeakerDataset] | None,
+                  out_dir: str | Path, progress: Callable[[int, int, dict], None] | None = None) -> TrainResult:
+    """Train (or resume) a speaker; see the module docstring.
+
+    The feature dims and ``vocab_size`` of ``model_cfg`` are taken from ``train_ds``
+    (provider dims, vocabulary). ``progress(iteration, total, record)`` is called after
+    every iteration (record: that iteration's losses, lr and any validation metrics).
+    """
+    from tqdm.auto import tqdm
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    vocab = train_ds.vocab
+    model_cfg = model_cfg.with_dims(train_ds.dims).replace(vocab_size=len(vocab))
+    sets = _val_sets(val_ds)
+    for name, d in sets.items():
+        if d.vocab != vocab or d.dims != train_ds.dims:
+            raise InputError(f"val set {name!r}", None, "vocab/dims", "the training set's vocabulary and "
+                             "feature dims", f"{len(d.vocab)} entries, dims {d.dims}")
+    metric = _resolve_metric(cfg.best_metric, list(sets))
+    minimise = metric is not None and metric.endswith(("_loss", "_tal"))
+
+    torch.manual_seed(cfg.seed)
+    np.random.seed(cfg.seed % 2**32)
+    random.seed(cfg.seed)
+    model = Speaker(model_cfg)
+    try:
+        opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, betas=tuple(cfg.betas),
+                                weight_decay=cfg.weight_decay, fused=True)
+    except (RuntimeError, TypeError):  # fused kernel unavailable for this build/device
+        opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, betas=tuple(cfg.betas), weight_decay=cfg.weight_decay)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_lambda(cfg))
+    sampler = EpochSampler(len(train_ds), cfg.seed)
+    train_rng = np.random.default_rng([cfg.seed, 1])
+    log: list[dict] = []
+    best = {"value": None, "iteration": None}
+    last_path, best_path, curve_path = out_dir / "last.pt", out_dir / "best.pt", out_dir / "learning_curve.png"
+
+    start = 0
+    if last_path.exists():
+        ckpt = load_checkpoint(last_path)
+        check_checkpoint(ckpt, last_path, vocab, model_cfg, cfg, len(train_ds))
+        model.load_state_dict(ckpt["model"])
+        opt.load_state_dict(ckpt["optimizer"])
+        sched.load_state_dict(ckpt["scheduler"])
+        sampler.load_state_dict(ckpt["data_order"])
+        _set_rng_states(ckpt["rng"], train_rng)
+        log, best, start = list(ckpt["log"]), dict(ckpt["best"]), int(ckpt["iteration"])
+        del ckpt
+
+    def snapshot(it: int) -> dict:
+        return {"format": CKPT_FORMAT, "iteration": it, "model": model.state_dict(),
+                "optimizer": opt.state_dict(), "scheduler": sched.state_dict(), "rng": _rng_states(train_rng),
+                "data_order": sampler.state_dict(), "vocab": vocab.to_json(),
+                "model_config": model_cfg.to_dict(), "train_config": cfg.to_dict(), "log": log,
+                "best": dict(best, metric=metric)}
+
+    bar = tqdm(total=cfg.iterations, initial=start, disable=not cfg.progress_bar, desc=f"train {model_cfg.arch}")
+    it = start
+    try:
+        while it < cfg.iterations:
+            t0 = time.perf_counter()
+            batch = collate([train_ds[int(i)] for i in sampler.next(cfg.batch_size)])
+            model.train()
+            loss, stats = speaker_loss(model, batch, cfg, train_rng, it)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            if cfg.grad_clip > 0:
+                stats["grad_norm"] = float(torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip))
+            lr = opt.param_groups[0]["lr"]
+            opt.step()
+            sched.step()
+            it += 1
+            rec = {"iteration": it, **stats, "lr": lr, "sec_per_it": time.perf_counter() - t0}
+            validated = bool(sets) and (it % cfg.val_every == 0 or it == cfg.iterations)
+            if validated:
+                for name, d in sets.items():
+                    rec.update({f"{name}_{k}": v for k, v in evaluate(model, d, cfg).items()})
+            if validated or it % cfg.log_every == 0 or it == 1 or it == cfg.iterations:
+                log.append(rec)
+            if validated:
+                value = rec[metric]
+                if best["value"] is None or (value < best["value"] if minimise else value > best["value"]):
+                    best = {"value": value, "iteration": it}
+                    _atomic_torch_save(snapshot(it), best_path)
+            if it % cfg.ckpt_every == 0 or it == cfg.iterations:
+                _atomic_torch_save(snapshot(it), last_path)
+                plot_learning_curve(pd.DataFrame(log), curve_path, f"{model_cfg.arch} speaker")
+            bar.update(1)
+            bar.set_postfix(loss=f"{stats['loss']:.3f}")
+            if progress is not None:
+                progress(it, cfg.iterations, rec)
+    finally:
+        bar.close()
+    if not last_path.exists():  # iterations == 0
+        _atomic_torch_save(snapshot(it), last_path)
+    if not curve_path.exists():
+        plot_learning_curve(pd.DataFrame(log), curve_path, f"{model_cfg.arch} speaker")
+    if not sets and (not best_path.exists() or start < it):  # no val set: best = final
+        _atomic_torch_save(snapshot(it), best_path)
+    train_log = pd.DataFrame(log)
+    return TrainResult(model=model, vocab=vocab, model_cfg=model_cfg, train_log=train_log, best_metric=metric,
+                       best_value=best["value"], best_iteration=best["iteration"], last_checkpoint=last_path,
+                       best_checkpoint=best_path, learning_curve=curve_path, resumed_from=start)
