@@ -86,9 +86,12 @@ def run(source, n_pairs, pos, seed):
     print(f"pairs {n} of {n_pairs} requested{' (sources exhausted)' if st['exhausted'] else ''}")
     print(f"mix_paths wall time {t_mix:.1f} s (of which micro-instruction build ~{t_micro:.1f} s) "
           f"-> {n / t_mix:,.0f} pairs/s; with POS filter {t_mix + t_pos:.1f} s")
-    if n:
+    print(f"walk throughput: {st['walks'] / t_mix:,.0f} walks/s, {st['finished_walks'] / t_mix:,.0f} finished/s")
+    if n and not st["exhausted"]:
         print(f"time for 162k pairs at this rate: {162_000 / (n / t_mix):.1f} s"
               + ("" if n >= 162_000 else " (extrapolated)"))
+    elif st["exhausted"]:
+        print("(exhausted: the rate above counts batches spent confirming there is nothing new)")
     print(stats_table(st["summary"]).to_string(index=False, float_format=lambda x: f"{x:,.2f}"))
 
 

@@ -78,6 +78,27 @@ def view_adjacency(n_views: int = 36, n_headings: int = 12) -> torch.Tensor:
     return adj.float()
 
 
+def dropout(x: torch.Tensor, p: float, training: bool) -> torch.Tensor:
+    """Inverted dropout from a uniform draw: same as F.dropout, but torch.rand is ~4x faster
+    than the Bernoulli sampler on CPU, which showed up in the step time."""
+    if not training or p <= 0:
+        return x
+    keep = torch.rand(x.shape, dtype=x.dtype, device=x.device) >= p
+    return x * keep.to(x.dtype).mul_(1.0 / (1.0 - p))
+
+
+class Dropout(nn.Module):
+    def __init__(self, p: float):
+        super().__init__()
+        self.p = p
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return dropout(x, self.p, self.training)
+
+    def extra_repr(self) -> str:
+        return f"p={self.p}"
+
+
 def channel_dropout_mask(x: torch.Tensor, p: float, keep_tail: int, training: bool) -> torch.Tensor | None:
     """Feature-dropout mask for (B,T,V,D) view features, shared by the V views of a step.
 
@@ -89,7 +110,7 @@ def channel_dropout_mask(x: torch.Tensor, p: float, keep_tail: int, training: bo
     if not training or p <= 0:
         return None
     B, T, D = x.shape[0], x.shape[1], x.shape[-1]
-    m = torch.empty(B, T, 1, D - keep_tail, dtype=x.dtype).bernoulli_(1.0 - p).div_(1.0 - p)
+    m = (torch.rand(B, T, 1, D - keep_tail, dtype=x.dtype) >= p).to(x.dtype).div_(1.0 - p)
     if keep_tail > 0:
         m = torch.cat([m, torch.ones(B, T, 1, keep_tail, dtype=x.dtype)], -1)
     return m
@@ -251,7 +272,7 @@ class SASEncoder(nn.Module):
         self.bilstm_va = nn.LSTM(H, E // 2, num_layers=cfg.va_layers, bidirectional=True, batch_first=True,
                                  dropout=cfg.dropout if cfg.va_layers > 1 else 0.0)
         self.init = StateBridge(E, H)
-        self.drop = nn.Dropout(cfg.dropout)
+        self.drop = Dropout(cfg.dropout)
         self.out_dim = E
 
     def forward(self, b: dict) -> Encoded:
@@ -276,7 +297,7 @@ class SpeakerFollowerEncoder(nn.Module):
         self.att_q = nn.Linear(cfg.action_emb, cfg.view_dim)
         self.lstm = nn.LSTM(cfg.action_emb + cfg.view_dim, H, batch_first=True)
         self.init = StateBridge(H, H)
-        self.drop = nn.Dropout(cfg.dropout)
+        self.drop = Dropout(cfg.dropout)
         self.out_dim = H
 
     def forward(self, b: dict) -> Encoded:
@@ -299,7 +320,7 @@ class EnvDropEncoder(nn.Module):
         self.att_out = nn.Linear(cfg.view_dim + H, H)
         self.post = nn.LSTM(H, H // 2, bidirectional=True, batch_first=True)
         self.init = StateBridge(H, H)
-        self.drop = nn.Dropout(cfg.dropout)
+        self.drop = Dropout(cfg.dropout)
         self.out_dim = H
 
     def forward(self, b: dict) -> Encoded:
@@ -330,7 +351,7 @@ class InstructionDecoder(nn.Module):
         self.value = nn.Linear(ctx_dim, attn_dim)
         self.combine = nn.Linear(attn_dim + H, H)
         self.out = nn.Linear(H, cfg.vocab_size)
-        self.drop = nn.Dropout(cfg.dropout)
+        self.drop = Dropout(cfg.dropout)
         self.scale = 1.0 / math.sqrt(attn_dim)
 
     def memory(self, enc: Encoded) -> Encoded:
@@ -347,6 +368,20 @@ class InstructionDecoder(nn.Module):
         ctx = attn @ enc.values
         o = torch.tanh(self.combine(torch.cat([ctx, h], -1)))
         return self.out(self.drop(o)), attn, state
+
+    def step(self, tok: torch.Tensor, enc: Encoded, state):
+        """One token (B,) -> logits (B,V), attention (B,T), state. Same maths as ``forward``
+        with L = 1, but through ``torch.lstm_cell``: nn.LSTM re-packs its weights on every
+        call, which dominates a one-step call."""
+        enc = self.memory(enc)
+        lstm = self.lstm
+        h, c = torch.lstm_cell(self.drop(self.embedding(tok)), (state[0][0], state[1][0]), lstm.weight_ih_l0,
+                               lstm.weight_hh_l0, lstm.bias_ih_l0, lstm.bias_hh_l0)
+        s = (self.query(self.drop(h)).unsqueeze(1) @ enc.keys.transpose(1, 2)).squeeze(1) * self.scale
+        attn = torch.softmax(s.masked_fill(~enc.mask, NEG_INF), -1)                 # (B,T)
+        ctx = (attn.unsqueeze(1) @ enc.values).squeeze(1)
+        o = torch.tanh(self.combine(torch.cat([ctx, h], -1)))
+        return self.out(self.drop(o)), attn, (h.unsqueeze(0), c.unsqueeze(0))
 
 
 # ---------------------------------------------------------------------------- speaker
@@ -379,8 +414,7 @@ class Speaker(nn.Module):
 
     def step(self, tok: torch.Tensor, enc: Encoded, state):
         """One decoding step: tok (B,) -> logits (B,V), attention (B,T), state."""
-        logits, attn, state = self.decoder(tok.unsqueeze(1), enc, state)
-        return logits[:, 0], attn[:, 0], state
+        return self.decoder.step(tok, enc, state)
 
     def forward(self, b: dict):
         """Teacher forcing over ``b["tokens_in"]``: logits (B,L,V) and decoder attention (B,L,T)."""

@@ -55,7 +55,7 @@ def _ngrams(words: Sequence[str], n: int) -> Counter:
 
 def quick_bleu4(hyps: Sequence[Sequence[str]], refs: Sequence[Sequence[Sequence[str]]]) -> float:
     """Corpus BLEU-4 (Papineni et al.), clipped counts over all references, brevity penalty
-    with the closest reference length (as pycocoevalcap), no smoothing beyond 1e-9."""
+    with the closest reference length, as pycocoevalcap computes it (no smoothing)."""
     match = np.zeros(4)
     total = np.zeros(4)
     hyp_len = ref_len = 0
@@ -71,8 +71,8 @@ def quick_bleu4(hyps: Sequence[Sequence[str]], refs: Sequence[Sequence[Sequence[
             total[n - 1] += max(len(h) - n + 1, 0)
     if hyp_len == 0:
         return 0.0
-    tiny = 1e-9
-    logp = np.log((match + tiny) / (total + tiny)).mean()
+    # pycocoevalcap's guards against zero counts, so the two agree to float precision
+    logp = np.log((match + 1e-15) / (total + 1e-9)).mean()
     bp = 1.0 if hyp_len >= ref_len else math.exp(1.0 - ref_len / hyp_len)
     return float(bp * math.exp(logp))
 
@@ -293,17 +293,23 @@ def plot_learning_curve(log: pd.DataFrame, path: Path, title: str = "") -> None:
     import matplotlib.pyplot as plt
 
     fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4))
+    drawn = False
     for col in ("loss", "lm", "tal", "uls"):
         if col in log and log[col].notna().any():
             a.plot(log["iteration"], log[col], label=col)
-    a.set_xlabel("iteration"), a.set_ylabel("training loss"), a.legend(), a.grid(alpha=0.3)
+            drawn = True
+    a.set_xlabel("iteration"), a.set_ylabel("training loss"), a.grid(alpha=0.3)
+    if drawn:
+        a.legend()
     val = [c for c in log.columns if c.endswith(("_bleu4", "_cider", "_loss")) and c != "loss"]
+    drawn = False
     for col in val:
         d = log[["iteration", col]].dropna()
         if len(d):
             b.plot(d["iteration"], d[col], marker="o", label=col)
+            drawn = True
     b.set_xlabel("iteration"), b.set_ylabel("validation"), b.grid(alpha=0.3)
-    if val:
+    if drawn:
         b.legend()
     fig.suptitle(title)
     fig.tight_layout()

@@ -33,8 +33,9 @@ bottom turn slightly right"), as VERB, and (2) a direction word of
 
 Extension beyond the algorithm (kind ``"direction"``): a direction word whose syntactic
 head is a verb, or a motion preposition (to/towards) attached to a verb ("turn slightly
-left", "take a left", "turn to your right"; not "on your right", which places a landmark), and that is not already the second word of a phrase, is emitted on
-its own, because Algorithm 2 drops the direction in "turn slightly left" -> "turn slightly".
+left", "take a left", "turn to your right"; not "on your right", which places a
+landmark), and that is not already the second word of a phrase, is emitted on its own,
+because Algorithm 2 drops the direction in "turn slightly left" -> "turn slightly".
 Pass ``directions=False`` for the algorithm alone; ``nouns=False`` drops the NOUN-led
 pairs ("door on") that the algorithm emits but that are not actions.
 """
@@ -59,7 +60,7 @@ NAV_VERBS = frozenset(
     """walk go turn stop wait exit enter take leave continue make pass move head keep stand
     follow cross proceed step start climb descend ascend veer travel bear face pause approach
     navigate circle curve rotate pivot halt stay remain reach look come get use hang run jog
-    loop swing exit go""".split()
+    loop swing""".split()
 )
 DIRECTION_WORDS = frozenset(
     """left right around straight forward forwards ahead back backward backwards up down
@@ -92,7 +93,8 @@ def explode_instructions(instructions: pd.DataFrame) -> pd.DataFrame:
     )
     if "sub_instructions" not in instructions.columns:
         return whole
-    subs = instructions[["instr_id", "sub_instructions"]].explode("sub_instructions")
+    subs = instructions[["instr_id", "sub_instructions"]].reset_index(drop=True).explode(
+        "sub_instructions")
     subs = subs[subs["sub_instructions"].notna()]
     subs = subs.assign(sub_idx=subs.groupby(level=0).cumcount()).rename(
         columns={"sub_instructions": "text"})
@@ -122,10 +124,15 @@ def _require(df, cols, what):
                          expected=f"columns {cols}", got=list(df.columns))
 
 
+def _text_or_missing(t) -> bool:
+    if isinstance(t, str) or t is None or t is pd.NA:
+        return True
+    return isinstance(t, float) and np.isnan(t)
+
+
 def _screen(texts: pd.Series, keys, source: str):
     """Split texts into parseable ones and the empty / non-English ones (by position)."""
-    bad_type = ~texts.map(lambda t: t is None or isinstance(t, str) or
-                          (isinstance(t, float) and np.isnan(t))).to_numpy()
+    bad_type = ~texts.map(_text_or_missing).to_numpy(dtype=bool)
     if bad_type.any():
         i = int(np.flatnonzero(bad_type)[0])
         raise InputError(source, record=keys[i], field="text", expected="a string",

@@ -3,20 +3,24 @@
 Two parts:
 
 * a **chunker** (:func:`chunk_texts`, :func:`chunk_instruction`) that cuts an instruction
-  where FGR2R's annotation cuts it: at sentence boundaries; before "and" + verb (unless
-  what precedes is only a turn, "turn right and walk down the hall" stays whole); before
-  ", then" + verb; before a verb that follows a comma when at least ``min_comma_words``
-  words precede it (again unless they are only a turn). The rates behind these rules were
-  read off FGR2R val_seen (e.g. sentence starts are cut 99 % of the time, "and" + verb
-  after a longer clause ~90 %, after a bare turn ~15 %); see bench/bench_align.py.
+  where FGR2R's annotation tends to: at sentence boundaries (after . ! ? ;); before "and"
+  + verb, unless what precedes is a bare turn ("turn right and walk down the hall" stays
+  whole) or one word ("stop and wait"); before ", then" + verb; before a verb that follows
+  a comma when at least ``min_comma_words`` words precede it, unless they are a bare turn
+  or a fronted "after/when/once ..." clause. The rules come from boundary rates read off
+  FGR2R val_seen (sentence starts are cut 99 % of the time, "and" + verb after a longer
+  clause ~90 %, after a bare turn ~15 %, ", verb" ~50 %); bench/bench_align.py measures
+  the chunk-count agreement.
 * an **aligner** (:func:`align_chunks`) that gives each chunk a 1-based ``[start, end]``
   viewpoint span, in FGR2R's convention: the first span starts at 1, the last ends at the
   path length, and each span starts where the previous one ends (adjacent spans share a
   viewpoint). It maximises, by dynamic programming over the span boundaries, a sum of
-  per-chunk scores: distance share close to the chunk's expected share, turn words
-  ("turn left", "take a right", "turn around") matched to heading changes at viewpoints of
-  the span, stop-only chunks ("wait there") on no edge, stairs words matched to height
-  change.
+  per-chunk scores (:func:`span_scores`): the span's share of the path (a mix of its share
+  of viewpoints and of metres) close to the chunk's expected share (more for longer chunks
+  and for "down the hallway" / "straight" ones, little for "wait there"), turn words
+  ("turn left", "take a right", "turn around") matched to heading changes at the span's
+  viewpoints, stop-only chunks on few edges, stairs words matched to height change, and
+  chunk boundaries at viewpoints where the path turns.
 
 Geometry: heading = atan2(dx, dy), clockwise from +y (Matterport convention), so a
 right turn increases the heading; the turn at viewpoint j is the heading change of the
@@ -25,7 +29,7 @@ the path's start heading when given, else none).
 """
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import numpy as np
 import pandas as pd
@@ -40,6 +44,7 @@ TURN_ONLY_WORDS = frozenset(
     sharp hard a an the another to your immediate immediately quick u back then""".split()
 )
 _DIRS = frozenset({"left", "right", "around"})
+SUBORDINATORS = frozenset({"after", "when", "once", "as", "before", "until", "if", "while"})
 # Landmark, not turn: "the door on the left", "at your right", "the left side".
 _LANDMARK_PREV = frozenset({"on", "at", "in", "by", "of", "from", "the", "your", "its"})
 _TURN_PREV = frozenset(
@@ -73,10 +78,12 @@ class AlignParams:
     turn_scale: float = 45.0  # degrees of heading change that count as a full match
     stop_edges: float = 1.0   # penalty per edge covered by a stop-only chunk
     stairs: float = 2.0       # reward x share of height change covered, for stairs chunks
-    turn_later: float = 1.0   # weight of a turn matched after the span's first viewpoint
+    turn_later: float = 0.5   # weight of a turn matched after the span's first viewpoint
     boundary_turn: float = 0.3  # reward x |heading change|/90 at a chunk's first viewpoint
-    edge_mix: float = 1.0     # share = (1-edge_mix) * distance share + edge_mix * edge share
-    min_comma_words: int = 4  # chunker: words before ", <verb>" needed to cut there
+    # share = (1-edge_mix) * distance share + edge_mix * edge share: FGR2R annotators count
+    # viewpoints more than metres (1.0 and 0.75 score the same on held-out paths).
+    edge_mix: float = 0.75
+    min_comma_words: int = 3  # chunker: words before ", <verb>" needed to cut there
 
 
 # ----------------------------------------------------------------------------- chunking
@@ -96,7 +103,8 @@ def _chunk_starts(tt: TokenTable, words: np.ndarray, min_comma_words: int) -> np
     # starts sentences at "After walking in | turn left", which FGR2R keeps whole.
     final_punct = np.isin(words, [".", "!", "?", ";"]) | (tt.space & np.array(
         ["\n" in w for w in words], dtype=bool) if n else np.zeros(0, bool))
-    after_final = prv(final_punct | (tt.punct & prv(final_punct)))
+    # (a space token or a closing quote may stand between: "room.  Walk", 'left." Walk')
+    after_final = prv(final_punct) | (prv(tt.space | tt.punct) & prv(final_punct, 2))
     sent = (tt.sent_start == 1) & ~first & after_final
     verb_next = nxt(verb) & same_doc_next
     and_then_verb = nxt(is_then) & nxt(verb, 2) & same_doc_next2
@@ -115,10 +123,14 @@ def _chunk_starts(tt: TokenTable, words: np.ndarray, min_comma_words: int) -> np
     seg_nonturn = np.bincount(seg[non_turn], minlength=n_seg)
     seg_dir = np.bincount(seg[np.isin(words, list(_DIRS))], minlength=n_seg)
     turn_only = (seg_nonturn == 0) & (seg_dir > 0)
+    # "After walking into the room, turn left": the verb after the comma is the main clause
+    # of a fronted subordinate one, and FGR2R keeps both in one chunk.
+    seg_subord = np.isin(words[np.flatnonzero(cand | first)], list(SUBORDINATORS))
     prev_seg = np.maximum(seg - 1, 0)
     # "Stop and wait there" stays whole: no cut after a one-word segment.
     keep = (sent | (cand_and & ~turn_only[prev_seg] & (seg_words[prev_seg] > 1)) | cand_then
-            | (cand_comma & ~turn_only[prev_seg] & (seg_words[prev_seg] >= min_comma_words)))
+            | (cand_comma & ~turn_only[prev_seg] & ~seg_subord[prev_seg]
+               & (seg_words[prev_seg] >= min_comma_words)))
     starts = first | keep
 
     # No chunk without a word: a punctuation-only chunk joins the one before it; an empty
@@ -280,14 +292,17 @@ def chunk_cues(chunks) -> ChunkCues:
 def span_scores(cues: ChunkCues, geom: PathGeometry, params: AlignParams = AlignParams()):
     """Score ``S[i, a, b]`` of giving chunk i the 0-based viewpoint span [a, b] (a <= b).
 
-    Sum of: ``-length * |share of path distance in [a, b] - expected share of chunk i|``
-    (expected share ~ n_words**word_power, x(1+long_bonus) for hallway/straight chunks, a
-    small constant for stop-only chunks); for each turn word of the chunk
-    ``+turn * best match`` over the viewpoints a..b that have an outgoing edge (match =
-    signed heading change / turn_scale, clipped to [-1, 1]; "around" matches |change| near
-    180; no candidate viewpoint = -1); ``-stop_edges * edges`` for stop-only chunks;
-    ``+stairs * share of height change`` in the span for chunks naming stairs (paths with
-    more than 0.5 m of it). Entries with a > b are -inf.
+    Sum of: ``-length * |share(a, b) - expected share of chunk i|`` where share mixes the
+    span's fraction of edges and of metres (``edge_mix``) and the expected share is
+    ``n_words**word_power`` (x(1+long_bonus) for hallway/straight chunks; ``stop_share``
+    for stop-only chunks) normalised over the instruction; for each turn word of the chunk
+    ``+turn * best match``, a match being the signed heading change / turn_scale clipped
+    to [-1, 1] ("around": |change| near 180) at viewpoint a, or ``turn_later`` x the best
+    one at a+1..b (-1 when no viewpoint of the span has an outgoing edge);
+    ``-stop_edges * (b - a)`` for stop-only chunks; ``+stairs * share of height change``
+    in the span for chunks naming stairs (paths with more than 0.5 m of it);
+    ``+boundary_turn * min(|turn at a| / 90, 1)`` for every chunk but the first. Entries
+    with a > b are -inf.
     """
     K, L = len(cues.n_words), geom.n
     a = np.arange(L)[:, None]

@@ -36,7 +36,9 @@ from typing import Callable, Sequence
 
 import numpy as np
 import pandas as pd
+import pyarrow as pa
 
+from .dataset_io import ARROW_SCHEMAS as _CANONICAL
 from .errors import InputError
 
 # Figures reported in the paper (section "Path Mixing"), generated from FGR2R train.
@@ -53,6 +55,14 @@ PATH_COLUMNS = ["split", "path_id", "scan", "path", "heading", "distance"]
 INSTRUCTION_COLUMNS = ["split", "instr_id", "path_id", "text", "sub_instructions", "chunk_view"]
 MIX_PATH_EXTRA = ["source_path_ids"]           # per unit, the source path of its chosen text
 MIX_INSTR_EXTRA = ["source_instr_ids", "source_spans"]  # per unit, source instruction and its span(s)
+
+# Parquet schemas (canonical + provenance) for pa.Table.from_pandas(df, schema=...).
+ARROW_SCHEMAS = {
+    "paths": pa.schema(list(_CANONICAL["paths"]) + [("source_path_ids", pa.list_(pa.int64()))]),
+    "instructions": pa.schema(list(_CANONICAL["instructions"]) + [
+        ("source_instr_ids", pa.list_(pa.string())),
+        ("source_spans", pa.list_(pa.list_(pa.list_(pa.int64()))))]),
+}
 
 START, TRANS, END = 0, 1, 2
 
@@ -330,7 +340,6 @@ class _Units:
         max_edge = np.select([self.role == START, self.role == END],
                              [m_max_nofirst[rep], m_max_nolast[rep]], m_max_all[rep])
         self.step_ok = max_edge <= max_step
-        self.micro_path = self.micro["path_id"].to_numpy()
         self.micro_heading = self.micro["heading"].to_numpy(float)
 
         # CSR over start node for transitions and ends that pass criterion (1) on their own.
@@ -374,7 +383,7 @@ def _walk_batch(U: _Units, rng: np.random.Generator, n_walks: int, cfg: dict):
     visited[:, dummy] = False
     alive = length < hi
     done = np.zeros(W, bool)
-    ctr = {"walks": W, "dead_end": 0, "too_long": int((~alive).sum())}
+    ctr = {"walks": W, "dead_end": int((~alive).sum())}  # a start unit alone over the maximum
 
     def sample(role, w):
         u, off = U.csr[role]
@@ -512,6 +521,7 @@ def mix_paths(paths: pd.DataFrame, instructions: pd.DataFrame, viewpoints: pd.Da
     cfg = dict(min_length=min_length, max_length=max_length, max_turn_deg=max_turn_deg,
                candidates=candidates, max_segments=max_segments)
     kept = []
+    got = 0
     U = None
     if len(micro):
         U = _Units(micro, index, max_step)
@@ -525,7 +535,6 @@ def mix_paths(paths: pd.DataFrame, instructions: pd.DataFrame, viewpoints: pd.Da
             P = index.padded_ids(src_rows["scan"].to_numpy(object), [list(x) for x in src_rows["path"]])
             src_hash = np.unique(_row_hash(P))
         seen = np.empty(0, np.uint64)
-        got = 0
         stale = 0
         while got < n_pairs and stats["batches"] < max_batches:
             segs, ctr = _walk_batch(U, rng, batch_walks, cfg)
@@ -560,7 +569,7 @@ def mix_paths(paths: pd.DataFrame, instructions: pd.DataFrame, viewpoints: pd.Da
                 progress(f"path mixing: {got}/{n_pairs} pairs", min(1.0, got / max(n_pairs, 1)))
             if stale >= patience:
                 break
-        stats["exhausted"] = got < n_pairs
+    stats["exhausted"] = got < n_pairs
     S = max_segments
     micro_ids = np.concatenate(kept) if kept else np.full((0, S), -1, np.int64)
     pdf, idf = _assemble(U, micro, micro_ids, split, id_offset)

@@ -25,7 +25,9 @@ from __future__ import annotations
 
 import numpy as np
 import pandas as pd
+import pyarrow as pa
 
+from .dataset_io import ARROW_SCHEMAS as _CANONICAL
 from .errors import InputError
 from .graph import Graphs
 
@@ -37,6 +39,16 @@ INSTRUCTION_COLUMNS = ["split", "instr_id", "path_id", "text", "sub_instructions
 R4R_PATH_EXTRA = ["first_path_id", "second_path_id", "connect_path", "connect_distance",
                   "shortest_path", "shortest_path_distance"]
 R4R_INSTR_EXTRA = ["first_instr_id", "second_instr_id"]
+# Parquet schemas (canonical + provenance): pass to pa.Table.from_pandas(df, schema=...),
+# which drops columns a schema does not name and cannot infer list<string> from [] cells.
+ARROW_SCHEMAS = {
+    "paths": pa.schema(list(_CANONICAL["paths"]) + [
+        ("first_path_id", pa.int64()), ("second_path_id", pa.int64()), ("connect_path", pa.list_(pa.string())),
+        ("connect_distance", pa.float64()), ("shortest_path", pa.list_(pa.string())),
+        ("shortest_path_distance", pa.float64())]),
+    "instructions": pa.schema(list(_CANONICAL["instructions"]) + [
+        ("first_instr_id", pa.string()), ("second_instr_id", pa.string())]),
+}
 
 
 def _need(df: pd.DataFrame, cols, name: str) -> None:
@@ -65,71 +77,66 @@ def derive_r4r(paths: pd.DataFrame, instructions: pd.DataFrame, graph, split: st
     _need(paths, PATH_COLUMNS, "paths")
     _need(instructions, ["split", "instr_id", "path_id", "text"], "instructions")
     graphs = Graphs.coerce(graph)
-    p = paths[paths["split"] == split].reset_index(drop=True)
+    p = paths[paths["split"] == split]
     ins = instructions[instructions["split"] == split]
     if len(p) == 0:
         raise InputError("paths", None, "split", f"paths of split {split!r}", sorted(paths["split"].unique()))
     if p["path_id"].duplicated().any():
         dup = p.loc[p["path_id"].duplicated(), "path_id"].iloc[0]
         raise InputError("paths", dup, "path_id", f"unique path ids within split {split!r}", dup)
-    # Instructions per path in instr_id order k = 0, 1, ... (the R2R list order).
+    # Instructions per path in instr_id order k = 0, 1, ... (the R2R list order), as plain
+    # tuples: the pair loop below must not touch pandas per row.
     ins = ins.assign(_k=ins["instr_id"].astype(str).str.rsplit("_", n=1).str[-1].astype(int))
     ins = ins.sort_values(["path_id", "_k"], kind="stable")
-    by_path = {pid: g for pid, g in ins.groupby("path_id", sort=False)}
+    cols = [ins["path_id"].tolist(), ins["instr_id"].astype(str).tolist(), ins["text"].astype(str).str.strip().tolist(),
+            (ins["sub_instructions"] if "sub_instructions" in ins else pd.Series([None] * len(ins))).tolist(),
+            (ins["chunk_view"] if "chunk_view" in ins else pd.Series([None] * len(ins))).tolist()]
+    by_path: dict = {}
+    for pid, iid, text, subs, cv in zip(*cols):
+        cv = None if cv is None or (isinstance(cv, float) and np.isnan(cv)) else [[int(x) for x in sp] for sp in cv]
+        by_path.setdefault(pid, []).append((iid, text, _as_list(subs), cv))
 
+    pid_l, scan_l, head_l = p["path_id"].tolist(), p["scan"].tolist(), p["heading"].astype(float).tolist()
+    path_l = [list(x) for x in p["path"]]
+    for r, pl in enumerate(path_l):
+        if len(pl) < 2:
+            raise InputError("paths", pid_l[r], "path", "at least 2 viewpoints", pl)
     out_paths, out_instr = [], []
-    scans = list(dict.fromkeys(p["scan"]))  # first-appearance order, as the script's dict
+    scans = list(dict.fromkeys(scan_l))  # first-appearance order, as the script's dict
+    rows_of: dict = {}
+    for r, sc in enumerate(scan_l):
+        rows_of.setdefault(sc, []).append(r)
     for si, scan in enumerate(scans):
         g = graphs[scan]
-        rows = p.index[p["scan"] == scan].to_numpy()
-        plist = [list(p.at[r, "path"]) for r in rows]
-        for r, pl in zip(rows, plist):
-            if len(pl) < 2:
-                raise InputError("paths", p.at[r, "path_id"], "path", "at least 2 viewpoints", pl)
-        starts = g.indices([pl[0] for pl in plist])
-        ends = g.indices([pl[-1] for pl in plist])
+        rows = rows_of[scan]
+        starts = g.indices([path_l[r][0] for r in rows], record=f"paths of scan {scan}")
+        ends = g.indices([path_l[r][-1] for r in rows], record=f"paths of scan {scan}")
         d = g.distances[ends[:, None], starts[None, :]]  # d[a, b]: end of A -> start of B
         ok = d <= distance_threshold
         if not allow_self:
             np.fill_diagonal(ok, False)
         for a, b in zip(*np.nonzero(ok)):  # row-major = the script's A-then-B loop order
-            A, B = plist[a], plist[b]
+            ra, rb = rows[a], rows[b]
+            A, B = path_l[ra], path_l[rb]
             conn = g.shortest_path_idx(int(ends[a]), int(starts[b]))
             conn_ids = [g.nodes[k] for k in conn]
             new = A[:-1] + conn_ids + B[1:]
-            pid_a, pid_b = p.at[rows[a], "path_id"], p.at[rows[b], "path_id"]
+            pid_a, pid_b = pid_l[ra], pid_l[rb]
             new_id = len(out_paths)
-            s0, t1 = g.idx(A[0]), g.idx(B[-1])
-            sp = g.shortest_path_idx(s0, t1)
-            out_paths.append({
-                "split": split, "path_id": new_id, "scan": scan, "path": new,
-                "heading": float(p.at[rows[a], "heading"]),
-                "distance": g.path_length(new, record=f"R4R {pid_a}+{pid_b}"),
-                "first_path_id": pid_a, "second_path_id": pid_b,
-                "connect_path": conn_ids, "connect_distance": float(d[a, b]),
-                "shortest_path": [g.nodes[k] for k in sp],
-                "shortest_path_distance": float(g.distances[s0, t1]),
-            })
-            ia, ib = by_path.get(pid_a), by_path.get(pid_b)
-            if ia is None or ib is None:
-                continue  # a path without instructions contributes a path but no pairs
-            shift = len(A) + len(conn) - 2  # B's viewpoint 1 sits at this 0-based offset + 1
+            s0, t1 = int(starts[a]), int(ends[b])
+            out_paths.append((split, new_id, scan, new, head_l[ra],
+                              g.path_length(new, record=f"R4R {pid_a}+{pid_b}"), pid_a, pid_b, conn_ids,
+                              float(d[a, b]), [g.nodes[k] for k in g.shortest_path_idx(s0, t1)],
+                              float(g.distances[s0, t1])))
+            shift = len(A) + len(conn) - 2  # B's viewpoint v sits at v + shift on the join
             k = 0
-            for ra in ia.itertuples(index=False):
-                for rb in ib.itertuples(index=False):
-                    cva = getattr(ra, "chunk_view", None)
-                    cvb = getattr(rb, "chunk_view", None)
+            for iid_a, text_a, subs_a, cv_a in by_path.get(pid_a, ()):
+                for iid_b, text_b, subs_b, cv_b in by_path.get(pid_b, ()):
                     cv = None
-                    if cva is not None and cvb is not None:
-                        cv = [list(map(int, s)) for s in cva] + [[int(s[0]) + shift, int(s[1]) + shift] for s in cvb]
-                    out_instr.append({
-                        "split": split, "instr_id": f"{new_id}_{k}", "path_id": new_id,
-                        "text": f"{str(ra.text).strip()} {str(rb.text).strip()}",
-                        "sub_instructions": _as_list(getattr(ra, "sub_instructions", None))
-                        + _as_list(getattr(rb, "sub_instructions", None)),
-                        "chunk_view": cv,
-                        "first_instr_id": ra.instr_id, "second_instr_id": rb.instr_id,
-                    })
+                    if cv_a is not None and cv_b is not None:
+                        cv = cv_a + [[x + shift, y + shift] for x, y in cv_b]
+                    out_instr.append((split, f"{new_id}_{k}", new_id, f"{text_a} {text_b}",
+                                      subs_a + subs_b, cv, iid_a, iid_b))
                     k += 1
         if progress is not None:
             progress(f"r4r {split} {scan}", (si + 1) / len(scans))

@@ -271,12 +271,6 @@ class Stage(luigi.Task):
             im = read_marker(t.stage_dir())
             if im is None or m.get("input_runs", {}).get(name) != im.get("run_id"):
                 return False
-        # dynamic requirements (shards yielded from run()): they must still be the runs we merged
-        root = dataset().dataset_dir()
-        for rel, run_id in m.get("dynamic_runs", {}).items():
-            im = read_marker(root / rel)
-            if im is None or im.get("run_id") != run_id:
-                return False
         return True
 
     def output(self):
@@ -290,7 +284,7 @@ class Stage(luigi.Task):
         t0 = time.time()
         with Transaction(self) as tx:
             self.build(tx)
-        log.info("%s finished in %.1f s -> %s", self.task_id, time.time() - t0, self.stage_dir())
+        log.info("%s finished in %.1f s -> %s", self, time.time() - t0, self.stage_dir())
         update_manifest(dataset().dataset_dir())
 
     _last_progress = 0.0
@@ -323,7 +317,6 @@ class Transaction:
         self.dir = self.final.parent / f".tmp-{self.final.name}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
         self.meta = json.dumps(task.provenance(), sort_keys=True)
         self.outputs: list[dict] = []
-        self.dynamic: list[Stage] = []  # shards yielded from run(), recorded in the marker
 
     def __enter__(self) -> "Transaction":
         _clean_stale_tmp(self.final)
@@ -375,8 +368,6 @@ class Transaction:
             "stage": self.task.stage,
             "task_id": self.task.task_id,
             "input_runs": input_runs,
-            "dynamic_runs": {str(t.stage_dir().relative_to(dataset().dataset_dir())):
-                             (read_marker(t.stage_dir()) or {}).get("run_id") for t in self.dynamic},
             "outputs": outputs,
         }
         (self.dir / MARKER).write_text(json.dumps(marker, indent=1, sort_keys=True))
@@ -500,24 +491,26 @@ def update_manifest(ds_dir: Path) -> pd.DataFrame:
 class ShardedStage(Stage):
     """A stage computed per shard (one Luigi task per scan), then merged into one artifact.
 
-    Subclasses implement ``shards()`` (the shard tasks, which may depend on upstream
-    artifacts, hence yielded as dynamic requirements from ``run``) and ``merge(out, shards)``.
-    Run shards in parallel with ``--workers N`` (or many machines against one ``luigid``).
-    The merged marker records each shard's run id, so a recomputed shard makes the merge stale.
+    Shards are *static* requirements: ``shards()`` must name them from configuration and
+    external inputs alone (the embedded world's scan ids are a pure function of its config;
+    real scans are listed by the connectivity directory), so the whole DAG is known before
+    anything runs, any number of workers (``--workers N``, or many machines against one
+    luigid) can pick shards up, and a changed shard makes the merge stale through the usual
+    fingerprint and run-id checks. Subclasses implement ``upstream()``, ``shards()`` and
+    ``merge(out, shards)``.
     """
+
+    def upstream(self) -> dict:
+        return {}
 
     def shards(self) -> list[Stage]:  # pragma: no cover - abstract
         raise NotImplementedError
 
+    def requires(self):
+        return {**self.upstream(), "shards": self.shards()}
+
+    def build(self, out: "Transaction") -> None:
+        self.merge(out, self.shards())
+
     def merge(self, out: "Transaction", shards: list[Stage]) -> None:  # pragma: no cover - abstract
         raise NotImplementedError
-
-    def run(self):
-        shards = self.shards()
-        yield shards
-        t0 = time.time()
-        with Transaction(self) as tx:
-            tx.dynamic = list(shards)
-            self.merge(tx, shards)
-        log.info("%s merged %d shards in %.1f s", self.task_id, len(shards), time.time() - t0)
-        update_manifest(dataset().dataset_dir())

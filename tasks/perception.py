@@ -17,10 +17,12 @@ from tasks.import_dataset import ImportDataset
 FEATURE_BACKENDS = ["descriptor", "resnet152", "tsv", "h5", "blind"]
 
 
-def _render_index(task) -> pd.DataFrame:
-    from tasks.world import RenderViews
+def render_shard(scan: str):
+    """The RenderViews shard of one scan, at the configured resolution."""
+    from tasks.world import RenderViews, RenderViewsScan
 
-    return pd.read_parquet(RenderViews().path("views.parquet"))
+    r = RenderViews()
+    return RenderViewsScan(scan=scan, width=r.width, height=r.height)
 
 
 class ViewFeaturesScan(Stage):
@@ -34,23 +36,20 @@ class ViewFeaturesScan(Stage):
     resnet_weights = luigi.Parameter(default="")
 
     def requires(self):
-        from tasks.world import RenderViews
-
-        return {"render": RenderViews()}
+        return {"render": render_shard(self.scan)}
 
     def build(self, out):
         from pipeline.world import render
 
-        idx = _render_index(self)
-        idx = idx[idx.scan == self.scan]
-        h5 = dataset().dataset_dir() / idx.h5.iloc[0]
+        h5 = self.input_dirs()["render"] / "views.h5"
+        vps = sorted(pd.read_parquet(self.input_dirs()["render"] / "views.manifest.parquet").viewpoint.unique())
         net = features.ResNetFeatures(self.resnet_weights) if self.backend == "resnet152" else None
         with h5py.File(out.path("features.h5"), "w") as f:
-            for n, vp in enumerate(idx.viewpoint):
+            for n, vp in enumerate(vps):
                 v = render.read_views(h5, vp)
                 x = net(v["rgb"]) if net is not None else features.descriptor(v["rgb"], v["depth"])
                 f.create_dataset(features.key(self.scan, vp), data=x)
-                self.progress(n + 1, len(idx), f"{self.scan} viewpoints")
+                self.progress(n + 1, len(vps), f"{self.scan} viewpoints")
 
 
 class ViewFeatures(ShardedStage):
@@ -69,7 +68,7 @@ class ViewFeatures(ShardedStage):
             return self.backend
         return "descriptor" if dataset().name == "synthetic" else "blind"
 
-    def requires(self):
+    def upstream(self):
         return {"import": ImportDataset()}
 
     def external_inputs(self):
@@ -78,12 +77,13 @@ class ViewFeatures(ShardedStage):
     def shards(self):
         b = self.chosen_backend()
         if b not in ("descriptor", "resnet152"):
-            return []
+            return []  # imported or blind features: computed in one pass by the merge
         if dataset().name != "synthetic":
             raise ValueError(f"[ViewFeatures] backend={b} needs rendered views, which only the embedded world has; "
                              "for real R2R use backend=tsv (ResNet-152-imagenet.tsv), h5, or blind")
-        scans = sorted(pd.read_parquet(self.input_dirs()["import"] / "viewpoints.parquet").scan.unique())
-        return [ViewFeaturesScan(scan=s, backend=b, resnet_weights=self.resnet_weights) for s in scans]
+        from tasks.world import world_scans
+
+        return [ViewFeaturesScan(scan=s, backend=b, resnet_weights=self.resnet_weights) for s in world_scans()]
 
     def merge(self, out, shards):
         vps = pd.read_parquet(self.input_dirs()["import"] / "viewpoints.parquet")
@@ -98,7 +98,7 @@ class ViewFeatures(ShardedStage):
                 f.create_dataset(k, data=x.astype(np.float32))
                 found.add(k)
 
-            if shards:
+            if shards:  # rendered-view backends: gather the per-scan shards
                 for t in shards:
                     with h5py.File(t.path("features.h5"), "r") as s:
                         for k in s:

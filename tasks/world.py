@@ -1,8 +1,8 @@
 """The embedded world: BuildWorld (stage 0) and RenderViews (stage 2, sharded per scan).
 
 BuildWorld writes, under ``artifacts/synthetic/world/``, exactly what a user of the real
-data has — ``connectivity/<scan>_connectivity.json``, ``R2R_<split>.json``,
-``FGR2R_<split>.json`` — plus what no real dataset has: ``houses/<scan>.json`` (the scene)
+data has, in the same layout as a real download — ``connectivity/<scan>_connectivity.json``,
+``R2R/R2R_<split>.json``, ``FGR2R/FGR2R_<split>.json`` — plus what no real dataset has: ``houses/<scan>.json`` (the scene)
 and ``ground_truth/{objects,rooms,viewpoint_rooms}.parquet`` (used only to *measure*
 perception stages, never as model input; viewpoint room labels play the role of the
 Matterport region labels on real data).
@@ -37,6 +37,11 @@ def _world_params():
         else:
             params[f.name] = luigi.Parameter(default=default)
     return params
+
+
+def world_scans() -> list[str]:
+    """Scan ids of the configured world, known before it is built (sorted)."""
+    return sorted(write.scan_ids(BuildWorld().world_config()))
 
 
 class BuildWorld(Stage):
@@ -86,18 +91,14 @@ class RenderViews(ShardedStage):
     width = luigi.IntParameter(default=render.DEFAULT_WIDTH, description="view width in pixels (4:3 like Matterport)")
     height = luigi.IntParameter(default=render.DEFAULT_HEIGHT, description="view height in pixels")
 
-    def requires(self):
-        return {"world": BuildWorld()}
-
-    def complete(self):
+    def upstream(self):
         if dataset().name != "synthetic":
             raise RuntimeError("RenderViews renders the embedded world; [dataset] name is "
                                f"{dataset().name!r}: real views are imported, not rendered")
-        return super().complete()
+        return {"world": BuildWorld()}
 
     def shards(self):
-        scans = sorted(p.stem for p in (self.input_dirs()["world"] / "houses").glob("*.json"))
-        return [RenderViewsScan(scan=s, width=self.width, height=self.height) for s in scans]
+        return [RenderViewsScan(scan=s, width=self.width, height=self.height) for s in world_scans()]
 
     def merge(self, out, shards):
         root = dataset().dataset_dir()

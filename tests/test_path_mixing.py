@@ -4,11 +4,13 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+import pyarrow as pa
+import pyarrow.parquet as pq
 import pytest
 
 from pipeline.connectivity import edge_geometry
 from pipeline.errors import InputError
-from pipeline.path_mixing import (build_micro_instructions, mix_paths, mix_stats, spacy_pos_filter,
+from pipeline.path_mixing import (ARROW_SCHEMAS, build_micro_instructions, mix_paths, mix_stats, spacy_pos_filter,
                                   stats_table, write_r2r_json)
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
@@ -242,6 +244,23 @@ def test_grid_all_rules_hold_and_seed_is_deterministic():
     assert any(len(ss[-1]) == 2 and ss[-1][1][0] == ss[-1][1][1] for ss in a[1]["source_spans"])
 
 
+def test_sources_read_back_from_parquet_give_the_same_pairs(tmp_path):
+    """Parquet hands lists back as numpy arrays; mixing must not care."""
+    from pipeline.dataset_io import ARROW_SCHEMAS as CANON
+
+    coords, links, specs = grid_world(3)
+    vp, edges = house(coords, links)
+    src, ins = sources(specs)
+    pq.write_table(pa.Table.from_pandas(src, schema=CANON["paths"], preserve_index=False), tmp_path / "p.parquet")
+    pq.write_table(pa.Table.from_pandas(ins, schema=CANON["instructions"], preserve_index=False), tmp_path / "i.parquet")
+    src2, ins2 = pd.read_parquet(tmp_path / "p.parquet"), pd.read_parquet(tmp_path / "i.parquet")
+    assert isinstance(ins2["chunk_view"].iloc[0], np.ndarray)
+    a = mix_paths(src, ins, vp, edges, 100, 1, pos_filter=keep_all, batch_walks=1024)
+    b = mix_paths(src2, ins2, vp, edges, 100, 1, pos_filter=keep_all, batch_walks=1024)
+    assert a[0]["path"].tolist() == b[0]["path"].tolist()
+    assert a[1]["text"].tolist() == b[1]["text"].tolist()
+
+
 def test_length_bounds():
     coords, links, specs = grid_world(1)
     vp, edges = house(coords, links)
@@ -324,6 +343,13 @@ def test_stats_and_r2r_export_round_trip(tmp_path):
     assert s["mean_path_length_m"]["paper"] == 14.4 and s["words_per_instruction"]["paper"] == 82.0
     assert list(stats_table(s).columns) == ["metric", "ours", "paper"]
     assert mix_stats(p, i) == s
+    # The provenance columns survive Parquet with the module's schemas.
+    for df, name in ((p, "paths"), (i, "instructions")):
+        pq.write_table(pa.Table.from_pandas(df, schema=ARROW_SCHEMAS[name], preserve_index=False),
+                       tmp_path / f"{name}.parquet")
+    back = pq.read_table(tmp_path / "instructions.parquet").to_pylist()
+    assert [r["source_spans"] for r in back] == i["source_spans"].tolist()
+    assert pq.read_table(tmp_path / "paths.parquet").column("source_path_ids").to_pylist() == p["source_path_ids"].tolist()
     f = write_r2r_json(p, i, tmp_path / "PM.json")
     rp, ri = read_fgr2r(f, "pm")
     assert rp["path"].tolist() == p["path"].tolist()

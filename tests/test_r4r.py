@@ -9,7 +9,7 @@ import pytest
 from pipeline.connectivity import edge_geometry
 from pipeline.errors import InputError
 from pipeline.graph import Graphs
-from pipeline.r4r import R4R_INSTR_EXTRA, R4R_PATH_EXTRA, derive_r4r, r4r_summary
+from pipeline.r4r import ARROW_SCHEMAS, R4R_INSTR_EXTRA, R4R_PATH_EXTRA, derive_r4r, r4r_summary
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 
@@ -137,6 +137,24 @@ def test_join_when_end_equals_start_and_threshold_inclusive():
     assert ri[ri["path_id"] == 1]["chunk_view"].iloc[0] == [[1, 3], [4, 6]]
 
 
+def test_parquet_inputs_and_outputs(tmp_path):
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+    from pipeline.dataset_io import ARROW_SCHEMAS as CANON
+
+    g = Graphs(toy_edges(LINE, LINE_LINKS))
+    P, I = toy_tables([(1, "abc", ["go up", "climb"]), (2, "cde", ["walk on"])])
+    for df, name in ((P, "paths"), (I, "instructions")):
+        pq.write_table(pa.Table.from_pandas(df, schema=CANON[name], preserve_index=False), tmp_path / f"{name}.pq")
+    P2, I2 = pd.read_parquet(tmp_path / "paths.pq"), pd.read_parquet(tmp_path / "instructions.pq")
+    rp, ri = derive_r4r(P2, I2, g, "s")
+    assert rp["path"].tolist() == [list("abcde")] and ri["chunk_view"].tolist() == [[[1, 3], [3, 5]]] * 2
+    for df, name in ((rp, "paths"), (ri, "instructions")):
+        t = pa.Table.from_pandas(df, schema=ARROW_SCHEMAS[name], preserve_index=False)
+        assert t.column_names == list(df.columns)
+    assert t.column("second_instr_id").to_pylist() == ["2_0", "2_0"]
+
+
 def test_self_join_only_when_asked():
     # A 2-node path a-b (3 m) returns to its start within 3 m.
     g = Graphs(toy_edges(LINE, LINE_LINKS))
@@ -177,3 +195,22 @@ def test_graph_all_pairs_match_networkx(val_seen):
             assert sp[0] == a and sp[-1] == b
             assert g.path_length(scan, sp) == pytest.approx(D[0, -1])
         assert g.shortest_path(scan, a, a) == [a]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("split, paths, instructions", [("val_unseen", 5018, 45162), ("train", 25930, 233613)])
+def test_other_splits_close_to_published(split, paths, instructions):
+    """val_seen matches the README exactly; on these two splits the copies of R2R and the
+    connectivity graphs here give a few pairs more/less (train: 14039 instructions here vs
+    14025 in the R2R release), so the published counts are checked to 0.2%."""
+    if not (DATA / "R2R" / f"R2R_{split}.json").is_file():
+        pytest.skip(f"{DATA} not present")
+    from pipeline.connectivity import read_connectivity
+    from pipeline.r2r_io import read_r2r
+
+    p, i = read_r2r(DATA / "R2R" / f"R2R_{split}.json", split)
+    _, edges = read_connectivity(DATA / "connectivity", sorted(p["scan"].unique()))
+    P, I = derive_r4r(p, i, edges, split)
+    assert abs(len(P) - paths) / paths < 0.002
+    assert abs(len(I) - instructions) / instructions < 0.002
+    assert I.groupby("path_id").size().sum() == len(I)

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import ast
+import dataclasses
 import json
 import math
 import re
@@ -62,7 +63,7 @@ def test_same_config_gives_identical_bytes(world, tmp_path):
 
 
 def test_seed_changes_the_world(houses):
-    other = WorldConfig(**{**TINY.to_dict(), "seed": 4, "rooms_per_house": (4, 6), "viewpoints_per_house": (20, 26)})
+    other = dataclasses.replace(TINY, seed=4)
     rng = house_rng(other, "seen", 0, 0)
     h = generate_house(rng, random_scan_id(rng), other)
     assert h.scan not in houses
@@ -87,8 +88,7 @@ def test_summary_and_stale_files(world, tmp_path):
         assert (world / rel).is_file(), rel
     # a smaller world written over a bigger one leaves no houses of the bigger one behind
     write_world(TINY, tmp_path)
-    small = WorldConfig(**{**TINY.to_dict(), "n_train_houses": 1, "rooms_per_house": (4, 6),
-                           "viewpoints_per_house": (20, 26)})
+    small = dataclasses.replace(TINY, n_train_houses=1)
     write_world(small, tmp_path)
     scans = set((tmp_path / "connectivity" / "scans.txt").read_text().split())
     assert {p.name.split("_")[0] for p in (tmp_path / "connectivity").glob("*_connectivity.json")} == scans

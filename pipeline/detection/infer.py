@@ -182,7 +182,7 @@ def box_features(model, images, boxes: Sequence[np.ndarray], batch_size: int = 8
             feats = model.backbone(il.tensors)
             bl = []
             for j, (o, size) in enumerate(zip(orig, il.image_sizes)):
-                b = torch.as_tensor(np.asarray(boxes[b0 + j], dtype=np.float32).reshape(-1, 4), device=device)
+                b = torch.tensor(np.asarray(boxes[b0 + j], dtype=np.float32).reshape(-1, 4), device=device)
                 bl.append(_scale_boxes(b, o, size))
             out.append(_pooled(model, feats, bl, il.image_sizes).cpu())
     finally:

@@ -112,7 +112,7 @@ def save_detector(model: nn.Module, path: str | os.PathLike, class_names: list[s
         "max_size": int(build["max_size"]),
         "build": dict(build),
         "training": dict(training or {}),
-        "torch_version": torch.__version__,
+        "torch_version": str(torch.__version__),
     }
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     try:

@@ -131,6 +131,23 @@ def _tables(houses: list[House]) -> dict[str, pa.Table]:
     }
 
 
+def _house_start(config: WorldConfig, group: str, index: int, seen: set[str]):
+    """The house's rng and its scan id: the id is the rng's first draw, so ids are a pure
+    function of the config (``scan_ids``) and the DAG can shard by scan before building."""
+    rng = house_rng(config, group, index, 0)
+    scan = random_scan_id(rng)
+    while scan in seen:  # 62**11 ids: never in practice, but ids must be unique
+        scan = random_scan_id(rng)
+    seen.add(scan)
+    return rng, scan
+
+
+def scan_ids(config: WorldConfig) -> list[str]:
+    """Scan ids of the world ``config`` generates, in plan order, without generating it."""
+    seen: set[str] = set()
+    return [_house_start(config, g, i, seen)[1] for g, i in config.house_plan()]
+
+
 def build_world(config: WorldConfig, progress: Callable[[int, int], None] | None = None):
     """Generate every house and its paths and instructions (nothing is written).
 
@@ -140,11 +157,7 @@ def build_world(config: WorldConfig, progress: Callable[[int, int], None] | None
     houses, records = [], {s: [] for s in SPLITS}
     scans_seen, path_id = set(), 1
     for n, (group, index) in enumerate(tqdm(plan, desc="world houses", unit="house", disable=None)):
-        rng = house_rng(config, group, index, 0)
-        scan = random_scan_id(rng)
-        while scan in scans_seen:  # 62**11 ids: never in practice, but ids must be unique
-            scan = random_scan_id(rng)
-        scans_seen.add(scan)
+        rng, scan = _house_start(config, group, index, scans_seen)
         house = generate_house(rng, scan, config)
         houses.append(house)
         prng = house_rng(config, group, index, 1)

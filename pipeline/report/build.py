@@ -1,0 +1,706 @@
+"""The run report: paper-style tables, learning curves and example trajectories.
+
+``build_report(ReportInputs(...), out_dir)`` writes ``report.md`` (figures as PNG files
+under ``figures/``) and a self-contained ``report.html`` (the same figures as base64 PNG).
+Every input is optional; one that is missing gives its section a line saying why (the
+caller's reason from ``ReportInputs.reasons``, else a default naming what would produce
+it). Every table names the artifact its numbers came from; published numbers are
+reference rows labelled with their paper table.
+
+Scores arrive on pycocoevalcap's scale (0..1, CIDEr 0..10) and are printed x100, as the
+paper does.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+import pandas as pd
+
+from pipeline.errors import InputError
+
+from .. import maps
+from . import published as pub
+from .document import Document, Example, Image, Notes, Table
+from .figures import curve_columns, learning_curve_png
+
+SCORE_METRICS = ("SPICE", "CIDEr", "METEOR", "ROUGE-L", "BLEU-4", "BLEU-1")
+ABLATION_METRICS = pub.PAPER_METRICS
+SCALE_NOTE = ("Scores are shown x100: pycocoevalcap reports BLEU, METEOR, ROUGE-L and SPICE in 0..1 and "
+              "CIDEr in 0..10, the paper prints them x100 (CIDEr 0.437 is printed 43.7).")
+MAX_ROWS = 30  # rows of a per-item sub-table shown in the report (the source has them all)
+
+# Why an input is usually absent, shown when the caller gives no reason of its own.
+DEFAULT_REASONS = {
+    "scores": "no scores table was given (the Score stage writes it from the generations)",
+    "r4r_scores": "no R4R scores were given and the scores table has no r4r_* splits",
+    "referral": "no referral counts were given (the Score stage counts objects, action phrases and "
+                "non-stopwords of human and generated instructions)",
+    "train_logs": "no speaker training logs were given (TrainSpeaker writes one per model)",
+    "arl_logs": "no ARL training logs were given (TrainARL writes one per reward model)",
+    "detection": "no detection-quality figures were given: they are measured against ground-truth object "
+                 "boxes, which only the embedded world has",
+    "lifting": "no lifting-quality figures were given: they are measured against ground-truth object "
+               "positions and sizes, which only the embedded world has",
+    "path_mixing": "no path-mixing statistics were given (MixPaths writes them)",
+    "r4r_counts": "no R4R counts were given (DeriveR4R writes them)",
+    "alignment": "no alignment accuracy was given: it is measured against human FGR2R chunk_view annotation",
+    "augmentation": "no augmentation-path statistics were given (ExportAugmentation writes them)",
+    "ablation": "no ablation scores were given (the Ablation task trains and scores variants #1-#7)",
+    "examples": "no example trajectories were given",
+    "viewpoints": "no viewpoints table was given, so trajectories cannot be drawn",
+    "edges": "no edges table was given, so trajectories cannot be drawn",
+    "rooms": "no ground-truth rooms table (embedded world only); rooms are shown from viewpoint labels where known",
+}
+
+
+@dataclass
+class ReportInputs:
+    """What one run has to report. Each table-like field is a DataFrame, a dict (figures),
+    a path to a .parquet/.csv/.tsv/.json/.jsonl artifact, or None (missing: see ``reasons``).
+
+    scores / r4r_scores / ablation: rows model, split, metric, value, n, note (ablation adds
+    ``ablation`` = "#1".."#7", or maps models through ``ablation_models``). R4R rows are taken
+    from ``r4r_scores`` with the ``splits`` names, else from ``scores`` with splits "r4r_<split>".
+    referral: model ("human" for the references), split, n_instructions and
+    ``pipeline.referral.referral_summary`` keys (n_objects_total/_mean, n_actions_*, n_nonstop_*).
+    train_logs / arl_logs: {model: log} with an ``iteration`` column. detection / lifting /
+    alignment / path_mixing / r4r_counts / augmentation: the dicts (or tables) their stages return.
+    examples: dicts with scan, path_id, path, human [texts], generated {model: text}, optional
+    landmarks (x, y, label rows) and split. viewpoints / edges / rooms: for the maps.
+    sources: name -> artifact path, for inputs passed in memory; reasons: name -> why missing.
+    """
+    dataset: str = "r2r"
+    description: str = ""
+    scores: Any = None
+    r4r_scores: Any = None
+    referral: Any = None
+    train_logs: Mapping[str, Any] | None = None
+    arl_logs: Mapping[str, Any] | None = None
+    detection: Any = None
+    lifting: Any = None
+    path_mixing: Any = None
+    r4r_counts: Any = None
+    alignment: Any = None
+    augmentation: Any = None
+    ablation: Any = None
+    examples: Sequence[Mapping] | None = None
+    viewpoints: Any = None
+    edges: Any = None
+    rooms: Any = None
+    splits: tuple[str, str] = ("val_seen", "val_unseen")
+    ablation_split: str = pub.ABLATION_SPLIT
+    ablation_models: Mapping[str, str] | None = None
+    selection: str | None = None
+    model_labels: Mapping[str, str] = field(default_factory=dict)
+    sources: Mapping[str, str] = field(default_factory=dict)
+    reasons: Mapping[str, str] = field(default_factory=dict)
+
+
+# ----------------------------------------------------------------------------- loading
+
+@dataclass
+class _Input:
+    value: Any          # DataFrame / dict / list, or None when missing
+    source: str         # what the report cites
+    reason: str | None  # why missing
+
+
+def read_artifact(path) -> Any:
+    """A report input file -> DataFrame (tables) or dict/list (JSON figures)."""
+    path = Path(path)
+    suf = path.suffix.lower()
+    if suf == ".parquet":
+        return pd.read_parquet(path)
+    if suf in (".csv", ".tsv"):
+        return pd.read_csv(path, sep="\t" if suf == ".tsv" else ",")
+    if suf == ".jsonl":
+        return pd.read_json(path, lines=True)
+    if suf == ".json":
+        with open(path) as fh:
+            try:
+                obj = json.load(fh)
+            except json.JSONDecodeError as e:
+                raise InputError(path, f"line {e.lineno} column {e.colno}", None, "valid JSON", e.msg) from None
+        return pd.DataFrame(obj) if isinstance(obj, list) and obj and all(isinstance(r, dict) for r in obj) else obj
+    raise InputError(path, None, None, "a .parquet, .csv, .tsv, .json or .jsonl report input", path.suffix)
+
+
+def _is_empty(v) -> bool:
+    if isinstance(v, pd.DataFrame):
+        return v.empty
+    if isinstance(v, (dict, list, tuple)):
+        return len(v) == 0
+    return False
+
+
+def _load(inputs: ReportInputs, name: str, value=None, key: str | None = None) -> _Input:
+    key = key or name
+    value = getattr(inputs, name) if value is None and key == name else value
+    reason = inputs.reasons.get(key)
+    if value is None:
+        return _Input(None, "", reason or DEFAULT_REASONS.get(name, f"no {name} input was given"))
+    if isinstance(value, (str, os.PathLike)):
+        p = Path(value)
+        if not p.exists():
+            return _Input(None, f"`{p}`", reason or f"artifact `{p}` does not exist")
+        obj = read_artifact(p)
+        if _is_empty(obj):
+            return _Input(None, f"`{p}`", reason or f"artifact `{p}` is empty")
+        return _Input(obj, f"`{p}`", None)
+    src = inputs.sources.get(key)
+    source = f"`{src}`" if src else f"in-memory `{key}` input (no artifact path given)"
+    if _is_empty(value):
+        return _Input(None, source, reason or f"{source} is empty")
+    return _Input(value, source, None)
+
+
+# ---------------------------------------------------------------------------- formatting
+
+def _isnan(v) -> bool:
+    return v is None or (isinstance(v, (float, np.floating)) and math.isnan(v)) or v is pd.NA
+
+
+def fmt(v, notes: Notes) -> str:
+    """A figure as a table cell; a missing one gets a footnote saying so."""
+    if isinstance(v, (bool, np.bool_)):
+        return "yes" if v else "no"
+    if _isnan(v):
+        return notes.cell("n/a", "undefined or not recorded in the source (NaN / None), e.g. a ratio with a "
+                                 "zero denominator")
+    if isinstance(v, (int, np.integer)):
+        return str(int(v))
+    if isinstance(v, (float, np.floating)):
+        v = float(v)
+        if v.is_integer() and abs(v) < 1e15:
+            return str(int(v))
+        return f"{v:.0f}" if abs(v) >= 1000 else f"{v:.4g}"
+    return str(v)
+
+
+def _slug(s) -> str:
+    return re.sub(r"[^A-Za-z0-9_.-]+", "_", str(s)).strip("_") or "x"
+
+
+# ---------------------------------------------------------------------------- scores
+
+def scores_table(df: pd.DataFrame, source: str) -> pd.DataFrame:
+    """Validate a scores table -> model, split, metric, value (float), n (float), note (str)."""
+    need = ("model", "split", "metric", "value")
+    missing = [c for c in need if c not in df.columns]
+    if missing:
+        raise InputError(source, None, missing[0], f"a scores table with columns {list(need)} (+ n, note)",
+                         list(df.columns))
+    out = df.copy()
+    vals = pd.to_numeric(out["value"], errors="coerce")
+    bad = vals.isna() & out["value"].notna()
+    if bad.any():
+        r = out[bad].iloc[0]
+        raise InputError(source, f"{r['model']}/{r['split']}/{r['metric']}", "value", "a number or null", r["value"])
+    out["value"] = vals.astype("float64")
+    out["n"] = pd.to_numeric(out["n"], errors="coerce") if "n" in out else np.nan
+    out["note"] = out["note"].fillna("").astype(str) if "note" in out else ""
+    for c in ("model", "split", "metric"):
+        out[c] = out[c].astype(str)
+    keys = ["ablation"] if "ablation" in out else []
+    dup = out.duplicated(keys + ["model", "split", "metric"], keep=False)
+    if dup.any():
+        r = out[dup].iloc[0]
+        raise InputError(source, f"{r['model']}/{r['split']}/{r['metric']}", "metric",
+                         "one row per model, split and metric", f"{int(dup.sum())} duplicated rows")
+    return out
+
+
+def _score_cell(row, metric: str, notes: Notes, source: str) -> str:
+    if row is None:
+        return notes.cell("—", f"no row for this model, split and metric in {source} (not scored in this run)")
+    v, note = row["value"], row["note"]
+    if _isnan(v):
+        return notes.cell("n/a", f"{metric} not computed: {note}" if note else
+                          f"{metric}: no value in {source} and no note recorded")
+    shown = f"{100 * v:.1f}"
+    return notes.cell(shown, f"{metric}: {note}") if note else shown
+
+
+def _n_text(rows: pd.DataFrame, splits) -> str:
+    parts = []
+    for s in splits:
+        n = rows.loc[rows["split"] == s, "n"].dropna()
+        parts.append(str(int(n.max())) if len(n) else "?")
+    return " / ".join(parts)
+
+
+def _comparison_note(inputs: ReportInputs, table: int) -> str:
+    run = inputs.description or "inputs not described"
+    if inputs.dataset.lower() in ("r2r", "r4r"):
+        return (f"Published rows are the paper's Table {table}, computed from Matterport3D imagery with ResNet-152 "
+                f"features and a Visual Genome detector; this run: {run}.")
+    return (f"Published rows are the paper's Table {table} on R2R/R4R (Matterport3D imagery, ResNet-152 + VG "
+            f"detector); this run's rows are on "
+            f"the `{inputs.dataset}` dataset ({run}): the layout is the paper's, the numbers are not comparable.")
+
+
+def _published_rows(table: int, splits_src, metrics, notes: Notes, method_filter=None):
+    ref = pub.published_scores()
+    ref = ref[ref["table"] == table]
+    rows = []
+    for method in dict.fromkeys(ref["method"]):
+        if method_filter is not None and method not in method_filter:
+            continue
+        r = ref[ref["method"] == method]
+        cells = [method, pub.label(table)]
+        for s in splits_src:
+            for m in metrics:
+                hit = r[(r["split"] == s) & (r["metric"] == m)]
+                cells.append(f"{hit['value'].iloc[0]:.1f}" if len(hit) else
+                             notes.cell("n/p", f"not published in paper Table {table}"))
+        rows.append(cells)
+    return rows
+
+
+def _section_scores(doc: Document, inputs: ReportInputs, table: int, inp: _Input, splits, title: str,
+                    split_names: Sequence[str]):
+    """Table 1 / Table 2 layout: methods x (split x metric), published rows first."""
+    metrics = SCORE_METRICS
+    notes = Notes()
+    rows = _published_rows(table, ("val_seen", "val_unseen"), metrics, notes)
+    kinds = ["published"] * len(rows)
+    doc.h(1, title)
+    if inp.value is None:
+        doc.missing(f"{title}: this run's rows", inp.reason)
+    else:
+        sc = scores_table(inp.value, inp.source)
+        sc = sc[sc["split"].isin(list(splits))]
+        if sc.empty:
+            present = sorted(scores_table(inp.value, inp.source)["split"].unique())
+            doc.missing(f"{title}: this run's rows", f"{inp.source} has no rows for splits {list(splits)} "
+                        f"(splits present: {present})")
+        lookup = {(r["model"], r["split"], r["metric"]): r for r in sc.to_dict("records")}
+        for model in dict.fromkeys(sc["model"]):
+            mrows = sc[sc["model"] == model]
+            cells = [inputs.model_labels.get(model, model),
+                     f"this run ({inp.source}; n = {_n_text(mrows, splits)} paths)"]
+            cells += [_score_cell(lookup.get((model, s, m)), m, notes, inp.source) for s in splits for m in metrics]
+            rows.append(cells)
+            kinds.append("ours")
+    groups = [("", 2)] + [(name, len(metrics)) for name in split_names]
+    src = f"this run: {inp.source or 'none'}; published: {pub.PAPER} Table {table}"
+    doc.table(Table(["Method", "Provenance"] + list(metrics) * len(splits), rows, caption=title, source=src,
+                    groups=groups, row_kinds=kinds, notes=[SCALE_NOTE, _comparison_note(inputs, table)] + notes.lines()))
+
+
+def _ablation_id(df: pd.DataFrame, mapping: Mapping[str, str] | None) -> pd.Series:
+    if "ablation" in df:
+        ids = df["ablation"].astype(str)
+    elif mapping:
+        ids = df["model"].map(dict(mapping))
+    else:
+        ids = df["model"].astype(str)
+    return ids.map(lambda s: s if not isinstance(s, str) or s.startswith("#") else f"#{s}"
+                   if s.isdigit() else s)
+
+
+def _section_ablation(doc: Document, inputs: ReportInputs):
+    title = f"Ablation (paper Table 3 layout): R2R {inputs.ablation_split}"
+    doc.h(1, title)
+    inp = _load(inputs, "ablation")
+    notes = Notes()
+    ours: dict[str, list] = {}
+    if inp.value is None:
+        doc.missing("Ablation: this run's rows", inp.reason)
+    else:
+        if not isinstance(inp.value, pd.DataFrame):
+            raise InputError(inp.source, None, None, "an ablation scores table", type(inp.value).__name__)
+        df = inp.value.copy()
+        if "split" not in df:
+            df["split"] = inputs.ablation_split
+        sc = scores_table(df, inp.source)
+        sc["ablation"] = _ablation_id(sc, inputs.ablation_models)
+        unmapped = sc["ablation"].isna()
+        if unmapped.any():
+            raise InputError(inp.source, sc.loc[unmapped, "model"].iloc[0], "model",
+                             "a model named in ReportInputs.ablation_models", "no ablation id")
+        sel = sc[sc["split"] == inputs.ablation_split]
+        if sel.empty:
+            doc.missing("Ablation: this run's rows", f"{inp.source} has no rows for split "
+                        f"{inputs.ablation_split!r} (splits present: {sorted(sc['split'].unique())})")
+        for aid, g in sel.groupby("ablation", sort=False):
+            ours[aid] = g
+    flag = lambda b: "yes" if b else "no"  # noqa: E731
+    rows, kinds = [], []
+    ids = list(pub.ABLATION_CONFIG) + [a for a in ours if a not in pub.ABLATION_CONFIG]
+    ref = pub.published_scores()
+    ref = ref[ref["table"] == 3]
+    for aid in ids:
+        cfg = pub.ABLATION_CONFIG.get(aid)
+        conf = ([cfg["training"], flag(cfg["PM"]), flag(cfg["TAL"]), cfg["reward"] or "none"] if cfg else
+                [notes.cell("?", "not one of the paper's ablation rows #1-#7: configuration as the model name says")]
+                * 4)
+        if cfg:
+            r = ref[ref["method"] == aid]
+            rows.append([aid, *conf, pub.label(3)] + [f"{r.loc[r['metric'] == m, 'value'].iloc[0]:.1f}"
+                                                      for m in ABLATION_METRICS])
+            kinds.append("published")
+        if aid in ours:
+            g = ours[aid]
+            lookup = {r["metric"]: r for r in g.to_dict("records")}
+            models = ", ".join(dict.fromkeys(g["model"]))
+            n = g["n"].dropna()
+            rows.append([aid, *conf, f"this run ({inp.source}; model {models}; n = "
+                         f"{int(n.max()) if len(n) else '?'} paths)"]
+                        + [_score_cell(lookup.get(m), m, notes, inp.source) for m in ABLATION_METRICS])
+            kinds.append("ours")
+    doc.table(Table(["#", "Training", "PM", "TAL", "ARL reward", "Provenance"] + list(ABLATION_METRICS), rows,
+                    caption=title, source=f"this run: {inp.source or 'none'}; published: {pub.PAPER} Table 3",
+                    row_kinds=kinds, notes=[SCALE_NOTE, "SF = student forcing, TF = teacher forcing, PM = path "
+                                            "mixing, TAL = temporal alignment loss.", _comparison_note(inputs, 3)]
+                    + notes.lines()))
+
+
+# ---------------------------------------------------------------------------- referral
+
+REFERRAL_FIELDS = [("n_objects", "objects"), ("n_actions", "action phrases"), ("n_nonstop", "non-stopwords")]
+
+
+def _referral_col(df: pd.DataFrame, base: str, stat: str, source: str) -> pd.Series:
+    for name in (f"{base}_{stat}", f"{base[2:]}_{stat}"):
+        if name in df:
+            return df[name]
+    raise InputError(source, None, f"{base}_{stat}", f"referral columns {base}_total and {base}_mean "
+                     "(pipeline.referral.referral_summary keys)", list(df.columns))
+
+
+def _section_referral(doc: Document, inputs: ReportInputs):
+    title = "Spatial and semantic referrals (the paper's referral table layout)"
+    doc.h(1, title)
+    doc.p(pub.WITHHELD_REFERRAL)
+    inp = _load(inputs, "referral")
+    if inp.value is None:
+        doc.missing("Referral counts", inp.reason)
+        return
+    df = inp.value if isinstance(inp.value, pd.DataFrame) else pd.DataFrame(inp.value)
+    for c in ("model", "split", "n_instructions"):
+        if c not in df:
+            raise InputError(inp.source, None, c, "referral columns model, split, n_instructions, "
+                             "n_objects_total, n_objects_mean, ...", list(df.columns))
+    notes = Notes()
+    cols = {f"{b}_{s}": _referral_col(df, b, s, inp.source) for b, _ in REFERRAL_FIELDS for s in ("total", "mean")}
+    rows = []
+    for k in range(len(df)):
+        model = str(df["model"].iloc[k])
+        rows.append([inputs.model_labels.get(model, model), str(df["split"].iloc[k]),
+                     fmt(df["n_instructions"].iloc[k], notes)]
+                    + [fmt(cols[f"{b}_{s}"].iloc[k], notes) for b, _ in REFERRAL_FIELDS for s in ("total", "mean")])
+    header = ["Speaker", "Split", "Instructions"] + [f"{name} {s}" for _, name in REFERRAL_FIELDS
+                                                      for s in ("total", "per instr.")]
+    doc.table(Table(header, rows, caption=title, source=f"this run: {inp.source}", notes=[
+        "'human' rows count the reference instructions; means are per counted instruction."] + notes.lines()))
+
+
+# ---------------------------------------------------------------------------- figures
+
+def _figures(doc: Document, obj, source: str, caption: str, reference: Mapping | None = None,
+             reference_label: str = ""):
+    """A dict of figures (or a table) as report tables; ``reference``: published values by key."""
+    notes = Notes()
+    if isinstance(obj, pd.DataFrame):
+        _frame_table(doc, obj, source, caption)
+        return
+    if not isinstance(obj, Mapping):
+        raise InputError(source, None, None, "a dict of figures or a table", type(obj).__name__)
+    # dict of dicts with scalar values (per split, or {"ours", "paper"}): one row per key
+    if obj and all(isinstance(v, Mapping) for v in obj.values()) and \
+            all(np.isscalar(x) or x is None for v in obj.values() for x in v.values()):
+        keys = list(dict.fromkeys(k for v in obj.values() for k in v))
+        rows = [[str(name)] + [fmt(v[k], notes) if k in v else notes.cell("—", f"not reported for this row in "
+                                                                            f"{source}") for k in keys]
+                for name, v in obj.items()]
+        kinds = ["ours"] * len(rows)
+        if reference:
+            for name, v in reference.items():
+                rows.append([f"{name}: {reference_label}"] + [fmt(v[k], notes) if k in v else
+                                                             notes.cell("n/p", "not published") for k in keys])
+                kinds.append("published")
+        doc.table(Table(["Key"] + keys, rows, caption=caption, source=source, row_kinds=kinds, notes=notes.lines()))
+        return
+    scalars, frames, omitted = {}, {}, []
+
+    def walk(prefix, d):
+        for k, v in d.items():
+            key = f"{prefix}{k}"
+            if isinstance(v, pd.DataFrame):
+                frames[key] = v
+            elif isinstance(v, Mapping):
+                walk(f"{key}.", v)
+            elif isinstance(v, (np.ndarray, list, tuple)):
+                omitted.append(f"{key} ({len(v)} values)")
+            else:
+                scalars[key] = v
+
+    walk("", obj)
+    if reference is not None and any(isinstance(v, Mapping) for v in reference.values()):
+        flat_ref = "; ".join(f"{k}: " + ", ".join(f"{a} = {b}" for a, b in v.items()) for k, v in reference.items())
+        doc.p(f"For reference, {reference_label}: {flat_ref}.")
+        reference = None
+    if scalars:
+        cols = ["Figure", "This run"] + (["Published"] if reference is not None else [])
+        rows = []
+        for k, v in scalars.items():
+            row = [k, fmt(v, notes)]
+            if reference is not None:
+                row.append(fmt(reference[k], notes) if k in reference else
+                           notes.cell("n/p", "the paper gives no figure for this"))
+            rows.append(row)
+        extra = ([f"Published: {reference_label}."] if reference is not None else []) + \
+            ([f"Per-item arrays not shown: {', '.join(omitted)}."] if omitted else [])
+        doc.table(Table(cols, rows, caption=caption, source=source, notes=extra + notes.lines()))
+    for k, f in frames.items():
+        _frame_table(doc, f, source, f"{caption}: {k}")
+
+
+def _frame_table(doc: Document, df: pd.DataFrame, source: str, caption: str):
+    notes = Notes()
+    extra = []
+    if "n_gt" in df.columns:
+        df = df.sort_values("n_gt", ascending=False, kind="stable")
+    if len(df) > MAX_ROWS:
+        extra.append(f"Showing the first {MAX_ROWS} of {len(df)} rows" +
+                     (" (most ground-truth instances first)" if "n_gt" in df.columns else "") +
+                     f"; all rows are in {source}.")
+        df = df.head(MAX_ROWS)
+    rows = [[fmt(v, notes) for v in r] for r in df.itertuples(index=False)]
+    doc.table(Table([str(c) for c in df.columns], rows, caption=caption, source=source, notes=extra + notes.lines()))
+
+
+def _section_figures(doc: Document, inputs: ReportInputs, name: str, title: str, caption: str,
+                     reference=None, reference_label: str = "", intro: str | None = None, transform=None):
+    doc.h(2, title)
+    if intro:
+        doc.p(intro)
+    inp = _load(inputs, name)
+    if inp.value is None:
+        doc.missing(title, inp.reason)
+        if reference is not None and reference_label:
+            doc.p(f"For reference, {reference_label}: " + ", ".join(f"{k} = {v}" for k, v in reference.items()) + ".")
+        return
+    value = transform(inp.value) if transform is not None else inp.value
+    _figures(doc, value, inp.source, caption, reference, reference_label)
+
+
+def _path_mixing_dict(obj):
+    """mix_stats output / stats_table frame / plain dict -> {metric: value}."""
+    if isinstance(obj, pd.DataFrame) and {"metric", "ours"} <= set(obj.columns):
+        return dict(zip(obj["metric"], obj["ours"]))
+    if isinstance(obj, Mapping) and obj and all(isinstance(v, Mapping) and "ours" in v for v in obj.values()):
+        return {k: v["ours"] for k, v in obj.items()}
+    return obj
+
+
+# ---------------------------------------------------------------------------- curves
+
+def _section_curves(doc: Document, inputs: ReportInputs, name: str, title: str, counter: list):
+    doc.h(2, title)
+    logs = getattr(inputs, name)
+    if not logs:
+        doc.missing(title, inputs.reasons.get(name) or DEFAULT_REASONS[name])
+        return
+    notes = Notes()
+    summary = []
+    for model, log in logs.items():
+        inp = _load(inputs, name, value=log, key=f"{name}.{model}")
+        if inp.value is None:
+            doc.missing(f"{title}: {model}", inp.reason)
+            continue
+        df = inp.value
+        if not isinstance(df, pd.DataFrame):
+            raise InputError(inp.source, None, None, "a log table (iteration, loss..., metrics...)", type(df).__name__)
+        label = inputs.model_labels.get(model, model)
+        png = learning_curve_png(df, f"{label} ({title.lower()})", inp.source)
+        counter[0] += 1
+        doc.image(Image(f"{counter[0]:02d}_{_slug(name)}_{_slug(model)}.png", png, f"{title}: {label}",
+                        f"{label}: from {inp.source}"))
+        losses, others = curve_columns(df, inp.source)
+        d = df.sort_values("iteration", kind="stable")
+        last = {c: d[c].dropna().iloc[-1] for c in losses}
+        best = {c: d.loc[d[c].idxmax()] for c in others}
+        summary.append((label, inp.source, int(d["iteration"].max()), last,
+                        {c: (r[c], r["iteration"]) for c, r in best.items()}))
+    if summary:
+        loss_cols = list(dict.fromkeys(c for s in summary for c in s[3]))
+        met_cols = list(dict.fromkeys(c for s in summary for c in s[4]))
+        rows = []
+        for label, src, it, last, best in summary:
+            row = [label, src, str(it)]
+            row += [fmt(last[c], notes) if c in last else notes.cell("—", "not logged for this model")
+                    for c in loss_cols]
+            row += [f"{fmt(best[c][0], notes)} @ {fmt(best[c][1], notes)}" if c in best else
+                    notes.cell("—", "not logged for this model") for c in met_cols]
+            rows.append(row)
+        doc.table(Table(["Model", "Log", "Last iteration"] + [f"last {c}" for c in loss_cols]
+                        + [f"max {c}" for c in met_cols], rows, caption=f"{title}: summary",
+                        source="the logs named per row", notes=notes.lines()))
+
+
+# ---------------------------------------------------------------------------- examples
+
+def _landmarks(v, where: str) -> pd.DataFrame | None:
+    if v is None:
+        return None
+    df = v if isinstance(v, pd.DataFrame) else pd.DataFrame(list(v))
+    if len(df) and not {"x", "y", "label"} <= set(df.columns):
+        raise InputError(where, None, "landmarks", "rows with x, y, label", list(df.columns))
+    return df
+
+
+def _section_examples(doc: Document, inputs: ReportInputs, counter: list):
+    doc.h(1, "Example trajectories")
+    if not inputs.examples:
+        doc.missing("Examples", inputs.reasons.get("examples") or DEFAULT_REASONS["examples"])
+        return
+    vp, ed, rooms = _load(inputs, "viewpoints"), _load(inputs, "edges"), _load(inputs, "rooms")
+    no_map = vp.reason if vp.value is None else (ed.reason if ed.value is None else None)
+    src = inputs.sources.get("examples")
+    doc.p("Maps are top-down views of the house graph (dots: viewpoints coloured by room where known; thin "
+          "lines: navigable edges); the thick arrowed line is the path from the green start to the red end; "
+          "stars are landmarks. Viewpoints of other floors are faded." + (f" Examples from `{src}`." if src else ""))
+    for k, ex in enumerate(inputs.examples):
+        where = f"examples[{k}]"
+        for key in ("scan", "path_id", "path", "human", "generated"):
+            if key not in ex:
+                raise InputError(where, ex.get("path_id"), key, "example keys scan, path_id, path, human, "
+                                 "generated (+ landmarks, split)", "missing")
+        human = [ex["human"]] if isinstance(ex["human"], str) else list(ex["human"])
+        gen = ex["generated"]
+        if not isinstance(gen, Mapping):
+            raise InputError(where, ex["path_id"], "generated", "a dict model -> instruction", type(gen).__name__)
+        split = f", {ex['split']}" if ex.get("split") else ""
+        title = f"{ex['scan']} path {ex['path_id']}{split} ({len(ex['path'])} viewpoints)"
+        image = None
+        if no_map is None:
+            png = maps.trajectory_png(vp.value, ed.value, list(ex["path"]),
+                                      landmarks=_landmarks(ex.get("landmarks"), where), title=title,
+                                      rooms=rooms.value, scan=str(ex["scan"]), extent="path")
+            counter[0] += 1
+            image = Image(f"{counter[0]:02d}_example_{_slug(ex['scan'])}_{_slug(ex['path_id'])}.png", png,
+                          f"map of {title}")
+        lines = [(f"human {i + 1}", t) for i, t in enumerate(human)]
+        for model, text in gen.items():
+            texts = [text] if isinstance(text, str) else list(text)
+            lines += [(inputs.model_labels.get(model, model), t) for t in texts]
+        doc.example(Example(title, image, no_map, lines,
+                            caption=f"graph: {vp.source}; edges: {ed.source}" if image is not None else ""))
+
+
+# ---------------------------------------------------------------------------- appendix
+
+def _section_all_scores(doc: Document, inputs: ReportInputs):
+    doc.h(1, "Appendix: every score row")
+    for name in ("scores", "r4r_scores", "ablation"):
+        inp = _load(inputs, name)
+        if inp.value is None:
+            doc.missing(f"Appendix: {name}", inp.reason)
+            continue
+        df = inp.value.copy()
+        if name == "ablation" and "split" not in df:
+            df["split"] = inputs.ablation_split
+        sc = scores_table(df, inp.source)
+        notes = Notes()
+        rows = []
+        for r in sc.to_dict("records"):
+            why = "not computed: see the note column" if r["note"] else "no value and no note in the source"
+            ok = not _isnan(r["value"])
+            rows.append([r["model"], r["split"], r["metric"],
+                         f"{r['value']:.6g}" if ok else notes.cell("n/a", why),
+                         f"{100 * r['value']:.1f}" if ok else notes.cell("n/a", why),
+                         fmt(r["n"], notes), r["note"] or "none"])
+        doc.table(Table(["Model", "Split", "Metric", "Value (pycocoevalcap scale)", "x100", "n", "Note"], rows,
+                        caption=f"{name}: all rows", source=inp.source, notes=notes.lines()))
+
+
+# ---------------------------------------------------------------------------- build
+
+def _inputs_overview(doc: Document, inputs: ReportInputs):
+    rows = []
+    for name in ("scores", "r4r_scores", "ablation", "referral", "detection", "lifting", "alignment",
+                 "path_mixing", "r4r_counts", "augmentation", "viewpoints", "edges", "rooms"):
+        inp = _load(inputs, name)
+        rows.append([name, "present" if inp.value is not None else "missing",
+                     inp.source if inp.value is not None else inp.reason])
+    for name in ("train_logs", "arl_logs"):
+        logs = getattr(inputs, name)
+        rows.append([name, f"{len(logs)} model(s)" if logs else "missing",
+                     ", ".join(map(str, logs)) if logs else inputs.reasons.get(name) or DEFAULT_REASONS[name]])
+    rows.append(["examples", f"{len(inputs.examples)} path(s)" if inputs.examples else "missing",
+                 inputs.sources.get("examples", "in-memory examples") if inputs.examples else
+                 inputs.reasons.get("examples") or DEFAULT_REASONS["examples"]])
+    doc.table(Table(["Input", "Status", "Source, or why missing"], rows, caption="Inputs of this report"))
+
+
+def _atomic_write(path: Path, data: bytes):
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_bytes(data)
+    tmp.replace(path)
+
+
+def build_document(inputs: ReportInputs) -> Document:
+    """The report as a :class:`Document` (what :func:`build_report` renders)."""
+    doc = Document(f"SAS pipeline report: {inputs.dataset}")
+    doc.p(f"Dataset: `{inputs.dataset}`. Inputs of this run: {inputs.description or 'not described by the caller'}.")
+    doc.p(SCALE_NOTE)
+    doc.p("Model selection: " + (inputs.selection or "not stated by the run (the pipeline's default selects "
+                                 "checkpoints on val_seen; the paper selected on ValUnseen)") + ".")
+    _inputs_overview(doc, inputs)
+    s1, s2 = inputs.splits
+    _section_scores(doc, inputs, 1, _load(inputs, "scores"), inputs.splits,
+                    f"Table 1 layout: {inputs.dataset} {s1} / {s2}", [s1, s2])
+    r4r = _load(inputs, "r4r_scores")
+    splits = inputs.splits
+    if r4r.value is None and inputs.r4r_scores is None:
+        base = _load(inputs, "scores")
+        if base.value is not None:
+            sc = scores_table(base.value, base.source)
+            prefixed = tuple(f"r4r_{s}" for s in inputs.splits)
+            if sc["split"].isin(prefixed).any():
+                r4r, splits = base, prefixed
+    _section_scores(doc, inputs, 2, r4r, splits, f"Table 2 layout: R4R from {inputs.dataset} {s1} / {s2}",
+                    [f"R4R {s1}", f"R4R {s2}"])
+    _section_ablation(doc, inputs)
+    _section_referral(doc, inputs)
+    counter = [0]
+    doc.h(1, "Training")
+    _section_curves(doc, inputs, "train_logs", "Speaker learning curves", counter)
+    _section_curves(doc, inputs, "arl_logs", "ARL learning curves", counter)
+    doc.h(1, "Perception quality")
+    _section_figures(doc, inputs, "detection", "Detection", "Detection quality against ground-truth boxes")
+    _section_figures(doc, inputs, "lifting", "Box lifting", "Lifting quality: relative distance and size errors")
+    doc.h(1, "Data")
+    _section_figures(doc, inputs, "path_mixing", "Path mixing", "Path-mixing dataset statistics",
+                     reference=pub.PATH_MIXING, reference_label=pub.PATH_MIXING_LABEL, transform=_path_mixing_dict)
+    _section_figures(doc, inputs, "r4r_counts", "R4R derivation", "R4R counts per split",
+                     reference=pub.R4R_COUNTS, reference_label=pub.R4R_COUNTS_LABEL)
+    _section_figures(doc, inputs, "alignment", "Sub-instruction alignment",
+                     "Alignment accuracy against human FGR2R chunk_view (fractions 0..1; MAE in viewpoints)")
+    _section_figures(doc, inputs, "augmentation", "Speaker augmentation paths", "Sampled augmentation paths")
+    _section_examples(doc, inputs, counter)
+    _section_all_scores(doc, inputs)
+    return doc
+
+
+def build_report(inputs: ReportInputs, out_dir) -> tuple[Path, Path]:
+    """Write ``report.md`` (+ ``figures/*.png``) and self-contained ``report.html`` -> their paths."""
+    out_dir = Path(out_dir)
+    doc = build_document(inputs)
+    fig_dir = out_dir / "figures"
+    fig_dir.mkdir(parents=True, exist_ok=True)
+    for im in doc.images():
+        _atomic_write(fig_dir / im.name, im.png)
+    md, html_path = out_dir / "report.md", out_dir / "report.html"
+    _atomic_write(md, doc.markdown("figures").encode("utf-8"))
+    _atomic_write(html_path, doc.html().encode("utf-8"))
+    return md, html_path

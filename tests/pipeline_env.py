@@ -1,0 +1,46 @@
+"""Helpers for tests that run the real `tasks` DAG with the `luigi` command line in a temp dir."""
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+DATA = REPO.parent / "shared" / "data"
+
+TINY_WORLD = """
+[BuildWorld]
+n_train_houses = 1
+n_unseen_houses = 1
+n_test_houses = 1
+rooms_per_house = [3, 3]
+viewpoints_per_house = [8, 10]
+train_paths_per_house = 12
+val_seen_paths_per_house = 4
+val_unseen_paths_per_house = 6
+test_paths_per_house = 6
+
+[RenderViews]
+width = 32
+height = 24
+"""
+
+
+def write_cfg(tmp: Path, extra: str = "") -> Path:
+    base = (REPO / "luigi.cfg").read_text().replace("root = artifacts", f"root = {tmp / 'artifacts'}")
+    base = base.replace("data_dir = ../shared/data", f"data_dir = {DATA}")
+    cfg = tmp / "luigi.cfg"
+    cfg.write_text(base + "\n" + extra)
+    return cfg
+
+
+def luigi_cmd(tmp: Path, *args: str, local: bool = True, check: bool = True, timeout: int = 600,
+              profile: str | None = None) -> subprocess.CompletedProcess:
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    env.pop("LUIGI_CONFIG_PATH", None)
+    if profile:
+        env["LUIGI_CONFIG_PATH"] = profile
+    cmd = [sys.executable, "-m", "luigi", "--module", "tasks", *args] + (["--local-scheduler"] if local else [])
+    p = subprocess.run(cmd, cwd=tmp, env=env, capture_output=True, text=True, timeout=timeout)
+    if check:
+        assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-6000:]
+    return p

@@ -1,0 +1,357 @@
+"""Speaker model, vocabulary, data items, losses and decoding (tiny configs, CPU)."""
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+
+from model.config import SpeakerConfig, TrainConfig
+from model.data import ArrayFeatureProvider, SpeakerDataset, collate, random_batch
+from model.decode import beam_search, generate, greedy_decode
+from model.losses import lm_loss, repeated_ngram_mask, speaker_loss, tal_loss, uls_loss
+from model.speaker import Speaker, view_adjacency
+from model.vocab import BOS, EOS, PAD, SPECIALS, UNK, Vocab, tokenize
+from pipeline.errors import InputError
+
+DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+needs_data = pytest.mark.skipif(not (DATA / "R2R" / "R2R_train.json").exists(), reason="shared data absent")
+torch.set_num_threads(1)  # tiny tensors: threads only add contention on the shared 2-core box
+ARCHS = ("sas", "speaker_follower", "envdrop")
+
+
+# ---------------------------------------------------------------------------- fixtures
+@pytest.fixture(scope="module")
+def real():
+    """Two val_seen scans of FGR2R (sub-instructions + chunk_view) and their graphs."""
+    if not (DATA / "FGR2R" / "FGR2R_val_seen.json").exists():
+        pytest.skip("shared data absent")
+    from pipeline.connectivity import read_connectivity
+    from pipeline.r2r_io import read_fgr2r
+
+    paths, instr = read_fgr2r(DATA / "FGR2R" / "FGR2R_val_seen.json", "val_seen")
+    scans = sorted(paths["scan"].unique())[:2]
+    paths = paths[paths["scan"].isin(scans)].reset_index(drop=True)
+    instr = instr[instr["path_id"].isin(paths["path_id"])].reset_index(drop=True)
+    viewpoints, edges = read_connectivity(DATA / "connectivity", scans=scans)
+    keys = sorted({(s, v) for s, p in zip(paths["scan"], paths["path"]) for v in p})
+    provider = ArrayFeatureProvider.random(keys, seed=0)
+    vocab = Vocab.build(instr["text"], min_count=1)
+    return dict(paths=paths, instr=instr, viewpoints=viewpoints, edges=edges, provider=provider, vocab=vocab)
+
+
+def make_ds(real, **kw):
+    args = dict(max_steps=20, max_len=80)
+    args.update(kw)
+    return SpeakerDataset(real["paths"], real["instr"], real["edges"], real["viewpoints"], real["provider"],
+                          real["vocab"], **args)
+
+
+def tiny_cfg(arch="sas", vocab_size=40, **kw):
+    return SpeakerConfig(arch=arch, vocab_size=vocab_size, **kw)
+
+
+# ---------------------------------------------------------------------------- vocabulary
+def test_tokenize_r2r_convention():
+    assert tokenize("Walk past the TV, then turn left!? Wait... at the door's end.") == [
+        "walk", "past", "the", "tv", ",", "then", "turn", "left", "!", "?", "wait", "...", "at", "the",
+        "door", "'", "s", "end", "."]
+
+
+@needs_data
+def test_vocab_r2r_train_matches_published():
+    v = Vocab.from_r2r_json(DATA / "R2R" / "R2R_train.json")
+    ref = (DATA / "glove" / "train_vocab.txt").read_text().splitlines()
+    ref_words = [w for w in ref if w not in ("<PAD>", "<UNK>", "<EOS>")]
+    assert len(ref_words) == 988 and len(v) == 988 + len(SPECIALS) == 992
+    assert set(v.words) == set(ref_words)
+    assert v.itos[:4] == list(SPECIALS) and (PAD, UNK, BOS, EOS) == (0, 1, 2, 3)
+    assert v.words[:3] == ["the", ".", "and"]
+    # most frequent first
+    texts = [t for r in json.loads((DATA / "R2R" / "R2R_train.json").read_text()) for t in r["instructions"]]
+    counts = pd.Series([w for t in texts for w in tokenize(t)]).value_counts()
+    c = counts[v.words].to_numpy()
+    assert (np.diff(c) <= 0).all() and c.min() >= 5
+    assert Vocab.from_json(v.to_json()) == v and v.fingerprint() == Vocab.from_json(v.to_json()).fingerprint()
+    assert v.encode("walk to the zzzqqq") == [v.stoi["walk"], v.stoi["to"], v.stoi["the"], UNK]
+    assert v.decode([BOS, v.stoi["walk"], EOS, v.stoi["the"]]) == ["walk"]
+
+
+# ---------------------------------------------------------------------------- model
+def test_paper_parameter_counts():
+    n = Speaker(SpeakerConfig.paper()).num_parameters()
+    print(f"SAS paper config: {n:,} parameters")
+    assert abs(n - 14.3e6) / 14.3e6 < 0.03
+    for arch in ("speaker_follower", "envdrop"):
+        assert 5e6 < Speaker(SpeakerConfig.paper(arch)).num_parameters() < 14.3e6
+
+
+def test_view_affinity_grid():
+    adj = view_adjacency(36)
+    assert adj.shape == (36, 36) and torch.equal(adj, adj.T)
+    assert set(torch.nonzero(adj[0]).flatten().tolist()) == {0, 1, 11, 12, 13, 23}
+    assert int(adj[18].sum()) == 9  # middle row: 8 neighbours + self
+    m = Speaker(tiny_cfg(affinity="learnt")).encoder.pano.affinity()
+    assert torch.allclose(m.sum(1), torch.ones(36)) and (m[0, 1] > m[0, 6])
+
+
+@pytest.mark.parametrize("variant", [dict(), dict(affinity="learnt"), dict(object_pool="max"),
+                                     dict(use_structural=False, use_semantic=False, use_room=False)])
+def test_folded_panoramic_attention_equals_direct_formula(variant):
+    cfg = tiny_cfg(**variant)
+    m = Speaker(cfg)
+    b = random_batch(cfg, 3, 4, 6, seed=1, ragged=True)
+    pano = m.encoder.pano
+    h_a = torch.randn(3, 4, cfg.enc_hidden)
+    for training in (False, True):
+        m.train(training)
+        torch.manual_seed(5)
+        g_fold, alpha = pano(h_a, b)
+        torch.manual_seed(5)  # same feature-dropout masks
+        g_direct = pano.forward_direct(h_a, b)
+        assert torch.allclose(g_fold, g_direct, atol=1e-5), (training, (g_fold - g_direct).abs().max())
+        assert torch.allclose(alpha.sum(-1), torch.ones(3, 4))
+
+
+def test_switches_change_parameters():
+    full = Speaker(tiny_cfg()).num_parameters()
+    for sw in ("use_structural", "use_semantic", "use_room"):
+        assert Speaker(tiny_cfg(**{sw: False})).num_parameters() < full
+
+
+@pytest.mark.parametrize("arch", ARCHS)
+def test_forward_shapes_and_padding_invariance(arch):
+    cfg = tiny_cfg(arch)
+    torch.manual_seed(0)
+    m = Speaker(cfg).eval()
+    b = random_batch(cfg, 4, 6, 9, seed=2, ragged=True)
+    logits, attn = m(b)
+    assert logits.shape == (4, 9, cfg.vocab_size) and attn.shape == (4, 9, 6)
+    assert torch.isfinite(logits).all()
+    pad = ~b["step_mask"]
+    assert float(attn.masked_select(pad.unsqueeze(1).expand_as(attn)).abs().sum()) == 0.0
+    # an item decoded alone equals the same item padded inside the batch
+    j = int(torch.argmin(b["n_steps"]))
+    T, L = int(b["n_steps"][j]), int((b["targets"][j] != PAD).sum())
+    step_keys = ("actions", "step_mask", "views", "objects", "object_mask", "view_sem", "view_sem_mask",
+                 "room_sem", "room_sem_mask")
+    one = {k: b[k][j:j + 1, :T] for k in step_keys}
+    one.update({k: b[k][j:j + 1, :L] for k in ("tokens_in", "targets", "tal_mask")})
+    one.update(tal=b["tal"][j:j + 1, :L, :T], n_steps=b["n_steps"][j:j + 1])
+    l1, a1 = m(one)
+    assert torch.allclose(l1[0], logits[j, :L], atol=1e-5)
+    assert torch.allclose(a1[0], attn[j, :L, :T], atol=1e-6)
+
+
+@pytest.mark.parametrize("arch", ARCHS)
+def test_training_step_reduces_loss(arch):
+    cfg = tiny_cfg(arch, dropout=0.0, feat_dropout=0.0)
+    torch.manual_seed(0)
+    m = Speaker(cfg)
+    b = random_batch(cfg, 4, 5, 8, seed=3, ragged=True)
+    opt = torch.optim.AdamW(m.parameters(), lr=3e-3)
+    tc = TrainConfig(uls_len=6)
+    rng = np.random.default_rng(0)
+    first = None
+    for i in range(25):
+        loss, stats = speaker_loss(m, b, tc, rng, i)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        first = stats["lm"] if first is None else first
+        assert set(stats) >= {"lm", "tal", "uls", "loss"}
+    assert stats["lm"] < 0.8 * first
+
+
+# ---------------------------------------------------------------------------- data
+@needs_data
+def test_dataset_items_actions_tokens_alignment(real):
+    ds = make_ds(real)
+    assert len(ds) == len(real["instr"]) and ds.n_truncated == 0
+    i = 0
+    it = ds[i]
+    row = real["instr"].iloc[i]
+    path = real["paths"].set_index("path_id").loc[row["path_id"]]
+    T = len(path["path"])
+    assert it["views"].shape == (T, 36, 64) and it["actions"].shape == (T, 4)
+    # E_a from the edges table, heading relative to the previous move (first: the path heading)
+    e = real["edges"].set_index(["src", "dst"])
+    prev = path["heading"]
+    for t in range(T - 1):
+        g = e.loc[(path["path"][t], path["path"][t + 1])]
+        want = [math.cos(g["elevation"]), math.sin(g["elevation"]), math.cos(g["heading"] - prev),
+                math.sin(g["heading"] - prev)]
+        np.testing.assert_allclose(it["actions"][t], want, atol=1e-6)
+        prev = g["heading"]
+    assert not it["actions"][-1].any()  # STOP = zeros
+    # tokens = concatenated sub-instruction tokens, spans = their chunk_view
+    subs, chunks = row["sub_instructions"], row["chunk_view"]
+    words = [w for s in subs for w in tokenize(s)]
+    assert ds.vocab.decode(it["tokens"]) == words and it["tokens"][0] == BOS and it["tokens"][-1] == EOS
+    want = np.repeat(np.asarray(chunks) - 1, [len(tokenize(s)) for s in subs], axis=0)
+    np.testing.assert_array_equal(it["tal_span"][:-1], want)
+    assert (it["tal_span"][-1] == -1).all()
+    b = collate([ds[0], ds[3], ds[7]])
+    Tm = int(b["n_steps"].max())
+    assert b["views"].shape[:2] == (3, Tm) and b["tal"].shape == (3, b["targets"].shape[1], Tm)
+    tal0 = b["tal"][0].numpy()
+    for j, (s, e_) in enumerate(want):
+        assert tal0[j, s:e_ + 1].all() and tal0[j].sum() == e_ - s + 1
+    assert not b["tal_mask"][0, len(words)]  # <EOS> target has no alignment
+    assert b["targets"][0, len(words)] == EOS and (b["targets"][0, len(words) + 1:] == PAD).all()
+
+
+@needs_data
+def test_dataset_without_chunks_masks_alignment(real):
+    instr = real["instr"].assign(sub_instructions=[[] for _ in range(len(real["instr"]))], chunk_view=None)
+    ds = SpeakerDataset(real["paths"], instr, real["edges"], real["viewpoints"], real["provider"], real["vocab"])
+    it = ds[0]
+    assert ds.vocab.decode(it["tokens"]) == tokenize(instr["text"].iloc[0])
+    assert (it["tal_span"] == -1).all()
+
+
+@needs_data
+def test_dataset_truncation_counted(real):
+    ds = make_ds(real, max_len=12)
+    long = (ds.items["n_tokens"] >= 12) & ds.items["truncated"]
+    assert ds.n_truncated == int(ds.items["truncated"].sum()) > 0
+    assert (ds.items["n_tokens"] <= 12).all() and long.any()
+    i = int(np.flatnonzero(ds.items["truncated"])[0])
+    assert len(ds[i]["tokens"]) == 13 and ds[i]["tokens"][-1] == EOS
+
+
+@needs_data
+def test_dataset_bad_input_errors(real):
+    with pytest.raises(InputError, match="max_steps=3"):
+        make_ds(real, max_steps=3)
+    bad_edges = real["edges"].iloc[1:]  # drop one edge a path may use: use a path's own first hop
+    p0 = real["paths"]["path"].iloc[0]
+    bad_edges = real["edges"][~((real["edges"]["src"] == p0[0]) & (real["edges"]["dst"] == p0[1]))]
+    with pytest.raises(InputError, match="edge"):
+        SpeakerDataset(real["paths"], real["instr"], bad_edges, real["viewpoints"], real["provider"], real["vocab"])
+    bad_chunks = real["instr"].copy()
+    bad_chunks.at[0, "chunk_view"] = [[1, 2], [2, 99], [3, 4]][: len(bad_chunks.at[0, "sub_instructions"])]
+    with pytest.raises(InputError, match="chunk_view"):
+        SpeakerDataset(real["paths"], bad_chunks, real["edges"], real["viewpoints"], real["provider"], real["vocab"])
+    # NaN in a feature array: clear error naming the viewpoint and field
+    arrays = {k: dict(v) for k, v in real["provider"]._arrays.items()}
+    key = (real["paths"]["scan"].iloc[0], p0[1])
+    arrays[key]["views"] = arrays[key]["views"].copy()
+    arrays[key]["views"][3, 5] = np.nan
+    prov = ArrayFeatureProvider(arrays, real["provider"].dims)
+    ds = SpeakerDataset(real["paths"], real["instr"], real["edges"], real["viewpoints"], prov, real["vocab"])
+    with pytest.raises(InputError, match=r"views.*finite"):
+        ds[0]
+
+
+# ---------------------------------------------------------------------------- losses
+def test_repeated_ngram_mask():
+    seq = torch.tensor([[1, 2, 3, 4, 1, 2, 3, 4, 5]])
+    valid = torch.ones_like(seq, dtype=torch.bool)
+    assert repeated_ngram_mask(seq, valid, 4)[0].nonzero().flatten().tolist() == [7]
+    assert repeated_ngram_mask(seq, valid, 2)[0].nonzero().flatten().tolist() == [5, 6, 7]
+    assert repeated_ngram_mask(torch.tensor([[7, 7, 7, 7, 7]]), torch.ones(1, 5, dtype=torch.bool), 2)[0].tolist() \
+        == [False, False, True, True, True]
+    valid[0, 6] = False
+    assert repeated_ngram_mask(seq, valid, 2)[0].nonzero().flatten().tolist() == [5]
+
+
+def test_lm_and_tal_losses_by_hand():
+    logits = torch.randn(2, 3, 5)
+    tgt = torch.tensor([[1, 2, PAD], [3, PAD, PAD]])
+    lp = torch.log_softmax(logits, -1)
+    want = -(lp[0, 0, 1] + lp[0, 1, 2] + lp[1, 0, 3]) / 3
+    assert torch.allclose(lm_loss(logits, tgt), want)
+    attn = torch.tensor([[[0.7, 0.3]], [[0.5, 0.5]]])
+    gold = torch.tensor([[[1.0, 0.0]], [[0.0, 1.0]]])
+    tal_mask = torch.tensor([[True], [False]])
+    step_mask = torch.ones(2, 2, dtype=torch.bool)
+    assert torch.allclose(tal_loss(attn, gold, tal_mask, step_mask), -(math.log(0.7) + math.log(0.7)) / 2 * torch.ones(()))
+
+
+def test_uls_penalises_repetition_with_gradient():
+    cfg = tiny_cfg(vocab_size=12, dropout=0.0, feat_dropout=0.0)
+    torch.manual_seed(0)
+    m = Speaker(cfg)
+    with torch.no_grad():  # make the decoder love one token: greedy output repeats it
+        m.decoder.out.bias.zero_()
+        m.decoder.out.bias[7] = 8.0
+    b = random_batch(cfg, 2, 4, 10, seed=0)
+    enc = m.encode(b)
+    _, _, st = m.decode(b["tokens_in"][:, :3], enc)
+    loss, stats = uls_loss(m, enc, b["tokens_in"], st, 3, n=4, cont_len=8)
+    assert stats["uls_rep_rate"] > 0.4 and loss.item() > 1.0
+    loss.backward()
+    assert m.decoder.out.bias.grad[7] > 0  # gradient pushes the repeated token down
+
+
+def test_student_forcing_runs():
+    cfg = tiny_cfg()
+    m = Speaker(cfg)
+    b = random_batch(cfg, 3, 4, 7, seed=4, ragged=True)
+    tc = TrainConfig(forcing="student", student_mode="argmax", uls_len=5)
+    loss, stats = speaker_loss(m, b, tc, np.random.default_rng(0))
+    loss.backward()
+    assert math.isfinite(stats["loss"]) and m.decoder.embedding.weight.grad is not None
+
+
+# ---------------------------------------------------------------------------- decoding
+@pytest.mark.parametrize("arch", ARCHS)
+def test_greedy_equals_beam_width_one_and_unk_masked(arch):
+    cfg = tiny_cfg(arch, vocab_size=30)
+    torch.manual_seed(1)
+    m = Speaker(cfg)
+    with torch.no_grad():
+        m.decoder.out.bias[UNK] = 50.0  # the model "wants" <UNK>: it must never come out
+    b = random_batch(cfg, 4, 5, 6, seed=5, ragged=True)
+    g, gs = greedy_decode(m, b, max_len=12)
+    bm, bs = beam_search(m, b, width=1, max_len=12, length_penalty=0.0)
+    assert g == bm and torch.allclose(gs, bs, atol=1e-5)
+    b5, _ = beam_search(m, b, width=5, max_len=12)
+    for seqs in (g, b5):
+        assert len(seqs) == 4
+        assert all(len(s) <= 12 and UNK not in s and PAD not in s and BOS not in s and EOS not in s for s in seqs)
+    assert m.training  # decoding restores the mode
+
+
+def _rescore(m, b, seqs, finished):
+    """Sum log p of decoded sequences under teacher forcing (same masked softmax as decoding)."""
+    out = []
+    with torch.no_grad():
+        m.eval()
+        enc = m.encode(b)
+        for i, (s, fin) in enumerate(zip(seqs, finished)):
+            tgt = s + ([EOS] if fin else [])
+            inp = torch.tensor([[BOS] + tgt[:-1]])
+            logits, _, _ = m.decode(inp, enc.index_select(torch.tensor([i])))
+            logits[..., [PAD, UNK, BOS]] = float("-inf")
+            lp = torch.log_softmax(logits[0], -1)
+            out.append(float(lp[torch.arange(len(tgt)), torch.tensor(tgt)].sum()))
+    return torch.tensor(out)
+
+
+def test_decoding_scores_match_teacher_forced_rescoring():
+    cfg = tiny_cfg(vocab_size=25)
+    torch.manual_seed(3)
+    m = Speaker(cfg)
+    with torch.no_grad():
+        m.decoder.out.bias[EOS] = 2.0  # finish within max_len
+    b = random_batch(cfg, 5, 4, 5, seed=7, ragged=True)
+    g, gs = greedy_decode(m, b, max_len=30)
+    bm, bs = beam_search(m, b, width=4, max_len=30, length_penalty=0.0)
+    fin = [len(s) < 30 for s in g]
+    assert torch.allclose(_rescore(m, b, g, fin), gs, atol=1e-4)
+    assert torch.allclose(_rescore(m, b, bm, [len(s) < 30 for s in bm]), bs, atol=1e-4)
+    assert (bs >= gs - 1e-4).sum() >= 4  # beam search usually finds at least greedy's likelihood
+
+
+@needs_data
+def test_generate_one_per_path(real):
+    ds = make_ds(real)
+    cfg = tiny_cfg(vocab_size=len(ds.vocab)).with_dims(ds.dims)
+    m = Speaker(cfg)
+    df = generate(m, ds, ds.vocab, "beam", batch_size=8, max_len=10, width=3)
+    assert list(df.columns) == ["path_id", "instr_id", "decoding", "text"]
+    assert len(df) == real["paths"]["path_id"].nunique() and (df["decoding"] == "beam3").all()

@@ -1,0 +1,154 @@
+"""Speaker training loop: quick metrics, exact resume, checkpoint checks, logs."""
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+
+from model.config import SpeakerConfig, TrainConfig
+from model.data import ArrayFeatureProvider, SpeakerDataset
+from model.train import (EpochSampler, load_checkpoint, load_speaker, lr_lambda, quick_bleu4, quick_cider,
+                         train_speaker)
+from model.vocab import Vocab
+from pipeline.errors import InputError
+
+DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+torch.set_num_threads(1)
+
+
+class Killed(Exception):
+    pass
+
+
+@pytest.fixture(scope="module")
+def data():
+    if not (DATA / "FGR2R" / "FGR2R_val_seen.json").exists():
+        pytest.skip("shared data absent")
+    from pipeline.connectivity import read_connectivity
+    from pipeline.r2r_io import read_fgr2r
+
+    paths, instr = read_fgr2r(DATA / "FGR2R" / "FGR2R_val_seen.json", "val_seen")
+    scans = sorted(paths["scan"].unique())[:2]
+    paths = paths[paths["scan"].isin(scans)].reset_index(drop=True)
+    instr = instr[instr["path_id"].isin(paths["path_id"])].reset_index(drop=True)
+    viewpoints, edges = read_connectivity(DATA / "connectivity", scans=scans)
+    keys = sorted({(s, v) for s, p in zip(paths["scan"], paths["path"]) for v in p})
+    dims = {"n_views": 36, "view": 24, "max_objects": 3, "object": 10, "sem": 12}
+    provider = ArrayFeatureProvider.random(keys, dims, seed=0)
+    vocab = Vocab.build(instr["text"], min_count=2)
+    val_paths = paths["path_id"].unique()[:4]
+    tr_i, va_i = instr[~instr["path_id"].isin(val_paths)], instr[instr["path_id"].isin(val_paths)]
+    mk = lambda i, name: SpeakerDataset(paths, i, edges, viewpoints, provider, vocab, max_len=40, name=name)  # noqa: E731
+    return {"train": mk(tr_i, "train"), "val": mk(va_i, "val_seen"), "vocab": vocab, "provider": provider,
+            "paths": paths, "instr": instr, "edges": edges, "viewpoints": viewpoints}
+
+
+MODEL = SpeakerConfig(hidden=24, enc_hidden=24, qkv=16, word_emb=16, action_emb=8)
+
+
+def tcfg(**kw):
+    args = dict(iterations=20, batch_size=4, lr=2e-3, schedule="cosine", warmup=3, val_every=10, ckpt_every=5,
+                val_max_paths=4, val_max_instructions=8, uls_len=6, decode_max_len=12, progress_bar=False,
+                log_every=1)
+    args.update(kw)
+    return TrainConfig(**args)
+
+
+# ---------------------------------------------------------------------------- metrics
+def test_quick_metrics_match_pycocoevalcap():
+    Bleu = pytest.importorskip("pycocoevalcap.bleu.bleu").Bleu
+    Cider = pytest.importorskip("pycocoevalcap.cider.cider").Cider
+    rng = np.random.default_rng(0)
+    words = "walk turn left right the door stop at into room go past".split()
+    hyps = [list(rng.choice(words, rng.integers(12, 25))) for _ in range(15)]
+    refs = [[list(rng.choice(words, rng.integers(12, 25))) for _ in range(3)] for _ in range(15)]
+    gts = {i: [" ".join(r) for r in rs] for i, rs in enumerate(refs)}
+    res = {i: [" ".join(h)] for i, h in enumerate(hyps)}
+    assert quick_bleu4(hyps, refs) == pytest.approx(Bleu(4).compute_score(gts, res, verbose=0)[0][3], rel=1e-9)
+    assert quick_cider(hyps, refs) == pytest.approx(Cider().compute_score(gts, res)[0], rel=1e-9)
+    same = [["walk", "to", "the", "door", "and", "stop"]]
+    assert quick_bleu4(same, [same]) == pytest.approx(1.0)
+
+
+def test_epoch_sampler_replays_from_state():
+    a = EpochSampler(10, seed=3)
+    first = [a.next(4) for _ in range(3)]           # crosses the epoch boundary
+    assert sorted(np.concatenate(first)[:10].tolist()) == list(range(10))
+    b = EpochSampler(10, seed=3)
+    b.next(4)
+    c = EpochSampler(10, seed=3)
+    c.load_state_dict(b.state_dict())
+    np.testing.assert_array_equal(c.next(8), np.concatenate(first[1:]))
+
+
+def test_lr_schedules():
+    f = lr_lambda(TrainConfig(iterations=100, warmup=10, schedule="linear"))
+    assert f(0) == pytest.approx(0.1) and f(9) == pytest.approx(1.0) and f(55) == pytest.approx(0.5)
+    g = lr_lambda(TrainConfig(iterations=100, schedule="cosine"))
+    assert g(0) == pytest.approx(1.0) and g(50) == pytest.approx(0.5) and g(100) == pytest.approx(0.0)
+    assert TrainConfig.paper().iterations == 100_000 and TrainConfig.paper().batch_size == 8
+
+
+# ---------------------------------------------------------------------------- training
+def test_resume_is_bitwise_identical(data, tmp_path):
+    full = train_speaker(tcfg(), MODEL, data["train"], data["val"], tmp_path / "full")
+
+    def kill_at_12(it, total, rec):
+        if it == 12:  # checkpoint at 10; iterations 11-12 are lost, as in a real kill
+            raise Killed()
+
+    with pytest.raises(Killed):
+        train_speaker(tcfg(), MODEL, data["train"], data["val"], tmp_path / "resumed", progress=kill_at_12)
+    assert load_checkpoint(tmp_path / "resumed" / "last.pt")["iteration"] == 10
+    res = train_speaker(tcfg(), MODEL, data["train"], data["val"], tmp_path / "resumed")
+    assert res.resumed_from == 10
+    a, b = full.model.state_dict(), res.model.state_dict()
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    pd.testing.assert_frame_equal(full.train_log.drop(columns="sec_per_it"), res.train_log.drop(columns="sec_per_it"))
+    # and training did something
+    assert not torch.equal(a["decoder.out.weight"], train_speaker(
+        tcfg(iterations=0), MODEL, data["train"], None, tmp_path / "zero").model.state_dict()["decoder.out.weight"])
+
+
+def test_outputs_logs_and_best_checkpoint(data, tmp_path):
+    r = train_speaker(tcfg(iterations=12, val_every=6, best_metric="loss"), MODEL, data["train"],
+                      {"val_seen": data["val"]}, tmp_path)
+    log = r.train_log
+    assert {"iteration", "loss", "lm", "tal", "uls", "lr", "val_seen_loss", "val_seen_bleu4",
+            "val_seen_cider"} <= set(log.columns)
+    assert log["iteration"].tolist() == list(range(1, 13))
+    assert log["val_seen_loss"].notna().sum() == 2 and r.best_metric == "val_seen_loss"
+    assert r.best_value == log["val_seen_loss"].min()
+    assert r.learning_curve.stat().st_size > 1000 and r.learning_curve.read_bytes()[:4] == b"\x89PNG"
+    model, vocab, cfg = load_speaker(r.best_checkpoint)
+    assert vocab == data["vocab"] and cfg == r.model_cfg and not model.training
+    assert load_checkpoint(r.best_checkpoint)["iteration"] == r.best_iteration
+    assert not list(tmp_path.glob(".*tmp"))  # atomic writes leave no temp files
+    # a finished run called again does nothing and returns the same log
+    again = train_speaker(tcfg(iterations=12, val_every=6, best_metric="loss"), MODEL, data["train"],
+                          {"val_seen": data["val"]}, tmp_path)
+    assert again.resumed_from == 12
+    pd.testing.assert_frame_equal(again.train_log, log)
+
+
+def test_resume_rejects_other_vocab_or_config(data, tmp_path):
+    train_speaker(tcfg(iterations=5), MODEL, data["train"], None, tmp_path)
+    with pytest.raises(InputError, match=r"model_config\.hidden"):
+        train_speaker(tcfg(iterations=5), MODEL.replace(hidden=32), data["train"], None, tmp_path)
+    with pytest.raises(InputError, match=r"train_config\.lr"):
+        train_speaker(tcfg(iterations=5, lr=1e-3), MODEL, data["train"], None, tmp_path)
+    other_vocab = Vocab(data["vocab"].words[::-1])
+    ds = SpeakerDataset(data["paths"], data["train"].items[["split", "instr_id", "path_id"]].merge(data["instr"]),
+                        data["edges"], data["viewpoints"], data["provider"], other_vocab, max_len=40)
+    with pytest.raises(InputError, match="vocab"):
+        train_speaker(tcfg(iterations=5), MODEL, ds, None, tmp_path)
+    with pytest.raises(InputError, match="vocab"):
+        load_speaker(tmp_path / "last.pt", vocab=other_vocab)
+    # a longer run with the same settings is allowed (iterations is resume-safe)
+    assert train_speaker(tcfg(iterations=7), MODEL, data["train"], None, tmp_path).resumed_from == 5
+
+
+def test_student_forcing_training_runs(data, tmp_path):
+    r = train_speaker(tcfg(iterations=3, forcing="student", use_uls=False), MODEL, data["train"], None, tmp_path)
+    assert np.isfinite(r.train_log["loss"]).all() and "uls" not in r.train_log
