@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import sys
 import time
 from pathlib import Path
@@ -23,6 +24,13 @@ from pipeline.actions import parse_actions  # noqa: E402
 from pipeline.nlp import load_nlp  # noqa: E402
 
 DATA = ROOT.parent / "shared" / "data"
+
+
+def _cpu() -> float:
+    """User+system CPU seconds of this process and its finished children (spaCy workers)."""
+    me, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(
+        resource.RUSAGE_CHILDREN)
+    return me.ru_utime + me.ru_stime + kids.ru_utime + kids.ru_stime
 
 
 def main() -> None:
@@ -45,13 +53,17 @@ def main() -> None:
     parse_actions(df.head(64), nlp)  # warm-up: first-call allocations, not throughput
     load0 = os.getloadavg()[0]
     t0 = time.perf_counter()
+    c0 = _cpu()
     out = parse_actions(df, nlp, batch_size=args.batch_size, n_process=args.n_process)
     dt = time.perf_counter() - t0
+    cpu = _cpu() - c0
     load1 = os.getloadavg()[0]
     print(f"file: {src.relative_to(ROOT.parent)}  instructions: {len(df)}  model: {args.model}")
     print(f"n_process={args.n_process} batch_size={args.batch_size}  "
           f"load average before/after: {load0:.2f}/{load1:.2f} on {os.cpu_count()} cores")
-    print(f"parse_actions: {dt:.1f} s  ->  {len(df) / dt:.0f} instructions/s")
+    print(f"parse_actions: {dt:.1f} s  ->  {len(df) / dt:.0f} instructions/s wall; "
+          f"{cpu:.1f} CPU-s (this process + workers) -> {len(df) / cpu:.0f} instructions per "
+          f"CPU-second (what one free core would do; the load above is other jobs' share)")
     print(f"phrases: {len(out)} ({len(out) / len(df):.2f} per instruction); kinds: "
           + ", ".join(f"{k}={v}" for k, v in out['kind'].value_counts().items()))
     print(f"skipped: {out.attrs['skipped']}")

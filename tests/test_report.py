@@ -283,3 +283,10 @@ def test_r4r_rows_and_ablation_by_model_name(tmp_path):
     assert a7 and "model m7" in a7[0][5] and a7[0][7] == "40.0"
     with pytest.raises(InputError, match="ablation_models"):
         build_report(full_inputs(tmp_path, ablation=abl, ablation_models={"m7": "#7"}), tmp_path / "o2")
+
+
+def test_example_without_graph_says_why(tmp_path):
+    md, html = build_report(full_inputs(tmp_path, viewpoints=None, train_logs=None), tmp_path / "out")
+    assert "map missing: no viewpoints table was given, so trajectories cannot be drawn" in md.read_text()
+    assert "data:image/png" not in html.read_text()
+    assert "go straight and stop at the lamp" in md.read_text()

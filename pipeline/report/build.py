@@ -292,7 +292,8 @@ def _section_scores(doc: Document, inputs: ReportInputs, table: int, inp: _Input
     groups = [("", 2)] + [(name, len(metrics)) for name in split_names]
     src = f"this run: {inp.source or 'none'}; published: {pub.PAPER} Table {table}"
     doc.table(Table(["Method", "Provenance"] + list(metrics) * len(splits), rows, caption=title, source=src,
-                    groups=groups, row_kinds=kinds, notes=[SCALE_NOTE, _comparison_note(inputs, table)] + notes.lines()))
+                    groups=groups, row_kinds=kinds,
+                    notes=[SCALE_NOTE, _comparison_note(inputs, table)] + notes.lines()))
 
 
 def _ablation_id(df: pd.DataFrame, mapping: Mapping[str, str] | None) -> pd.Series:
@@ -603,6 +604,8 @@ def _section_all_scores(doc: Document, inputs: ReportInputs):
     doc.h(1, "Appendix: every score row")
     for name in ("scores", "r4r_scores", "ablation"):
         inp = _load(inputs, name)
+        if name == "r4r_scores" and inp.value is None and _r4r_from_scores(inputs)[0].value is not None:
+            continue  # its rows are the scores table's r4r_* splits, listed above
         if inp.value is None:
             doc.missing(f"Appendix: {name}", inp.reason)
             continue
@@ -630,6 +633,10 @@ def _inputs_overview(doc: Document, inputs: ReportInputs):
     for name in ("scores", "r4r_scores", "ablation", "referral", "detection", "lifting", "alignment",
                  "path_mixing", "r4r_counts", "augmentation", "viewpoints", "edges", "rooms"):
         inp = _load(inputs, name)
+        if name == "r4r_scores" and inp.value is None and inputs.r4r_scores is None:
+            r4r, _ = _r4r_from_scores(inputs)
+            if r4r.value is not None:
+                inp = _Input(r4r.value, f"{r4r.source} (its r4r_* splits)", None)
         rows.append([name, "present" if inp.value is not None else "missing",
                      inp.source if inp.value is not None else inp.reason])
     for name in ("train_logs", "arl_logs"):
@@ -640,6 +647,18 @@ def _inputs_overview(doc: Document, inputs: ReportInputs):
                  inputs.sources.get("examples", "in-memory examples") if inputs.examples else
                  inputs.reasons.get("examples") or DEFAULT_REASONS["examples"]])
     doc.table(Table(["Input", "Status", "Source, or why missing"], rows, caption="Inputs of this report"))
+
+
+def _r4r_from_scores(inputs: ReportInputs) -> tuple[_Input, tuple[str, ...]]:
+    """R4R rows: ``r4r_scores`` with the ``splits`` names, else ``scores`` rows of splits "r4r_<split>"."""
+    r4r = _load(inputs, "r4r_scores")
+    if r4r.value is None and inputs.r4r_scores is None:
+        base = _load(inputs, "scores")
+        if base.value is not None:
+            prefixed = tuple(f"r4r_{s}" for s in inputs.splits)
+            if scores_table(base.value, base.source)["split"].isin(prefixed).any():
+                return base, prefixed
+    return r4r, tuple(inputs.splits)
 
 
 def _atomic_write(path: Path, data: bytes):
@@ -659,15 +678,7 @@ def build_document(inputs: ReportInputs) -> Document:
     s1, s2 = inputs.splits
     _section_scores(doc, inputs, 1, _load(inputs, "scores"), inputs.splits,
                     f"Table 1 layout: {inputs.dataset} {s1} / {s2}", [s1, s2])
-    r4r = _load(inputs, "r4r_scores")
-    splits = inputs.splits
-    if r4r.value is None and inputs.r4r_scores is None:
-        base = _load(inputs, "scores")
-        if base.value is not None:
-            sc = scores_table(base.value, base.source)
-            prefixed = tuple(f"r4r_{s}" for s in inputs.splits)
-            if sc["split"].isin(prefixed).any():
-                r4r, splits = base, prefixed
+    r4r, splits = _r4r_from_scores(inputs)
     _section_scores(doc, inputs, 2, r4r, splits, f"Table 2 layout: R4R from {inputs.dataset} {s1} / {s2}",
                     [f"R4R {s1}", f"R4R {s2}"])
     _section_ablation(doc, inputs)
