@@ -72,41 +72,50 @@ def eval_mode(model: torch.nn.Module):
         model.train(was)
 
 
-def uls_loss(model: Speaker, enc: Encoded, tokens_in: torch.Tensor, state_k, k: int, n: int = 4,
-             cont_len: int = 32) -> tuple[torch.Tensor, dict]:
-    """Sequence-level unlikelihood from the decoder state after [<BOS>, w_1..w_{k-1}].
-
-    ``state_k``: decoder (h, c) after those k inputs (with grad, from the LM pass);
-    ``tokens_in[:, k]`` is w_k, the last prefix word.
-    """
+@torch.no_grad()
+def greedy_continuation(model: Speaker, enc: Encoded, first: torch.Tensor, state, length: int) -> torch.Tensor:
+    """Greedy tokens (B, length) after feeding ``first`` (B,) from ``state``, eval mode, no grad."""
     cfg = model.cfg
-    B = tokens_in.shape[0]
     banned = torch.tensor([cfg.pad_id, cfg.unk_id, cfg.bos_id])
-    with torch.no_grad(), eval_mode(model):
-        tok, st = tokens_in[:, k], (state_k[0].detach(), state_k[1].detach())
-        encd = enc.detach()
-        cont = []
-        for _ in range(cont_len):
+    with eval_mode(model):
+        tok, st, encd = first, (state[0].detach(), state[1].detach()), enc.detach()
+        out = []
+        for _ in range(length):
             logits, _, st = model.step(tok, encd, st)
             tok = logits.index_fill(-1, banned, NEG_INF).argmax(-1)
-            cont.append(tok)
-        cont = torch.stack(cont, 1)                                          # (B, N)
-    # Valid continuation: up to and including the first <EOS>.
-    is_eos = cont == cfg.eos_id
-    after_eos = (is_eos.cumsum(1) - is_eos.long()) > 0
-    cont_valid = ~after_eos
-    # p(c_i) with grad: feed [w_k, c_1..c_{N-1}] from the prefix state.
-    inp = torch.cat([tokens_in[:, k:k + 1], cont[:, :-1]], 1)
-    logits, _, _ = model.decode(inp, enc, state_k)
-    logp = torch.log_softmax(logits, -1).gather(-1, cont.unsqueeze(-1)).squeeze(-1)   # (B, N)
-    prefix = tokens_in[:, 1:k + 1]                                                   # w_1..w_k
+            out.append(tok)
+    return torch.stack(out, 1)
+
+
+def unlikelihood(logits: torch.Tensor, cont: torch.Tensor, prefix: torch.Tensor, n: int = 4,
+                 eos_id: int = EOS) -> tuple[torch.Tensor, dict]:
+    """L_ULS from the logits (B,N,V) that predict the continuation ``cont`` (B,N) after the
+    ground-truth ``prefix`` words (B,k)."""
+    B, k = prefix.shape
+    is_eos = cont == eos_id
+    cont_valid = (is_eos.cumsum(1) - is_eos.long()) == 0      # up to and including the first <EOS>
+    logp = torch.log_softmax(logits, -1).gather(-1, cont.unsqueeze(-1)).squeeze(-1)
     seq = torch.cat([prefix, cont], 1)
     valid = torch.cat([torch.ones_like(prefix, dtype=torch.bool), cont_valid], 1)
     cand = repeated_ngram_mask(seq, valid, n)[:, k:] & cont_valid & ~is_eos
     one_minus = (1.0 - logp.exp()).clamp(min=1e-5)
     n_tok = cont_valid.sum().clamp(min=1)
     loss = -(torch.log(one_minus) * cand).sum() / n_tok
-    return loss, {"uls_candidates": float(cand.sum()) / B, "uls_rep_rate": float(cand.sum() / n_tok)}
+    n_cand = int(cand.sum())
+    return loss, {"uls_candidates": n_cand / B, "uls_rep_rate": n_cand / int(n_tok)}
+
+
+def uls_loss(model: Speaker, enc: Encoded, tokens_in: torch.Tensor, state_k, k: int, n: int = 4,
+             cont_len: int = 32) -> tuple[torch.Tensor, dict]:
+    """Sequence-level unlikelihood from the decoder state after [<BOS>, w_1..w_{k-1}].
+
+    ``state_k``: decoder (h, c) after those k inputs (with grad); ``tokens_in[:, k]`` is w_k,
+    the last prefix word.
+    """
+    cont = greedy_continuation(model, enc, tokens_in[:, k], state_k, cont_len)
+    inp = torch.cat([tokens_in[:, k:k + 1], cont[:, :-1]], 1)       # [w_k, c_1..c_{N-1}] -> c_1..c_N
+    logits, _, _ = model.decode(inp, enc, state_k)
+    return unlikelihood(logits, cont, tokens_in[:, 1:k + 1], n, model.cfg.eos_id)
 
 
 def speaker_loss(model: Speaker, batch: dict, cfg: TrainConfig, rng: np.random.Generator | None = None,
@@ -121,18 +130,20 @@ def speaker_loss(model: Speaker, batch: dict, cfg: TrainConfig, rng: np.random.G
         hi = int(min(cfg.uls_prefix_max, int(n_words.min())))
         if hi >= 1:
             k = int((rng if rng is not None else np.random.default_rng(iteration)).integers(1, hi + 1))
-    state_k = None
+    state_k, uls = None, None
     if cfg.forcing == "teacher":
         if k is None:
             logits, attn, _ = model.decode(tokens_in, enc)
-        else:  # two segments so the state after the prefix is at hand for ULS (same result)
+        else:  # two segments: the state after the prefix seeds ULS (same result as one pass)
             l1, a1, state_k = model.decode(tokens_in[:, :k], enc)
             l2, a2, _ = model.decode(tokens_in[:, k:], enc, state_k)
             logits, attn = torch.cat([l1, l2], 1), torch.cat([a1, a2], 1)
+            uls = uls_loss(model, enc, tokens_in, state_k, k, cfg.uls_ngram, cfg.uls_len)
     else:
         logits, attn = model.forward_student(batch, cfg.student_mode, generator=generator, enc=enc)
         if k is not None:
             _, _, state_k = model.decode(tokens_in[:, :k], enc)
+            uls = uls_loss(model, enc, tokens_in, state_k, k, cfg.uls_ngram, cfg.uls_len)
     stats: dict[str, float] = {}
     l_lm = lm_loss(logits, targets, model.cfg.pad_id)
     total = cfg.lambda_lm * l_lm
@@ -141,8 +152,8 @@ def speaker_loss(model: Speaker, batch: dict, cfg: TrainConfig, rng: np.random.G
         l_tal = tal_loss(attn, batch["tal"], batch["tal_mask"], batch["step_mask"])
         total = total + cfg.lambda_tal * l_tal
         stats["tal"] = l_tal.item()
-    if k is not None:
-        l_uls, s = uls_loss(model, enc, tokens_in, state_k, k, cfg.uls_ngram, cfg.uls_len)
+    if uls is not None:
+        l_uls, s = uls
         total = total + cfg.lambda_uls * l_uls
         stats["uls"] = l_uls.item()
         stats.update(s)

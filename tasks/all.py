@@ -8,9 +8,12 @@ class All(luigi.WrapperTask):
     """Every stage that exists, for the configured [dataset]."""
 
     def requires(self):
+        from tasks.derive import DeriveR4R, MixPaths
         from tasks.import_dataset import ImportDataset
+        from tasks.language import ParseActions
+        from tasks.perception import ViewFeatures
 
-        reqs = [ImportDataset()]
+        reqs = [ImportDataset(), ViewFeatures(), ParseActions(), MixPaths(), DeriveR4R()]
         if dataset().name == "synthetic":
             from tasks.world import RenderViews
 

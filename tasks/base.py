@@ -289,6 +289,10 @@ class Stage(luigi.Task):
 
     _last_progress = 0.0
 
+    def progress_fraction(self, msg: str, frac: float) -> None:
+        """Progress callback in the ``(message, fraction)`` style some library functions use."""
+        self.progress(int(round(1000 * frac)), 1000, msg)
+
     def progress(self, done: int, total: int, what: str = "") -> None:
         """Report progress to Luigi (status message + percentage), throttled to ~2/s."""
         now = time.time()

@@ -42,7 +42,7 @@ class MixPaths(Stage):
         P, I, stats = path_mixing.mix_paths(
             paths, ins, vps, edges, self.n_pairs, self.seed, split="pm", id_offset=self.id_offset,
             min_length=self.min_length, max_length=self.max_length, max_step=self.max_step,
-            max_turn_deg=self.max_turn_deg, progress=lambda done, total: self.progress(done, total, "pairs"))
+            max_turn_deg=self.max_turn_deg, progress=self.progress_fraction)
         out.write_parquet("paths.parquet", P, schema=path_mixing.ARROW_SCHEMAS.get("paths"))
         out.write_parquet("instructions.parquet", I, schema=path_mixing.ARROW_SCHEMAS.get("instructions"))
         path_mixing.write_r2r_json(P, I, out.path("R2R_pm.json"))

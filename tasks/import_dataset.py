@@ -46,6 +46,6 @@ class ImportDataset(Stage):
         rooms = src / "ground_truth" / "viewpoint_rooms.parquet" if dataset().name == "synthetic" else None
         tables = dataset_io.import_dataset(
             src, self.split_list(), rooms=rooms, check_hops=self.check_hops,
-            progress=lambda msg, frac: self.progress(int(1000 * frac), 1000, msg))
+            progress=self.progress_fraction)
         for name, df in tables.items():
             out.write_parquet(f"{name}.parquet", df, schema=dataset_io.ARROW_SCHEMAS.get(name))

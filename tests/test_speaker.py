@@ -355,3 +355,4 @@ def test_generate_one_per_path(real):
     df = generate(m, ds, ds.vocab, "beam", batch_size=8, max_len=10, width=3)
     assert list(df.columns) == ["path_id", "instr_id", "decoding", "text"]
     assert len(df) == real["paths"]["path_id"].nunique() and (df["decoding"] == "beam3").all()
+
