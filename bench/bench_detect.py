@@ -96,7 +96,7 @@ def bench_speed(train_h5, cls_map, vocab, threads: int):
 def run_detector_on(model, h5s, vocab, n_viewpoints: int, top_k: int, thr: float):
     import h5py
 
-    frames, n_views, n_empty, secs = [], 0, 0, 0.0
+    frames, keys, n_views, n_empty, secs = [], [], 0, 0, 0.0
     for p in h5s:
         with h5py.File(p, "r") as f:
             scan = str(f.attrs["scan"])
@@ -108,10 +108,16 @@ def run_detector_on(model, h5s, vocab, n_viewpoints: int, top_k: int, thr: float
             t.insert(0, "viewpoint", vp)
             t.insert(0, "scan", scan)
             frames.append(t)
+            keys.append((scan, vp))
             n_views += r.stats["n_views"]
             n_empty += r.stats["n_empty_views"]
             secs += r.stats["seconds"]
-    return pd.concat(frames, ignore_index=True), {"n_views": n_views, "n_empty_views": n_empty, "seconds": secs}
+    stats = {"n_views": n_views, "n_empty_views": n_empty, "seconds": secs, "keys": set(keys)}
+    return pd.concat(frames, ignore_index=True), stats
+
+
+def _restrict(gt, keys):
+    return gt[[k in keys for k in zip(gt["scan"], gt["viewpoint"])]]
 
 
 def report(name, dets, gt, vocab):
@@ -131,7 +137,10 @@ def bench_quality(houses, h5s, vocab, cls_map, args):
     print(f"\n== quality: train {len(samples)} views ({n_boxes} boxes) of {len(h5s['train'])} train houses "
           f"[loaded in {time.perf_counter() - t0:.0f} s], vocab {args.vocab} ({len(vocab)} classes incl. background) ==")
     cfg = TrainConfig(iterations=10 ** 6, time_budget_s=args.budget, batch_size=args.batch_size, lr=args.lr,
-                      optimizer=args.optimizer, warmup_iters=20, num_threads=args.threads)
+                      optimizer=args.optimizer, warmup_iters=20, num_threads=args.threads, min_size=args.min_size,
+                      max_size=args.min_size * 4 // 3, anchor_scale=args.anchor_scale,
+                      model_kwargs=dict(box_batch_size_per_image=args.box_batch))
+    print(f"config: {cfg}")
     st = train_detector(samples, vocab, cfg, seed=0)
     L = np.asarray(st["losses"])
     marks = np.linspace(0, len(L) - 1, 6).astype(int) if len(L) else []
@@ -145,8 +154,7 @@ def bench_quality(houses, h5s, vocab, cls_map, args):
     gt_val = gt_from_renders(h5s["val_unseen"], cls_map, min_pixels=args.min_pixels)
     for top_k, thr in ((6, 0.2), (20, 0.05)):
         dets, s = run_detector_on(model, h5s["val_unseen"], vocab, args.val_viewpoints, top_k, thr)
-        keys = set(map(tuple, dets[["scan", "viewpoint"]].drop_duplicates().to_numpy()))
-        gt = gt_val[[k in keys for k in zip(gt_val["scan"], gt_val["viewpoint"])]]
+        gt = _restrict(gt_val, s["keys"])
         print(f"\nval_unseen, top_k={top_k}, score>{thr}: {s['n_views']} views ({s['n_empty_views']} without a "
               f"detection), {s['n_views'] / s['seconds']:.2f} views/s")
         r = report("IoU 0.5", dets, gt, vocab)
@@ -155,9 +163,7 @@ def bench_quality(houses, h5s, vocab, cls_map, args):
             print(pc.to_string(index=False, float_format=lambda x: f"{x:.2f}"))
     # the same on a few train viewpoints: is the model under-fitting (both poor) or not generalising?
     dets, s = run_detector_on(model, h5s["train"][:1], vocab, 4, 6, 0.2)
-    keys = set(map(tuple, dets[["scan", "viewpoint"]].drop_duplicates().to_numpy()))
-    gt_tr = gt_from_renders(h5s["train"][:1], cls_map, min_pixels=args.min_pixels)
-    gt_tr = gt_tr[[k in keys for k in zip(gt_tr["scan"], gt_tr["viewpoint"])]]
+    gt_tr = _restrict(gt_from_renders(h5s["train"][:1], cls_map, min_pixels=args.min_pixels), s["keys"])
     print(f"\ntrain (seen) views, top_k=6, score>0.2: {s['n_views']} views")
     report("IoU 0.5", dets, gt_tr, vocab)
 
@@ -175,6 +181,9 @@ def main():
     ap.add_argument("--lr", type=float, default=0.02)
     ap.add_argument("--batch-size", type=int, default=4)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--min-size", type=int, default=240, help="model input height (renders are 120 px high)")
+    ap.add_argument("--anchor-scale", type=float, default=0.5)
+    ap.add_argument("--box-batch", type=int, default=128, help="sampled ROIs per image in training")
     ap.add_argument("--skip-speed", action="store_true")
     ap.add_argument("--skip-quality", action="store_true")
     args = ap.parse_args()

@@ -12,7 +12,9 @@ gives the two alternating updates implemented here:
   default). R is the sigmoid score of :mod:`model.reward`, which bounds it and so keeps the
   reward from running off (the role of AREL's regularisation). Options: ``"hinge"``
   ``mean relu(margin - R(human) + R(sampled))`` per path, ``"bce"`` (GAN-style logistic
-  loss), an L2 penalty on the logits (``reward_logit_l2``), and mismatched negatives (a
+  loss), an L2 penalty on the logits (``reward_logit_l2``, default 0.01: without it the
+  logits run to the saturated ends of the sigmoid, some held-out human instructions score
+  near 0 and the policy's reward loses its spread), and mismatched negatives (a
   human instruction paired with another path of the batch, ``mismatch_weight``) which
   force the model to use the trajectory.
 * **Policy step** (beta): REINFORCE on *free-running* samples (multinomial sampling from the
@@ -115,7 +117,7 @@ class ARLConfig:
     # --- reward objective ---
     reward_loss: str = "boltzmann"    # "boltzmann" | "hinge" | "bce"
     reward_margin: float = 0.5        # hinge only
-    reward_logit_l2: float = 0.0
+    reward_logit_l2: float = 0.01     # L2 on the reward logits: keeps the sigmoid off saturation
     mismatch_weight: float = 0.0
     seed: int = 0
     # --- validation / checkpoints / logs ---
@@ -222,10 +224,10 @@ def sample_instructions(model: Speaker, enc: Encoded, max_len: int, temperature:
     Stops early once every row has produced <EOS>.
     """
     cfg = model.cfg
-    B = enc.ctx.shape[0]
-    banned = torch.tensor([cfg.pad_id, cfg.unk_id, cfg.bos_id])
-    tok = torch.full((B,), cfg.bos_id, dtype=torch.long)
-    state, alive = enc.state, torch.ones(B, dtype=torch.bool)
+    B, dev = enc.ctx.shape[0], enc.ctx.device
+    banned = torch.tensor([cfg.pad_id, cfg.unk_id, cfg.bos_id], device=dev)
+    tok = torch.full((B,), cfg.bos_id, dtype=torch.long, device=dev)
+    state, alive = enc.state, torch.ones(B, dtype=torch.bool, device=dev)
     toks, lps, hs, ents, valid = [], [], [], [], []
     for _ in range(max_len):
         logits, _, state = model.step(tok, enc, state)
@@ -291,7 +293,7 @@ def policy_step(model: Speaker, value_head: ValueHead, batch: dict, reward_fn: R
     """The policy objective of one batch -> (loss to minimise, stats). No optimiser step."""
     enc = model.encode(batch)
     B = enc.ctx.shape[0]
-    idx = torch.arange(B).repeat_interleave(cfg.n_samples)
+    idx = torch.arange(B, device=enc.ctx.device).repeat_interleave(cfg.n_samples)
     encs = enc if cfg.n_samples == 1 else enc.index_select(idx)
     s = sample_instructions(model, encs, cfg.sample_max_len, cfg.temperature, need_entropy=cfg.entropy_weight > 0)
     words, lengths = words_of_samples(s.tokens, s.valid, model.cfg.pad_id, model.cfg.eos_id)
@@ -351,8 +353,8 @@ def reward_step(model: Speaker, reward_model: RewardModel, batch: dict, cfg: ARL
     pad, eos = model.cfg.pad_id, model.cfg.eos_id
     with torch.no_grad():
         enc = model.encode(batch)
-        B = enc.ctx.shape[0]
-        idx = torch.arange(B).repeat_interleave(cfg.n_samples)
+        B, dev = enc.ctx.shape[0], enc.ctx.device
+        idx = torch.arange(B, device=dev).repeat_interleave(cfg.n_samples)
         s = sample_instructions(model, enc if cfg.n_samples == 1 else enc.index_select(idx), cfg.sample_max_len,
                                 cfg.temperature)
     ws, ls = words_of_samples(s.tokens, s.valid, pad, eos)
@@ -362,9 +364,9 @@ def reward_step(model: Speaker, reward_model: RewardModel, batch: dict, cfg: ARL
     z_s = reward_model.logits(ws, ls, vis[idx])
     z_m = None
     if cfg.mismatch_weight > 0 and B > 1:
-        other = torch.roll(torch.arange(B), 1)
+        other = torch.roll(torch.arange(B, device=dev), 1)
         pid = list(batch["path_id"])
-        keep = torch.tensor([pid[i] != pid[int(j)] for i, j in enumerate(other)])
+        keep = torch.tensor([pid[i] != pid[int(j)] for i, j in enumerate(other.tolist())], device=dev)
         if bool(keep.any()):
             z_m = reward_model.logits(wh[keep], lh[keep], vis[other][keep])
     loss = reward_model_loss(z_h, z_s, reward_model, cfg, z_m)
@@ -569,6 +571,11 @@ def train_arl(cfg: ARLConfig, speaker_checkpoint: str | Path, train_ds: SpeakerD
     reward_human,reward_greedy}``), ``best_metric``, ``best_value``, ``best_iteration``,
     ``last_checkpoint``, ``best_checkpoint``, ``speaker_checkpoint`` (speaker format),
     ``log_path``, ``plot``, ``resumed_from``, ``glove_hits``.
+
+    Log rows: one per ``log_every`` iterations and at every validation; iteration 0 (phase
+    "init") holds the validation of the initial speaker when ``val_at_start``. In policy
+    rows the rewards come from the reward model in eval mode (what the policy is paid); in
+    reward rows from the model being trained (train mode, dropout on).
     """
     from tqdm.auto import tqdm
 

@@ -8,16 +8,25 @@ checkpoint and compared on resume.
 Profiles:
 
 * ``SpeakerConfig()``            - small CPU default (trains in minutes on 2 cores);
-* ``SpeakerConfig.paper()``      - the paper's SAS (hidden 512, BiLSTM/QKV 768, GloVe-300
-  word embeddings, 2176-d view features, K = 6 objects per view): ~14.3M parameters;
+* ``SpeakerConfig.paper()``      - the paper's SAS: 14.36M parameters (paper: 14.3M);
 * ``SpeakerConfig.paper("speaker_follower" | "envdrop")`` - the baselines at the sizes
   of their papers (hidden 512);
 * ``TrainConfig.paper()``        - AdamW, lr 5e-4, batch 8, 100k iterations, 2:1:1 losses.
+
+How the paper's sizes are read. Hidden 512: LSTM_v, f_cs, the gates and the decoder LSTM.
+QKV 768: every scaled-dot attention (D_k = 768 in the scaling). GloVe 300 word embeddings,
+2176-d views (ResNet 2048 + 128 angle), K = 6 objects of 2048 + 4, 3 x 300 semantics.
+"The two-layer BiLSTM" is read as the encoder's two BiLSTMs, BiLSTM_A then BiLSTM_VA,
+one layer each, 512 outputs (2 x 256) so that the decoder starts from BiLSTM_VA's final
+state as is. Reading "BiLSTM 768" as BiLSTM outputs of 768 gives 17.4M parameters (one
+layer each) to 20.9M (BiLSTM_A two layers), far from the paper's 14.3M, so 768 is used for
+the attention sizes only. Every size is a field: ``SpeakerConfig.paper(enc_hidden=768,
+enc_layers=2)`` builds the other reading.
 """
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 ARCHS = ("sas", "speaker_follower", "envdrop")
@@ -60,7 +69,7 @@ class SpeakerConfig:
     word_emb: int = 32
     hidden: int = 64                  # LSTM_v, f_cs, gates, decoder LSTM
     enc_hidden: int = 64              # BiLSTM output (both directions together)
-    enc_layers: int = 2               # layers of BiLSTM_A ("two-layer BiLSTM")
+    enc_layers: int = 2               # layers of BiLSTM_A
     va_layers: int = 1                # layers of BiLSTM_VA
     qkv: int = 64                     # query/key/value size of the scaled-dot attentions
     # --- SAS switches ---

@@ -125,7 +125,9 @@ class SpeakerDataset(torch.utils.data.Dataset):
         self.dims = dict(provider.dims)
         self._shapes = feature_shapes(self.dims)
 
-        paths = paths_df.drop_duplicates(["split", "path_id"]).reset_index(drop=True)
+        # Only the paths that have instructions: a full paths table (all splits) is fine.
+        used = instructions_df[["split", "path_id"]].drop_duplicates()
+        paths = paths_df.drop_duplicates(["split", "path_id"]).merge(used, on=["split", "path_id"])
         self._paths = paths
         self._scan = paths["scan"].to_numpy(dtype=object)
         self._vps = [list(p) for p in paths["path"]]
@@ -277,7 +279,9 @@ class SpeakerDataset(torch.utils.data.Dataset):
             a = np.asarray(feats[k])
             if a.shape != self._shapes[k]:
                 raise InputError(where, f"{scan}_{vp}", k, f"shape {self._shapes[k]}", a.shape)
-            if not k.endswith("mask") and not np.isfinite(a).all():
+            if k.endswith("mask"):
+                a = a.astype(bool, copy=False)
+            elif not np.isfinite(a).all():
                 raise InputError(where, f"{scan}_{vp}", k, "finite values (no NaN/inf)",
                                  f"{int((~np.isfinite(a)).sum())} non-finite values")
             out[k] = a
@@ -308,7 +312,7 @@ def collate(items: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for k in ("actions",) + FEATURE_KEYS:
         first = np.asarray(items[0][k])
-        buf = np.zeros((B, T) + first.shape[1:], dtype=bool if first.dtype == bool else np.float32)
+        buf = np.zeros((B, T) + first.shape[1:], dtype=bool if k.endswith("mask") else np.float32)
         for b, it in enumerate(items):
             buf[b, : n_steps[b]] = it[k]
         out[k] = torch.from_numpy(buf)

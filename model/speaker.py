@@ -6,14 +6,14 @@ K objects per view, L tokens. A batch is the dict of ``model.data.collate``.
 SAS (``arch="sas"``)::
 
     a_t    = tanh(W_e E_a)                                  action embedding
-    h^a    = BiLSTM_A(a)                                    (B,T,E) two layers
+    h^a    = BiLSTM_A(a)                                    (B,T,E)
     f_cs   = W [f_c ; E_sm ; E_so] (+ W_r e_room)           per view, E_so = pooled objects
     alpha  = softmax(Q(h^a_t) K(f_cs)^T / sqrt(d))          over the 36 views of step t
     c_t    = sum_i alpha_i (f_p f_cs)_i                     f_p: 36x36 view-patch affinity
     g_t    = tanh(W_g [c_t ; h^a_t]);  h^v = LSTM_v(g)      (B,T,H)
     alpha_w= softmax(Q_a(h^a) K_v(h^v)^T / sqrt(d))         over steps (B,T,T)
     c_w    = alpha_w h^v;  h~ = tanh(W [c_w ; h^v]);  h^va = BiLSTM_VA(h~)   (B,T,E)
-    decoder: h^X = LSTM_X(emb(w_<t)) from the encoder's final state; scaled-dot
+    decoder: h^X = LSTM_X(emb(w_<t)) from BiLSTM_VA's final state; scaled-dot
              attention A_D = softmax(Q_X(h^X) h^va^T / sqrt(d)) over steps, values
              F_v(h^va); logits = W_o tanh(W_c [ctx ; h^X]).
 
@@ -54,7 +54,6 @@ from dataclasses import dataclass
 
 import torch
 import torch.nn as nn
-import torch.nn.functional as F
 
 from .config import SpeakerConfig
 
@@ -120,7 +119,7 @@ def run_lstm(lstm: nn.LSTM, x: torch.Tensor, lengths: torch.Tensor, state=None):
     """Run an LSTM over padded (B,T,D) with per-item lengths; returns (out (B,T,H), (h_n, c_n))."""
     T = x.shape[1]
     lengths = lengths.to("cpu")
-    if bool((lengths == T).all()):  # no padding: skip packing (and keep h_n exact)
+    if bool((lengths == T).all()):  # no padding: skip packing
         return lstm(x, state)
     packed = nn.utils.rnn.pack_padded_sequence(x, lengths, batch_first=True, enforce_sorted=False)
     out, (h, c) = lstm(packed, state)
@@ -137,8 +136,8 @@ def pool_objects(objects: torch.Tensor, mask: torch.Tensor, how: str) -> torch.T
     """(B,T,V,K,D) objects with (B,T,V,K) mask -> (B,T,V,D) masked mean or max (zeros if none)."""
     if how == "mean":
         m = mask.to(objects.dtype)
-        s = torch.matmul(m.unsqueeze(-2), objects).squeeze(-2)
-        return s / m.sum(-1, keepdim=True).clamp(min=1.0)
+        w = m / m.sum(-1, keepdim=True).clamp(min=1.0)  # normalise the K weights, not the D outputs
+        return torch.matmul(w.unsqueeze(-2), objects).squeeze(-2)
     x = objects.masked_fill(~mask.unsqueeze(-1), NEG_INF).amax(-2)
     return torch.where(mask.any(-1, keepdim=True), x, torch.zeros((), dtype=x.dtype))
 
@@ -215,8 +214,8 @@ class PanoramicRoomObjectAttention(nn.Module):
         cfg, tr = self.cfg, self.training
         x = b["views"]
         parts = [(x, self.w_view, channel_dropout_mask(x, cfg.feat_dropout, cfg.angle_dim, tr))]
-        if self.w_sem is not None:
-            parts.append((b["view_sem"], self.w_sem, None))
+        if self.w_sem is not None:  # the mask, not the provider's zeros, decides what is absent
+            parts.append((b["view_sem"] * b["view_sem_mask"].unsqueeze(-1).to(x.dtype), self.w_sem, None))
         if self.w_obj is not None:
             pooled = pool_objects(b["objects"], b["object_mask"], cfg.object_pool)
             parts.append((pooled, self.w_obj, channel_dropout_mask(pooled, cfg.feat_dropout, cfg.obj_geo_dim, tr)))
@@ -239,7 +238,7 @@ class PanoramicRoomObjectAttention(nn.Module):
             z = torch.matmul(beta, x)                          # (B,T,1,D) = sum_j beta_j x_j
             c = c + w((z if m is None else z * m).squeeze(-2))
         if self.w_room is not None:
-            c = c + self.w_room(b["room_sem"])
+            c = c + self.w_room(b["room_sem"] * b["room_sem_mask"].unsqueeze(-1).to(c.dtype))
         g = torch.tanh(self.gate(torch.cat([c, h_a], -1)))
         return g, alpha
 
@@ -248,7 +247,7 @@ class PanoramicRoomObjectAttention(nn.Module):
         parts = self.inputs(b)
         f_cs = sum(w(x if m is None else x * m) for x, w, m in parts)
         if self.w_room is not None:
-            f_cs = f_cs + self.w_room(b["room_sem"]).unsqueeze(-2)
+            f_cs = f_cs + self.w_room(b["room_sem"] * b["room_sem_mask"].unsqueeze(-1).to(f_cs.dtype)).unsqueeze(-2)
         q = self.query(h_a).unsqueeze(-2)                      # (B,T,1,Q)
         k = self.key(f_cs)                                     # (B,T,V,Q)
         alpha = torch.softmax((q * k).sum(-1) / math.sqrt(q.shape[-1]), -1)

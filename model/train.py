@@ -14,8 +14,9 @@ the best checkpoint by ``cfg.best_metric`` and writes ``out_dir/``:
 All writes are atomic (temp file + ``os.replace``). Calling ``train_speaker`` again with
 the same ``out_dir`` resumes from ``last.pt`` and, on CPU with the same seed, reaches
 bit-for-bit the parameters of an uninterrupted run. Resuming with another vocabulary,
-model config, train config (apart from :data:`RESUME_SAFE_FIELDS` such as ``iterations``)
-or training set size raises ``InputError`` naming the checkpoint and the field.
+model config, train config (apart from :data:`RESUME_SAFE_FIELDS` such as ``iterations``;
+note that a linear/cosine schedule then stretches to the new length), validation sets or
+training set size raises ``InputError`` naming the checkpoint and the field.
 
 The scores here are for model selection only; the reported metrics come from the scoring
 stage (pycocoevalcap).
@@ -46,6 +47,7 @@ from .speaker import Speaker
 from .vocab import Vocab
 
 CKPT_FORMAT = "sas-speaker-checkpoint/1"
+VAL_METRICS = ("loss", "tal", "bleu4", "cider")
 
 
 # ---------------------------------------------------------------------------- quick metrics
@@ -360,6 +362,9 @@ def train_speaker(cfg: TrainConfig, model_cfg: SpeakerConfig, train_ds: SpeakerD
             raise InputError(f"val set {name!r}", None, "vocab/dims", "the training set's vocabulary and "
                              "feature dims", f"{len(d.vocab)} entries, dims {d.dims}")
     metric = _resolve_metric(cfg.best_metric, list(sets))
+    if metric is not None and not metric.endswith(tuple(f"_{m}" for m in VAL_METRICS)):
+        raise ValueError(f"TrainConfig.best_metric: expected one of {VAL_METRICS} (optionally "
+                         f"'<val set>_' first, val sets {list(sets)}), got {cfg.best_metric!r}")
     minimise = metric is not None and metric.endswith(("_loss", "_tal"))
 
     torch.manual_seed(cfg.seed)
@@ -387,6 +392,9 @@ def train_speaker(cfg: TrainConfig, model_cfg: SpeakerConfig, train_ds: SpeakerD
         sched.load_state_dict(ckpt["scheduler"])
         sampler.load_state_dict(ckpt["data_order"])
         _set_rng_states(ckpt["rng"], train_rng)
+        if ckpt["best"].get("metric") != metric and ckpt["best"].get("value") is not None:
+            raise InputError(last_path, None, "best.metric", f"model selection on {metric!r} (val sets "
+                             f"{list(sets)})", ckpt["best"].get("metric"))
         log, best, start = list(ckpt["log"]), dict(ckpt["best"]), int(ckpt["iteration"])
         del ckpt
 

@@ -180,3 +180,54 @@ def lifting_errors(objects3d: pd.DataFrame, gt_objects: pd.DataFrame, viewpoints
             "median_rel_size_error": float(np.median(se)),
             "p90_rel_distance_error": float(np.quantile(de, 0.9)), "p90_rel_size_error": float(np.quantile(se, 0.9)),
             "target": {"distance": 0.10, "size": 0.35}}
+
+
+# ----------------------------------------------------------------------------- multi-view fusion
+
+FUSE_MARGIN = 0.05  # metres of slack when testing whether two 3-D boxes overlap
+
+
+def fuse_viewpoint(obj: pd.DataFrame) -> pd.DataFrame:
+    """Fuse the detections of one viewpoint that are the same physical object seen in
+    neighbouring views.
+
+    The 36 views overlap (30 degree steps, ~80 degree horizontal field of view) and an object
+    cut by one view's border is usually whole, or cut elsewhere, in the next one; a single
+    view's box then under-estimates its size (two thirds of boxes touch a border at 160x120).
+    All views share the agent frame, so detections of the same class whose 3-D boxes overlap
+    are joined (connected components), and every member gets the union box: ``pos_*``,
+    ``extent_*``, ``distance`` and ``size`` are replaced by the fused values, the single-view
+    values are kept as ``size_view`` / ``distance_view``, and ``object_group`` numbers the
+    fused objects within the viewpoint. Invalid rows are left alone (group -1).
+    """
+    out = obj.copy()
+    out["size_view"] = out["size"]
+    out["distance_view"] = out["distance"]
+    out["object_group"] = -1
+    v = out.index[out["valid"].to_numpy(bool)]
+    if len(v) == 0:
+        return out
+    c = out.loc[v, ["pos_x", "pos_y", "pos_z"]].to_numpy(float)
+    e = out.loc[v, ["extent_x", "extent_y", "extent_z"]].to_numpy(float)
+    lo, hi = c - e / 2, c + e / 2
+    cls = out.loc[v, "class_id"].to_numpy()
+    adj = (cls[:, None] == cls[None, :]) & np.all(
+        (lo[:, None, :] <= hi[None, :, :] + FUSE_MARGIN) & (lo[None, :, :] <= hi[:, None, :] + FUSE_MARGIN), axis=2)
+    labels = np.arange(len(v))
+    for _ in range(len(v)):  # min-label propagation: converges in (component diameter) steps
+        new = np.where(adj, labels[None, :], len(v)).min(1)
+        if np.array_equal(new, labels):
+            break
+        labels = new
+    _, group = np.unique(labels, return_inverse=True)
+    g_lo = np.full((group.max() + 1, 3), np.inf)
+    g_hi = np.full((group.max() + 1, 3), -np.inf)
+    np.minimum.at(g_lo, group, lo)
+    np.maximum.at(g_hi, group, hi)
+    fc, fe = (g_lo + g_hi)[group] / 2, (g_hi - g_lo)[group]
+    out.loc[v, ["pos_x", "pos_y", "pos_z"]] = fc
+    out.loc[v, ["extent_x", "extent_y", "extent_z"]] = fe
+    out.loc[v, "distance"] = np.linalg.norm(fc, axis=1)
+    out.loc[v, "size"] = fe.prod(1)
+    out.loc[v, "object_group"] = group
+    return out

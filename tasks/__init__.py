@@ -18,8 +18,11 @@ if os.pathsep in _paths:
 from tasks.base import Stage, dataset  # noqa: E402,F401
 from tasks.world import BuildWorld, RenderViews, RenderViewsScan  # noqa: E402,F401
 from tasks.import_dataset import ImportDataset  # noqa: E402,F401
-from tasks.perception import ViewFeatures, ViewFeaturesScan  # noqa: E402,F401
+from tasks.perception import (  # noqa: E402,F401
+    LiftBoxes, LiftBoxesScan, PrecomputeBoxes, PrecomputeBoxesScan, TrainDetector, ViewFeatures, ViewFeaturesScan,
+)
 from tasks.language import AlignSubInstructions, ParseActions  # noqa: E402,F401
 from tasks.derive import DeriveR4R, MixPaths  # noqa: E402,F401
 from tasks.knowledge import KnowledgeTriples  # noqa: E402,F401
+from tasks.speaker import Generate, TrainSpeaker  # noqa: E402,F401
 from tasks.all import All  # noqa: E402,F401

@@ -4,8 +4,9 @@ Outputs (``artifacts/<dataset>/triples/``):
 - ``triples.parquet``: every triple (scan, viewpoint, view, k, subj, rel, obj, source, weight,
   selected); view = -1 for the per-viewpoint room triple;
 - ``view_sem.h5``: {scan}_{viewpoint} -> (36, 3*D) G(subj);G(rel);G(obj) of each view's
-  selected triple (zeros where a view has none);
-- ``room_sem.h5``: {scan}_{viewpoint} -> (3*D,) G(obj);G(in);G(room) (zeros where the room
+  selected triple (zero rows where a view has none; viewpoints with no triple at all are
+  absent, i.e. all zeros);
+- ``room_sem.h5``: {scan}_{viewpoint} -> (3*D,) G(obj);G(in);G(room) (absent where the room
   is unknown; on real R2R without detections the object part is zero: only the room is known);
 - ``summary.json``: counts per source, views with a triple, GloVe out-of-vocabulary words.
 """
@@ -82,12 +83,16 @@ class KnowledgeTriples(Stage):
             else:
                 view_sem[k][view] = e
         self.progress(2, 3, "writing")
+        # Viewpoints without any triple are not stored: readers treat a missing key as zeros
+        # (on R2R without detections that is every view_sem entry).
         with h5py.File(out.path("view_sem.h5"), "w") as f:
             for k in keys:
-                f.create_dataset(k, data=view_sem[k], compression="gzip", compression_opts=1)
+                if view_sem[k].any():
+                    f.create_dataset(k, data=view_sem[k], compression="gzip", compression_opts=1)
         with h5py.File(out.path("room_sem.h5"), "w") as f:
             for k in keys:
-                f.create_dataset(k, data=room_sem[k])
+                if room_sem[k].any():
+                    f.create_dataset(k, data=room_sem[k])
         out.write_json("summary.json", {
             "triples_by_source": t.groupby("source").size().to_dict(),
             "views_with_triple": int(((enc.view >= 0)).sum()),

@@ -3,6 +3,7 @@
 Per-scan shards (``<stage>_shards/<scan>/``) so ``--workers N`` (or several machines against
 one luigid) compute scans in parallel; the merge task writes the single artifact.
 """
+import json
 from pathlib import Path
 
 import h5py
@@ -10,7 +11,7 @@ import luigi
 import numpy as np
 import pandas as pd
 
-from pipeline import camera, features
+from pipeline import camera, features, lift
 from tasks.base import ShardedStage, Stage, dataset
 from tasks.import_dataset import ImportDataset
 
@@ -117,3 +118,317 @@ class ViewFeatures(ShardedStage):
         missing = sorted(set(keys) - found)
         out.write_json("coverage.json", {"backend": b, "viewpoints": len(keys), "with_features": len(found & set(keys)),
                                          "missing": len(missing), "missing_examples": missing[:20]})
+
+
+# ----------------------------------------------------------------------------- detection
+
+def _world_split_scans(import_dir) -> dict[str, list[str]]:
+    paths = pd.read_parquet(import_dir / "paths.parquet")
+    return {s: sorted(g.scan.unique()) for s, g in paths.groupby("split")}
+
+
+def _world_classes(world_dir) -> list[str]:
+    gt = pd.read_parquet(world_dir / "ground_truth" / "objects.parquet")
+    return sorted(gt.class_name.unique())
+
+
+def _class_of_object(world_dir, class_names) -> dict:
+    gt = pd.read_parquet(world_dir / "ground_truth" / "objects.parquet")
+    ids = {n: i for i, n in enumerate(class_names)}
+    return {(s, int(o)): ids[c] for s, o, c in zip(gt.scan, gt.object_id, gt.class_name) if c in ids}
+
+
+class TrainDetector(Stage):
+    """Fine-tune a torchvision Faster R-CNN on the embedded world's train-house renders
+    (boxes from the instance buffers). Writes ``detector/detector.pt`` + ``train_stats.json``.
+
+    The class vocabulary is the compact list of Visual Genome names the world uses
+    (``[__background__, *sorted classes]``): a 1601-way head would spend CPU on classes that
+    never occur. Weights start random: no hub download is possible or attempted.
+    """
+
+    stage = "detector"
+    arch = luigi.ChoiceParameter(choices=["fasterrcnn_mobilenet_v3_large_fpn", "fasterrcnn_resnet50_fpn"],
+                                 default="fasterrcnn_mobilenet_v3_large_fpn")
+    iterations = luigi.IntParameter(default=300)
+    time_budget_s = luigi.FloatParameter(default=180.0, description="stop training after this many seconds")
+    batch_size = luigi.IntParameter(default=4)
+    lr = luigi.FloatParameter(default=0.02)
+    min_size = luigi.IntParameter(default=240, description="detector input short side (renders are upscaled)")
+    max_size = luigi.IntParameter(default=320)
+    min_pixels = luigi.IntParameter(default=20, description="objects with fewer visible pixels are not targets")
+    max_views = luigi.IntParameter(default=4000, description="training views sampled from the train houses")
+    seed = luigi.IntParameter(default=0)
+
+    @property
+    def code(self):
+        from pipeline import detection
+
+        return (detection,)
+
+    def requires(self):
+        from tasks.world import BuildWorld
+
+        return {"world": BuildWorld(), "import": ImportDataset(),
+                "render": [render_shard(s) for s in _train_scans_from_config()]}
+
+    def build(self, out):
+        from pipeline import detection
+
+        d = self.input_dirs()
+        names = [detection.BACKGROUND] + _world_classes(d["world"])
+        coo = _class_of_object(d["world"], names)
+        h5s = [t.path("views.h5") for t in _flatten(self.requires()["render"])]
+        samples = detection.samples_from_renders(h5s, coo, min_pixels=self.min_pixels, max_views=self.max_views,
+                                                 seed=self.seed)
+        cfg = detection.TrainConfig(arch=self.arch, min_size=self.min_size, max_size=self.max_size,
+                                    iterations=self.iterations, time_budget_s=self.time_budget_s,
+                                    batch_size=self.batch_size, lr=self.lr)
+        stats = detection.train_detector(samples, names, cfg, out.path("detector.pt"),
+                                         progress=lambda i, n: self.progress(i, n, "iterations"), seed=self.seed)
+        stats.pop("model", None)
+        out.write_json("train_stats.json", stats)
+
+
+def _flatten(x):
+    return x if isinstance(x, list) else [x]
+
+
+def _train_scans_from_config() -> list[str]:
+    """Train-house scans, known from the world config before anything is built."""
+    from pipeline.world import write
+    from tasks.world import BuildWorld
+
+    cfg = BuildWorld().world_config()
+    ids = write.scan_ids(cfg)
+    return sorted(s for s, (group, _) in zip(ids, cfg.house_plan()) if group == "seen")
+
+
+class PrecomputeBoxesScan(Stage):
+    """Detections + ROI features for every view of one scan."""
+
+    stage = "boxes"
+    shard_key = "scan"
+    scan = luigi.Parameter()
+    backend = luigi.Parameter()
+    checkpoint = luigi.Parameter(default="")
+    top_k = luigi.IntParameter(default=6)
+    score_threshold = luigi.FloatParameter(default=0.3)
+    batch_size = luigi.IntParameter(default=36)
+    jitter_px = luigi.FloatParameter(default=0.0)
+    miss_rate = luigi.FloatParameter(default=0.0)
+
+    @property
+    def code(self):
+        from pipeline import detection
+
+        return (detection,)
+
+    def requires(self):
+        from tasks.world import BuildWorld
+
+        reqs = {"render": render_shard(self.scan), "world": BuildWorld()}
+        if self.backend == "detector" and not self.checkpoint:
+            reqs["detector"] = TrainDetector()
+        return reqs
+
+    def external_inputs(self):
+        return [Path(self.checkpoint)] if self.checkpoint else []
+
+    def build(self, out):
+        from pipeline import detection
+        from pipeline.world import render
+
+        d = self.input_dirs()
+        h5 = d["render"] / "views.h5"
+        vps = sorted(pd.read_parquet(d["render"] / "views.manifest.parquet").viewpoint.unique())
+        model = names = None
+        if self.backend == "detector":
+            ckpt = Path(self.checkpoint) if self.checkpoint else d["detector"] / "detector.pt"
+            model, meta = detection.load_detector(ckpt)
+            names = list(meta["class_names"])
+        gt_names = [detection.BACKGROUND] + _world_classes(d["world"])
+        coo = _class_of_object(d["world"], gt_names)
+        rng = np.random.default_rng(0)
+        dets, gts, empty = [], [], 0
+        with h5py.File(out.path("roi_features.h5"), "w") as f:
+            for n, vp in enumerate(vps):
+                v = render.read_views(h5, vp)
+                if self.backend == "detector":
+                    res = detection.detect_views(model, v["rgb"], batch_size=self.batch_size, top_k=self.top_k,
+                                                 score_threshold=self.score_threshold, class_names=names)
+                    table, feats = res.table, res.roi_features
+                    empty += res.stats.get("n_empty_views", 0)
+                else:  # groundtruth: explicit, labelled backend (never a silent default)
+                    table = detection.groundtruth_detections(v["instance"], coo, gt_names, self.jitter_px,
+                                                             self.miss_rate, rng, top_k=self.top_k, scan=self.scan)
+                    feats = np.zeros((len(table), 0), np.float32)
+                    empty += 36 - table["view"].nunique()
+                table = table.assign(scan=self.scan, viewpoint=vp, roi_row=np.arange(len(table)))
+                dets.append(table)
+                f.create_dataset(f"{self.scan}_{vp}", data=np.asarray(feats, np.float32))
+                # ground-truth boxes from the instance buffer: only to *measure* detection
+                g = detection.gt_objects_table(v["instance"], coo, min_pixels=20, scan=self.scan)
+                gts.append(g.assign(scan=self.scan, viewpoint=vp))
+                self.progress(n + 1, len(vps), f"{self.scan} viewpoints")
+        out.write_parquet("detections.parquet", pd.concat(dets, ignore_index=True))
+        out.write_parquet("ground_truth_boxes.parquet", pd.concat(gts, ignore_index=True))
+        out.write_json("stats.json", {"viewpoints": len(vps), "views": 36 * len(vps), "empty_views": int(empty)})
+
+
+def _unseen_scans() -> set[str]:
+    from pipeline.world import write
+    from tasks.world import BuildWorld
+
+    cfg = BuildWorld().world_config()
+    return {s for s, (group, _) in zip(write.scan_ids(cfg), cfg.house_plan()) if group == "val_unseen"}
+
+
+class PrecomputeBoxes(ShardedStage):
+    """Faster R-CNN over all 36 views of every viewpoint: ``boxes/detections.parquet``
+    (scan, viewpoint, view, det, class_id, class_name, score, x1..y2 pixels, roi_row),
+    ``boxes/roi_features.h5`` ({scan}_{viewpoint} -> (n_detections, D), row ``roi_row``),
+    ``boxes/quality.json`` + ``boxes/per_class.parquet``: precision/recall at IoU 0.5 on the
+    val_unseen houses against the rendered ground truth.
+
+    ``backend = detector`` (default) uses ``checkpoint`` or, when empty, TrainDetector's;
+    ``backend = groundtruth`` is the explicit, labelled alternative: boxes from the instance
+    buffers (optionally jittered / with misses), no ROI features.
+    """
+
+    stage = "boxes"
+    backend = luigi.ChoiceParameter(choices=["detector", "groundtruth"], default="detector")
+    checkpoint = luigi.Parameter(default="", description="a detector checkpoint (pipeline.detection format)")
+    top_k = luigi.IntParameter(default=6, description="boxes kept per view (paper: K = 6)")
+    score_threshold = luigi.FloatParameter(default=0.3)
+    batch_size = luigi.IntParameter(default=36, description="views per detector forward")
+    jitter_px = luigi.FloatParameter(default=0.0, description="groundtruth backend: box noise std (pixels)")
+    miss_rate = luigi.FloatParameter(default=0.0, description="groundtruth backend: probability of dropping an object")
+
+    @property
+    def code(self):
+        from pipeline import detection
+
+        return (detection,)
+
+    def upstream(self):
+        if dataset().name != "synthetic":
+            raise ValueError("PrecomputeBoxes needs view images; real Matterport views are not available here "
+                             "(the R2R DAG runs without detections)")
+        return {"import": ImportDataset()}
+
+    def shards(self):
+        from tasks.world import world_scans
+
+        return [PrecomputeBoxesScan(scan=s, backend=self.backend, checkpoint=self.checkpoint, top_k=self.top_k,
+                                    score_threshold=self.score_threshold, batch_size=self.batch_size,
+                                    jitter_px=self.jitter_px, miss_rate=self.miss_rate) for s in world_scans()]
+
+    def merge(self, out, shards):
+        from pipeline import detection
+
+        dets = pd.concat([pd.read_parquet(t.path("detections.parquet")) for t in shards], ignore_index=True)
+        gts = pd.concat([pd.read_parquet(t.path("ground_truth_boxes.parquet")) for t in shards], ignore_index=True)
+        cols = ["scan", "viewpoint", "view", "det", "class_id", "class_name", "score", "x1", "y1", "x2", "y2", "roi_row"]
+        out.write_parquet("detections.parquet", dets[cols])
+        with h5py.File(out.path("roi_features.h5"), "w") as f:
+            for t in shards:
+                with h5py.File(t.path("roi_features.h5"), "r") as s:
+                    for k in s:
+                        f.create_dataset(k, data=s[k][()])
+        unseen = _unseen_scans()
+        q = detection.evaluate_detections(dets[dets.scan.isin(unseen)], gts[gts.scan.isin(unseen)], iou=0.5,
+                                          keys=["scan", "viewpoint", "view"])
+        out.write_parquet("per_class.parquet", q["per_class"])
+        stats = [json.loads(t.path("stats.json").read_text()) for t in shards]
+        out.write_json("quality.json", {
+            "backend": self.backend, "split": "val_unseen", "iou": 0.5, "precision": q["precision"],
+            "recall": q["recall"], "mAP": q["mAP"], "tp": q["tp"], "n_det": q["n_det"], "n_gt": q["n_gt"],
+            "views": sum(s["views"] for s in stats), "empty_views": sum(s["empty_views"] for s in stats),
+            "detections": len(dets)})
+
+
+class LiftBoxesScan(Stage):
+    """objects3d for one scan: every detection lifted with its view's depth."""
+
+    stage = "lift"
+    shard_key = "scan"
+    code = (lift, camera)
+    scan = luigi.Parameter()
+    min_points = luigi.IntParameter(default=20)
+    backend = luigi.Parameter(default="open3d")
+    fuse_views = luigi.BoolParameter(default=True)
+
+    def requires(self):
+        boxes = [t for t in PrecomputeBoxes().shards() if t.scan == self.scan][0]
+        return {"boxes": boxes, "render": render_shard(self.scan), "import": ImportDataset()}
+
+    def build(self, out):
+        from pipeline.world import render
+
+        d = self.input_dirs()
+        dets = pd.read_parquet(d["boxes"] / "detections.parquet")
+        gts = pd.read_parquet(d["boxes"] / "ground_truth_boxes.parquet")
+        vps = pd.read_parquet(d["import"] / "viewpoints.parquet")
+        height = dict(zip(vps[vps.scan == self.scan].viewpoint, vps[vps.scan == self.scan].height))
+        h5 = d["render"] / "views.h5"
+        heads, elevs = camera.view_angles()
+        frames = []
+        groups = list(dets.groupby("viewpoint", sort=True))
+        for n, (vp, dv) in enumerate(groups):
+            v = render.read_views(h5, vp)
+            K = camera.intrinsics(v["depth"].shape[2], v["depth"].shape[1])
+            gv = gts[gts.viewpoint == vp]
+            per_view = []
+            for view, db in dv.groupby("view", sort=True):
+                boxes = db[["x1", "y1", "x2", "y2"]].to_numpy()
+                res = lift.lift_view(v["depth"][view], boxes, K, heads[view], elevs[view],
+                                     camera_height=float(height.get(vp, 1.5)), min_points=self.min_points,
+                                     backend=self.backend)
+                g = gv[gv.view == view]
+                gt_cls = dict(zip(g.object_id, g.class_id))
+                match = lift.match_to_ground_truth(boxes, list(db.class_id), g, gt_cls)
+                per_view.append(pd.concat([db.reset_index(drop=True), res], axis=1).assign(gt_object_id=match))
+            frames.append(lift.fuse_viewpoint(pd.concat(per_view, ignore_index=True)) if self.fuse_views
+                          else pd.concat(per_view, ignore_index=True))
+            self.progress(n + 1, len(groups), f"{self.scan} viewpoints")
+        cols = ["scan", "viewpoint", "view", "det", "class_id", "class_name", "score", "roi_row"] + lift.OUT_COLUMNS + \
+            ["gt_object_id"] + (["size_view", "distance_view", "object_group"] if self.fuse_views else [])
+        df = pd.concat(frames, ignore_index=True)[cols] if frames else pd.DataFrame(columns=cols)
+        out.write_parquet("objects3d.parquet", df)
+
+
+class LiftBoxes(ShardedStage):
+    """``lift/objects3d.parquet`` (DESIGN columns + agent-frame position pos_x/y/z, reason,
+    gt_object_id) and ``lift/quality.json``: median relative distance / size errors of
+    correctly detected objects on the val_unseen houses (targets 10 % / 35 %)."""
+
+    stage = "lift"
+    code = (lift, camera)
+    min_points = luigi.IntParameter(default=20, description="fewer inlier points -> valid = false")
+    backend = luigi.ChoiceParameter(choices=["open3d", "numpy"], default="open3d",
+                                    description="back-projection: open3d point cloud or its numpy twin")
+    fuse_views = luigi.BoolParameter(default=True, description="join the same object seen in neighbouring views")
+
+    def upstream(self):
+        from tasks.world import BuildWorld
+
+        return {"import": ImportDataset(), "world": BuildWorld()}
+
+    def shards(self):
+        from tasks.world import world_scans
+
+        return [LiftBoxesScan(scan=s, min_points=self.min_points, backend=self.backend,
+                              fuse_views=self.fuse_views) for s in world_scans()]
+
+    def merge(self, out, shards):
+        d = self.input_dirs()
+        obj = pd.concat([pd.read_parquet(t.path("objects3d.parquet")) for t in shards], ignore_index=True)
+        out.write_parquet("objects3d.parquet", obj)
+        gt = pd.read_parquet(d["world"] / "ground_truth" / "objects.parquet")
+        vps = pd.read_parquet(d["import"] / "viewpoints.parquet")
+        unseen = _unseen_scans()
+        q = lift.lifting_errors(obj[obj.scan.isin(unseen)], gt, vps)
+        q["invalid"] = obj[~obj.valid].groupby("reason").size().to_dict()
+        q["boxes"] = len(obj)
+        out.write_json("quality.json", q)

@@ -127,6 +127,14 @@ def test_forward_shapes_and_padding_invariance(arch):
     torch.manual_seed(0)
     m = Speaker(cfg).eval()
     b = random_batch(cfg, 4, 6, 9, seed=2, ragged=True)
+    torch.set_grad_enabled(False)
+    try:
+        _padding_checks(m, b, cfg)
+    finally:
+        torch.set_grad_enabled(True)
+
+
+def _padding_checks(m, b, cfg):
     logits, attn = m(b)
     assert logits.shape == (4, 9, cfg.vocab_size) and attn.shape == (4, 9, 6)
     assert torch.isfinite(logits).all()

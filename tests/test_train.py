@@ -145,6 +145,8 @@ def test_resume_rejects_other_vocab_or_config(data, tmp_path):
         train_speaker(tcfg(iterations=5), MODEL, ds, None, tmp_path)
     with pytest.raises(InputError, match="vocab"):
         load_speaker(tmp_path / "last.pt", vocab=other_vocab)
+    with pytest.raises(ValueError, match="best_metric"):
+        train_speaker(tcfg(iterations=5, best_metric="blue"), MODEL, data["train"], data["val"], tmp_path / "x")
     # a longer run with the same settings is allowed (iterations is resume-safe)
     assert train_speaker(tcfg(iterations=7), MODEL, data["train"], None, tmp_path).resumed_from == 5
 

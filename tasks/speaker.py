@@ -1,0 +1,250 @@
+"""Stages 11 and 13 — TrainSpeaker and Generate.
+
+A *variant* names one model configuration (``VARIANTS``): the SAS speaker, the baselines and
+the paper's ablation rows. Every variant is one ``TrainSpeaker(variant=...)`` task with its own
+directory ``train_<variant>/``: ``best.pt`` (model + vocabulary + configs), ``last.pt``,
+``train_log.parquet``, ``learning_curve.png``, ``summary.json``. Training checkpoints live in
+``.work/train_<variant>-<fingerprint>/`` while the stage runs, so killing it and running the
+stage again resumes from the last checkpoint (same fingerprint = same configuration); the
+work directory is removed once the stage's artifacts are committed.
+
+``Generate(variant=...)`` decodes one instruction per path of every evaluation split
+(val_seen, val_unseen, test where present, R4R val splits) into
+``generate_<variant>/generations.parquet`` (model, split, path_id, decoding, text).
+
+Tunables: ``[TrainSpeaker]`` holds every TrainConfig and SpeakerConfig field; a field left
+unset takes the value of the ``profile`` (``cpu``: small, sized for the embedded DAG on 2
+cores; ``paper``: the paper's sizes and schedule). A variant's own settings (e.g. the
+baseline's ``arch``) override both.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import shutil
+
+import luigi
+import numpy as np
+import pandas as pd
+
+from model import artifacts as model_artifacts
+from model import config as model_config
+from model import data as model_data
+from model import decode as model_decode
+from model import losses as model_losses
+from model import speaker as model_speaker
+from model import train as model_train
+from model import vocab as model_vocab
+from tasks.base import Stage, dataset
+
+# variant -> overrides of TrainConfig / SpeakerConfig fields, plus "use_pm" (train on path-mixing pairs)
+VARIANTS: dict[str, dict] = {
+    # SAS_TF: teacher forcing, LM + ULS + TAL, path-mixing data (ablation #5)
+    "sas": {"arch": "sas", "use_pm": True, "use_tal": True, "use_uls": True},
+    # baselines (views + actions only), trained with the LM loss on R2R-style data
+    "speaker_follower": {"arch": "speaker_follower", "use_pm": False, "use_tal": False, "use_uls": False},
+    "envdrop": {"arch": "envdrop", "use_pm": False, "use_tal": False, "use_uls": False},
+    # the paper's ablation table (#6/#7 are ARL fine-tunes of #5 = "sas")
+    "abl1_sf": {"arch": "sas", "forcing": "student", "use_pm": False, "use_tal": False},
+    "abl2_tf": {"arch": "sas", "use_pm": False, "use_tal": False},
+    "abl3_pm": {"arch": "sas", "use_pm": True, "use_tal": False},
+    "abl4_tal": {"arch": "sas", "use_pm": False, "use_tal": True},
+    # input ablations of SAS
+    "sas_no_structural": {"arch": "sas", "use_pm": True, "use_structural": False},
+    "sas_no_semantic": {"arch": "sas", "use_pm": True, "use_semantic": False},
+    "sas_no_room": {"arch": "sas", "use_pm": True, "use_room": False},
+}
+ABLATION = {"#1": "abl1_sf", "#2": "abl2_tf", "#3": "abl3_pm", "#4": "abl4_tal", "#5": "sas"}
+
+# the CPU profile: small enough for the whole embedded DAG to fit ~15 min on 2 cores
+CPU_MODEL = dict(word_emb=64, hidden=128, enc_hidden=128, qkv=128, action_emb=16, enc_layers=1)
+CPU_TRAIN = dict(iterations=1200, batch_size=16, val_every=400, ckpt_every=200, log_every=20,
+                 val_max_paths=120, val_max_instructions=240)
+
+_DIM_FIELDS = {"vocab_size", "n_views", "view_dim", "angle_dim", "obj_dim", "obj_geo_dim", "max_objects",
+               "sem_dim", "action_dim", "pad_id", "unk_id", "bos_id", "eos_id"}
+_OPTIONAL = {bool: luigi.OptionalBoolParameter, int: luigi.OptionalIntParameter,
+             float: luigi.OptionalFloatParameter, str: luigi.OptionalParameter}
+
+
+def _config_params() -> dict:
+    """One optional luigi parameter per TrainConfig/SpeakerConfig field (None = profile default)."""
+    params = {}
+    for cls in (model_config.TrainConfig, model_config.SpeakerConfig):
+        for f in dataclasses.fields(cls):
+            if f.name in _DIM_FIELDS or f.name in params or f.name == "betas":
+                continue
+            typ = type(f.default) if f.default is not None else int
+            params[f.name] = _OPTIONAL.get(typ, luigi.OptionalParameter)(default=None)
+    return params
+
+
+def evaluation_splits(paths: pd.DataFrame) -> list[str]:
+    return [s for s in ("val_seen", "val_unseen", "test") if (paths["split"] == s).any()]
+
+
+class SpeakerData:
+    """Tables and features for one variant: train set (+ path mixing), val sets, eval sets."""
+
+    def __init__(self, task: "Stage", use_pm: bool, use_structural: bool, use_semantic: bool):
+        d = task.input_dirs()
+        self.viewpoints = pd.read_parquet(d["import"] / "viewpoints.parquet")
+        self.edges = pd.read_parquet(d["import"] / "edges.parquet")
+        paths = pd.read_parquet(d["import"] / "paths.parquet")
+        ins = pd.read_parquet(d["align"] / "instructions.parquet")
+        parts_p, parts_i = [paths], [ins]
+        if use_pm and "mix" in d:
+            parts_p.append(pd.read_parquet(d["mix"] / "paths.parquet"))
+            parts_i.append(pd.read_parquet(d["mix"] / "instructions.parquet"))
+        if "r4r" in d:
+            parts_p.append(pd.read_parquet(d["r4r"] / "paths.parquet"))
+            parts_i.append(pd.read_parquet(d["r4r"] / "instructions.parquet"))
+        cols_p = ["split", "path_id", "scan", "path", "heading", "distance"]
+        cols_i = ["split", "instr_id", "path_id", "text", "sub_instructions", "chunk_view"]
+        self.paths = pd.concat([p[cols_p] for p in parts_p], ignore_index=True)
+        self.instructions = pd.concat([i[cols_i] for i in parts_i], ignore_index=True)
+        keys = {(s, v) for s, p in zip(self.paths.scan, self.paths.path) for v in p}
+        train_keys = {(s, v) for s, p, sp in zip(self.paths.scan, self.paths.path, self.paths.split)
+                      if sp == "train" for v in p}
+        self.provider = model_artifacts.ArtifactFeatureProvider(
+            keys, d["features"] / "features.h5",
+            objects3d=d["objects"] / "objects3d.parquet" if "objects" in d else None,
+            roi_h5=d["boxes"] / "roi_features.h5" if "boxes" in d else None,
+            view_sem_h5=d["triples"] / "view_sem.h5" if "triples" in d else None,
+            room_sem_h5=d["triples"] / "room_sem.h5" if "triples" in d else None,
+            fit_keys=train_keys, use_objects=use_structural, use_semantic=use_semantic)
+
+    def dataset(self, splits: list[str], vocab, name: str, max_steps: int = 40, max_len: int = 80):
+        p = self.paths[self.paths.split.isin(splits)]
+        i = self.instructions[self.instructions.split.isin(splits)]
+        return model_data.SpeakerDataset(p, i, self.edges, self.viewpoints, self.provider, vocab,
+                                         max_steps=max_steps, max_len=max_len, name=name)
+
+
+def speaker_requires(with_pm: bool = True) -> dict:
+    from tasks.derive import DeriveR4R, MixPaths
+    from tasks.import_dataset import ImportDataset
+    from tasks.knowledge import KnowledgeTriples
+    from tasks.language import AlignSubInstructions
+    from tasks.perception import ViewFeatures
+
+    reqs = {"import": ImportDataset(), "align": AlignSubInstructions(), "features": ViewFeatures(),
+            "triples": KnowledgeTriples(), "r4r": DeriveR4R()}
+    if with_pm:
+        reqs["mix"] = MixPaths()
+    if dataset().name == "synthetic":
+        from tasks.perception import LiftBoxes, PrecomputeBoxes
+
+        reqs["objects"] = LiftBoxes()
+        reqs["boxes"] = PrecomputeBoxes()
+    return reqs
+
+
+class TrainSpeaker(Stage):
+    """Train one speaker variant (teacher forcing by default; student forcing for ablation #1)."""
+
+    stage = "train"
+    code = (model_config, model_data, model_speaker, model_losses, model_train, model_vocab, model_artifacts)
+    variant = luigi.ChoiceParameter(choices=list(VARIANTS), default="sas")
+    profile = luigi.ChoiceParameter(choices=["cpu", "paper"], default="cpu")
+    min_word_count = luigi.IntParameter(default=5, description="R2R vocabulary: words seen >= 5 times in train")
+    locals().update(_config_params())
+
+    def stage_dir(self):
+        return dataset().dataset_dir() / f"train_{self.variant}"
+
+    def overrides(self) -> dict:
+        return VARIANTS[self.variant]
+
+    def requires(self):
+        return speaker_requires(with_pm=self.overrides().get("use_pm", False))
+
+    def configs(self) -> tuple[model_config.TrainConfig, model_config.SpeakerConfig]:
+        ov = self.overrides()
+        arch = ov.get("arch", self.arch or "sas")
+        if self.profile == "paper":
+            tc, mc = model_config.TrainConfig.paper(), model_config.SpeakerConfig.paper(arch=arch)
+        else:
+            tc = model_config.TrainConfig(**CPU_TRAIN)
+            mc = model_config.SpeakerConfig(arch=arch, **CPU_MODEL)
+        set_t = {f.name: getattr(self, f.name) for f in dataclasses.fields(tc)
+                 if hasattr(self, f.name) and getattr(self, f.name) is not None}
+        set_m = {f.name: getattr(self, f.name) for f in dataclasses.fields(mc)
+                 if hasattr(self, f.name) and getattr(self, f.name) is not None}
+        tc = tc.replace(**set_t, **{k: v for k, v in ov.items() if k in {f.name for f in dataclasses.fields(tc)}})
+        mc = mc.replace(**set_m, **{k: v for k, v in ov.items() if k in {f.name for f in dataclasses.fields(mc)}})
+        return tc, mc
+
+    def work_dir(self):
+        return dataset().dataset_dir() / ".work" / f"train_{self.variant}-{self.fingerprint()[:16]}"
+
+    def build(self, out):
+        tc, mc = self.configs()
+        data = SpeakerData(self, use_pm=self.overrides().get("use_pm", False),
+                           use_structural=mc.use_structural and mc.arch == "sas",
+                           use_semantic=(mc.use_semantic or mc.use_room) and mc.arch == "sas")
+        train_splits = ["train"] + (["pm"] if self.overrides().get("use_pm") else [])
+        texts = data.instructions[data.instructions.split == "train"].text
+        vocab = model_vocab.Vocab.build(texts, min_count=self.min_word_count)
+        train = data.dataset(train_splits, vocab, "train")
+        val = {s: data.dataset([s], vocab, s) for s in ("val_seen", "val_unseen") if (data.paths.split == s).any()}
+        work = self.work_dir()
+        res = model_train.train_speaker(tc, mc, train, val, work,
+                                        progress=lambda it, total, rec: self.progress(it, total, "iterations"))
+        for name in ("best.pt", "last.pt", "learning_curve.png"):
+            shutil.copy2(work / name, out.path(name))
+        out.write_parquet("train_log.parquet", res.train_log)
+        out.write_json("summary.json", {
+            "variant": self.variant, "profile": self.profile, "train_config": tc.to_dict(),
+            "model_config": res.model_cfg.to_dict(), "parameters": int(sum(p.numel() for p in res.model.parameters())),
+            "vocab_size": len(vocab), "train_items": len(train), "n_truncated": int(train.n_truncated),
+            "best_metric": res.best_metric, "best_value": res.best_value, "best_iteration": res.best_iteration,
+            "resumed_from": res.resumed_from, "provider_has": data.provider.has, "dims": data.provider.dims})
+
+    def run(self):
+        super().run()
+        shutil.rmtree(self.work_dir(), ignore_errors=True)
+
+
+class Generate(Stage):
+    """Decode one instruction per path of every evaluation split with a trained speaker."""
+
+    stage = "generate"
+    code = (model_decode, model_data, model_artifacts, model_speaker)
+    variant = luigi.Parameter(default="sas", description="a TrainSpeaker variant, or 'arl_cnn' / 'arl_gru'")
+    decoding = luigi.ChoiceParameter(choices=["greedy", "beam"], default="greedy")
+    beam_width = luigi.IntParameter(default=5)
+    length_penalty = luigi.FloatParameter(default=1.0, description="beam score = logp / length^penalty")
+    max_len = luigi.IntParameter(default=80)
+    batch_size = luigi.IntParameter(default=32)
+
+    def stage_dir(self):
+        return dataset().dataset_dir() / f"generate_{self.variant}"
+
+    def model_task(self):
+        if self.variant.startswith("arl_"):
+            from tasks.arl import TrainARL
+
+            return TrainARL(reward=self.variant[4:])
+        return TrainSpeaker(variant=self.variant)
+
+    def requires(self):
+        return {**speaker_requires(with_pm=False), "model": self.model_task()}
+
+    def build(self, out):
+        ckpt = self.input_dirs()["model"] / "best.pt"
+        model, vocab, mc = model_train.load_speaker(ckpt)
+        data = SpeakerData(self, use_pm=False, use_structural=mc.use_structural and mc.arch == "sas",
+                           use_semantic=(mc.use_semantic or mc.use_room) and mc.arch == "sas")
+        splits = evaluation_splits(data.paths) + sorted(s for s in data.paths.split.unique() if s.startswith("r4r_"))
+        frames = []
+        for n, split in enumerate(splits):
+            ds = data.dataset([split], vocab, split)
+            g = model_decode.generate(model, ds, vocab, self.decoding, self.batch_size, self.max_len,
+                                      self.beam_width, self.length_penalty)
+            frames.append(g.assign(model=self.variant, split=split))
+            self.progress(n + 1, len(splits), f"decoded {split}")
+        gen = pd.concat(frames, ignore_index=True)[["model", "split", "path_id", "instr_id", "decoding", "text"]]
+        out.write_parquet("generations.parquet", gen)
+        out.write_json("summary.json", {"checkpoint": str(ckpt), "splits": {s: int((gen.split == s).sum()) for s in splits},
+                                        "empty": int((gen.text.str.len() == 0).sum())})
