@@ -45,16 +45,19 @@ def _sync(device):
         torch.cuda.synchronize()
 
 
-def timed(fn, reps, device):
-    for _ in range(2):
-        fn()
+def timed(fn, reps, device, reset):
+    """Median and min seconds of ``fn``; ``reset`` (untimed) before every call restores the
+    weights and seeds, so every call does the same work (same ULS prefix, same samples:
+    otherwise the updates change how soon samples emit <EOS>)."""
     out = []
-    for _ in range(reps):
+    for i in range(reps + 2):
+        reset()
         _sync(device)
         t = time.perf_counter()
         fn()
         _sync(device)
-        out.append(time.perf_counter() - t)
+        if i >= 2:
+            out.append(time.perf_counter() - t)
     return float(np.median(out)), float(np.min(out))
 
 
@@ -69,17 +72,21 @@ def bench_profile(name, reps, sample_lens, batch_size, device):
     model = Speaker(mcfg).to(device).train()
     batch = to_device(random_batch(mcfg, batch_size=batch_size, n_steps=7, n_tokens=80, seed=0), device)
     opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
-    rng = np.random.default_rng(0)
-    it = [0]
+    init = {k: v.clone() for k, v in model.state_dict().items()}
+    rng = [np.random.default_rng(0)]
+
+    def reset():
+        model.load_state_dict(init)
+        rng[0] = np.random.default_rng(0)
+        torch.manual_seed(0)
 
     def tf_step():
-        loss, _ = speaker_loss(model, batch, tcfg, rng, it[0])
+        loss, _ = speaker_loss(model, batch, tcfg, rng[0], 0)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
-        it[0] += 1
 
-    tf_med, tf_min = timed(tf_step, reps, device)
+    tf_med, tf_min = timed(tf_step, reps, device, reset)
     print(f"\n[{name}] speaker {model.num_parameters() / 1e6:.2f}M params, batch {batch_size}, device {device}")
     print(f"  TF iteration (LM+ULS+TAL)                       median {tf_med * 1e3:8.1f} ms  (min {tf_min * 1e3:.1f})")
     for arch in ("cnn", "gru"):
@@ -92,27 +99,30 @@ def bench_profile(name, reps, sample_lens, batch_size, device):
         print(f"  reward model {arch}: {rm.num_parameters() / 1e6:.2f}M params")
         for L in sample_lens:
             acfg = ARLConfig(reward=rcfg, sample_max_len=L)
+            seen = {}
 
             def pol():
                 rm.eval()
-                loss, _ = policy_step(model, vh, batch, model_reward_fn(rm, batch), acfg, tcfg, rng, 1)
+                loss, st = policy_step(model, vh, batch, model_reward_fn(rm, batch), acfg, tcfg, rng[0], 0)
                 popt.zero_grad(set_to_none=True)
                 loss.backward()
                 popt.step()
+                seen["policy"] = st["sample_len"]
 
             def rew():
                 rm.train()
-                loss, _ = reward_step(model, rm, batch, acfg)
+                loss, st = reward_step(model, rm, batch, acfg)
                 ropt.zero_grad(set_to_none=True)
                 loss.backward()
                 ropt.step()
+                seen["reward"] = st["sample_len"]
 
-            p_med, _ = timed(pol, reps, device)
-            r_med, _ = timed(rew, reps, device)
+            p_med, _ = timed(pol, reps, device, reset)
+            r_med, _ = timed(rew, reps, device, reset)
             mean = (p_med + r_med) / 2
-            print(f"    sample_len {L:3d}: policy {p_med * 1e3:8.1f} ms ({p_med / tf_med:4.2f}x TF)  "
-                  f"reward {r_med * 1e3:8.1f} ms ({r_med / tf_med:4.2f}x)  ARL mean {mean * 1e3:8.1f} ms "
-                  f"({mean / tf_med:4.2f}x TF)")
+            print(f"    sample_len {L:3d} (mean sampled {seen['policy']:4.1f}): policy {p_med * 1e3:8.1f} ms "
+                  f"({p_med / tf_med:4.2f}x TF)  reward {r_med * 1e3:8.1f} ms ({r_med / tf_med:4.2f}x)  "
+                  f"ARL mean {mean * 1e3:8.1f} ms ({mean / tf_med:4.2f}x TF)")
 
 
 def main(argv=None):

@@ -30,7 +30,7 @@ import pandas as pd
 import torch
 
 from pipeline.detection import (
-    ARCHS, TrainConfig, build_detector, class_of_objects, compact_vocab, detect_views, evaluate_detections,
+    ARCHS, TrainConfig, build_detector, class_of_objects, compact_vocab, detect_rendered_views, detect_views, evaluate_detections,
     gt_from_renders, load_real_views, load_vocab, load_vocab_synonyms, roi_feature_dim, samples_from_renders,
     train_detector,
 )
@@ -41,6 +41,12 @@ from pipeline.world.vocab import CLASSES
 REPO = Path(__file__).resolve().parents[1]
 DATA = REPO.parent / "shared" / "data"
 REAL = DATA / "views" / "17DRP5sb8fy_10c252c90fa24ef3b698c6f54d984c5c"
+
+
+# (arch, model input height, anchor scale): the two archs at the default 240 px (renders
+# upsampled 2x) and mobilenet at the renders' native 120 px.
+SPEED_CONFIGS = (("fasterrcnn_mobilenet_v3_large_fpn", 240, 0.5), ("fasterrcnn_mobilenet_v3_large_fpn", 120, 0.25),
+                 ("fasterrcnn_resnet50_fpn", 240, 0.5))
 
 
 def load() -> str:
@@ -76,44 +82,41 @@ def bench_speed(train_h5, cls_map, vocab, threads: int):
     real = load_real_views(REAL, range(6)) if REAL.is_dir() else None
     samples = samples_from_renders(train_h5[:1], cls_map, min_pixels=30, max_views=64, seed=0, keep_empty=False)
     print(f"\n== speed ({threads} threads, {len(vocab)} classes, random init; {load()}) ==")
-    print(f"{'arch':<36} {'160x120 views/s':>16} {'640x480 views/s':>16} {'train it/s (bs 4)':>18} {'D':>5}")
-    for arch in ARCHS:
+    print(f"{'arch @ model input height':<42} {'160x120 views/s':>16} {'640x480 views/s':>16} "
+          f"{'train it/s (bs 4)':>18} {'D':>5}")
+    for arch, min_size, anchor_scale in SPEED_CONFIGS:
         torch.manual_seed(0)
-        m = build_detector(len(vocab), arch).eval()
+        kw = dict(min_size=min_size, max_size=min_size * 4 // 3, anchor_scale=anchor_scale)
+        m = build_detector(len(vocab), arch, **kw).eval()
         detect_views(m, renders[:4], batch_size=4, score_threshold=0.0)  # warm-up
         r = detect_views(m, renders, batch_size=12, top_k=6, score_threshold=0.0)
         rr = detect_views(m, real, batch_size=6, top_k=6, score_threshold=0.0) if real is not None else None
         stamps = []
         iters = 4 if arch == ARCHS[0] else 3
         train_detector(samples, vocab, TrainConfig(arch=arch, iterations=iters + 1, batch_size=4, num_threads=threads,
-                                                   warmup_iters=1), progress=lambda i, n: stamps.append(time.perf_counter()))
+                                                   warmup_iters=1, **kw),
+                       progress=lambda i, n: stamps.append(time.perf_counter()))
         it_s = iters / (stamps[-1] - stamps[0])  # the first iteration (warm-up) is excluded
-        print(f"{arch:<36} {r.stats['views_per_s']:>16.2f} "
+        print(f"{arch + ' @ ' + str(min_size):<42} {r.stats['views_per_s']:>16.2f} "
               f"{(rr.stats['views_per_s'] if rr else float('nan')):>16.2f} {it_s:>18.3f} {roi_feature_dim(m):>5}")
     print(f"({load()})")
 
 
 def run_detector_on(model, h5s, vocab, n_viewpoints: int, top_k: int, thr: float):
-    import h5py
+    """detect_rendered_views over the first n_viewpoints of each file; stats summed."""
+    import h5py  # noqa: PLC0415
 
-    frames, keys, n_views, n_empty, secs = [], [], 0, 0, 0.0
+    frames, keys, tot = [], set(), {"n_views": 0, "n_empty_views": 0, "seconds": 0.0}
     for p in h5s:
         with h5py.File(p, "r") as f:
-            scan = str(f.attrs["scan"])
-            vps = sorted(f.keys())
-        for vp in vps[:n_viewpoints]:
-            r = detect_views(model, read_views(p, vp)["rgb"], batch_size=12, top_k=top_k, score_threshold=thr,
-                             class_names=vocab)
-            t = r.table
-            t.insert(0, "viewpoint", vp)
-            t.insert(0, "scan", scan)
-            frames.append(t)
-            keys.append((scan, vp))
-            n_views += r.stats["n_views"]
-            n_empty += r.stats["n_empty_views"]
-            secs += r.stats["seconds"]
-    stats = {"n_views": n_views, "n_empty_views": n_empty, "seconds": secs, "keys": set(keys)}
-    return pd.concat(frames, ignore_index=True), stats
+            scan, vps = str(f.attrs["scan"]), sorted(f.keys())[:n_viewpoints]
+        r = detect_rendered_views(model, p, vocab, viewpoints=vps, top_k=top_k, score_threshold=thr)
+        frames.append(r.table)
+        keys |= {(scan, v) for v in vps}
+        for k in tot:
+            tot[k] += r.stats[k]
+    tot["keys"] = keys
+    return pd.concat(frames, ignore_index=True), tot
 
 
 def _restrict(gt, keys):
@@ -180,7 +183,9 @@ def main():
     ap.add_argument("--optimizer", choices=("sgd", "adamw"), default="sgd")
     ap.add_argument("--lr", type=float, default=0.02)
     ap.add_argument("--batch-size", type=int, default=4)
-    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--threads", type=int, default=2, help="torch threads for the quality run")
+    ap.add_argument("--speed-threads", type=int, nargs="+", default=[1, 2],
+                    help="thread counts for the speed table (on a shared CPU, OpenMP spin-waiting can make 2 slower than 1)")
     ap.add_argument("--min-size", type=int, default=240, help="model input height (renders are 120 px high)")
     ap.add_argument("--anchor-scale", type=float, default=0.5)
     ap.add_argument("--box-batch", type=int, default=128, help="sampled ROIs per image in training")
@@ -197,7 +202,8 @@ def main():
         houses, h5s = make_world(Path(tmp), args.train_houses, args.val_houses)
         cls_map = class_of_objects(houses, lookup)
         if not args.skip_speed:
-            bench_speed(h5s["train"], cls_map, vocab, args.threads)
+            for th in args.speed_threads:
+                bench_speed(h5s["train"], cls_map, vocab, th)
         if not args.skip_quality:
             bench_quality(houses, h5s, vocab, cls_map, args)
 

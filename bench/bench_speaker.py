@@ -7,12 +7,15 @@ Inputs are random but shaped like R2R: 7 steps x 36 views x 2176-d view features
 objects of 2052-d, 80 tokens, vocabulary 992 (``model.data.random_batch``). A training
 step = forward + backward + AdamW step. SAS is timed with its full objective
 (LM + TAL + ULS, 2:1:1) and with LM + TAL only; the baselines with LM only (their
-objective). Decoding: instructions per second for greedy and beam-5 search, max 80 tokens
-(random weights rarely emit <EOS>, so this is close to the worst case).
+objective). Decoding: instructions per second for greedy and beam-5 search of 80 tokens
+(<EOS> is suppressed so that every instruction is 80 tokens long: the worst case, and the
+same work for every model).
 
 Timings are the median (and min) of ``--reps`` steps after 2 warm-up steps, with
-``torch.set_num_threads(--threads)`` (2 = this machine). The 1-minute load average is
-printed: other processes on a shared box inflate the numbers.
+``torch.set_num_threads(--threads)`` (2 = this machine); the configurations run
+round-robin so that other processes slow them alike. The 1-minute load average is
+printed: on a shared box other processes inflate wall times (OpenMP threads wait for each
+other), so ``--threads 1 --clock cpu`` gives the steadier relative figures.
 """
 from __future__ import annotations
 
@@ -44,26 +47,29 @@ class Stepper:
         self.rng = np.random.default_rng(0)
         self.i = 0
 
+    clock = staticmethod(time.perf_counter)
+
     def step(self, batch) -> float:
         self.model.train()
-        t = time.perf_counter()
+        t = self.clock()
         loss, _ = speaker_loss(self.model, batch, self.tcfg, self.rng, self.i)
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
         self.opt.step()
         self.i += 1
-        return time.perf_counter() - t
+        return self.clock() - t
 
 
-def time_decode(model, batch, reps, **kw):
+def time_decode(model, batch, reps, width=1):
+    """Instructions per second (median over reps) of greedy (width 1) or beam search."""
     times = []
     for _ in range(reps):
-        t = time.perf_counter()
-        if kw.get("width", 1) == 1:
+        t = Stepper.clock()
+        if width == 1:
             greedy_decode(model, batch, max_len=80)
         else:
-            beam_search(model, batch, width=kw["width"], max_len=80)
-        times.append(time.perf_counter() - t)
+            beam_search(model, batch, width=width, max_len=80)
+        times.append(Stepper.clock() - t)
     return batch["tokens_in"].shape[0] / float(np.median(times))
 
 
@@ -75,10 +81,16 @@ def main(argv=None):
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--no-decode", action="store_true")
     ap.add_argument("--decode-batch", type=int, default=64)
+    ap.add_argument("--clock", choices=["wall", "cpu"], default="wall",
+                    help="cpu: process CPU time (use with --threads 1 on a busy machine: less "
+                         "sensitive to other processes than wall time)")
     args = ap.parse_args(argv)
+    if args.clock == "cpu":
+        Stepper.clock = staticmethod(time.process_time)
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
-    print(f"torch {torch.__version__}, {args.threads} threads, load average {os.getloadavg()[0]:.1f}")
+    print(f"torch {torch.__version__}, {args.threads} threads, {args.clock} clock, "
+          f"load average {os.getloadavg()[0]:.1f}")
 
     full = TrainConfig(use_tal=True, use_uls=True)
     lm_tal = TrainConfig(use_tal=True, use_uls=False)
@@ -109,8 +121,11 @@ def main(argv=None):
             if st.objective == "LM+TAL":
                 continue
             m = st.model.eval()
+            eos_bias = m.decoder.out.bias.data[m.cfg.eos_id].item()
+            m.decoder.out.bias.data[m.cfg.eos_id] = -1e4  # never stop early: always 80 tokens
             g = time_decode(m, batch, max(2, args.reps // 2), width=1)
             b5 = time_decode(m, batch, max(2, args.reps // 2), width=5)
+            m.decoder.out.bias.data[m.cfg.eos_id] = eos_bias
             rows.append((st.arch, m.num_parameters(), args.decode_batch, "decode", g, b5))
             print(f"  {st.arch:17s} decode batch {args.decode_batch}: greedy {g:.1f} instr/s, beam5 {b5:.1f} instr/s",
                   flush=True)

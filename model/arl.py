@@ -81,6 +81,9 @@ ARL_FORMAT = "sas-arl-checkpoint/1"
 # A finite "minus infinity" for banned tokens: exp() is exactly 0, and 0 * logp stays 0
 # (with -inf the entropy and masked log-probs would produce NaN gradients).
 BANNED_LOGIT = -1e9
+# Validation metrics a run may select its best checkpoint on (the rewards are not: the
+# reward model moves during training, so they are not comparable across iterations).
+SELECT_METRICS = ("loss", "tal", "bleu4", "cider")
 
 # ARLConfig fields that may change between a checkpoint and the run resuming it.
 ARL_RESUME_SAFE = frozenset({"iterations", "val_every", "ckpt_every", "log_every", "progress_bar",
@@ -502,9 +505,14 @@ def plot_arl(log_df: pd.DataFrame, png_path: str | Path, title: str = "") -> Pat
         d = log[["iteration", col]].dropna()
         a.plot(d["iteration"], d[col], marker="o", ls="--", label=col)
     a.set_title("reward"), a.set_xlabel("iteration")
-    for col in ("policy_loss", "baseline_loss", "reward_loss", "tf_loss"):
+    for col in ("policy_loss", "baseline_loss", "reward_loss"):
         if col in log and log[col].notna().any():
             b.plot(*smooth(col), label=col)
+    if "tf_loss" in log and log["tf_loss"].notna().any():  # larger scale: own axis
+        b2 = b.twinx()
+        b2.plot(*smooth("tf_loss"), color="tab:red", alpha=0.6, label="tf_loss (right)")
+        b2.set_ylabel("tf_loss")
+        b2.legend(fontsize=8, loc="lower right")
     b.set_title("losses"), b.set_xlabel("iteration")
     for col in [k for k in log.columns if k.endswith(("_bleu4", "_cider"))]:
         d = log[["iteration", col]].dropna()
@@ -593,6 +601,9 @@ def train_arl(cfg: ARLConfig, speaker_checkpoint: str | Path, train_ds: SpeakerD
             raise InputError(f"val set {name!r}", None, "vocab/dims", "the training set's vocabulary and "
                              "feature dims", f"{len(d.vocab)} entries, dims {d.dims}")
     metric = _resolve_metric(cfg.best_metric, list(sets))
+    if metric is not None and not metric.endswith(tuple(f"_{m}" for m in SELECT_METRICS)):
+        raise ValueError(f"ARLConfig.best_metric: expected one of {SELECT_METRICS} (optionally "
+                         f"'<val set>_' first, val sets {list(sets)}), got {cfg.best_metric!r}")
     minimise = metric is not None and metric.endswith(("_loss", "_tal"))
 
     torch.manual_seed(cfg.seed)
@@ -635,6 +646,9 @@ def train_arl(cfg: ARLConfig, speaker_checkpoint: str | Path, train_ds: SpeakerD
         opt_reward.load_state_dict(ckpt["opt_reward"])
         sampler.load_state_dict(ckpt["data_order"])
         _set_rng_states(ckpt["rng"], train_rng)
+        if ckpt["best"].get("metric") != metric and ckpt["best"].get("value") is not None:
+            raise InputError(last_path, None, "best.metric", f"model selection on {metric!r} (val sets "
+                             f"{list(sets)})", ckpt["best"].get("metric"))
         log, best, start = list(ckpt["log"]), dict(ckpt["best"]), int(ckpt["iteration"])
         best.pop("metric", None)
         ckpt = None

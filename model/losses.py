@@ -5,11 +5,14 @@
 * ``L_LM``  token-level negative log-likelihood of the ground truth (mean over tokens).
 * ``L_ULS`` sequence-level unlikelihood (Welleck et al. 2020): from a ground-truth prefix of
   k words (k ~ U[1, min(uls_prefix_max, shortest instruction)], one k per batch) the current
-  model (eval mode, no grad) decodes a greedy continuation of ``uls_len`` tokens; a
-  continuation token is a negative candidate when it completes an n-gram (n = 4) that
-  already occurred earlier in prefix + continuation; the loss is -log(1 - p(candidate))
-  with p from the model in training mode, summed over candidates and divided by the
-  number of continuation tokens (so it is a per-token rate, not a per-candidate mean).
+  model (eval mode, no grad) decodes a greedy continuation of ``uls_len`` tokens (stopping
+  early once every row has emitted <EOS>); a continuation token is a negative candidate
+  when it completes an n-gram (n = 4) that already occurred earlier in the continuation;
+  the loss is -log(1 - p(candidate)) with p from a teacher-forced pass over the
+  continuation in training mode (dropout on, with grad), summed over candidates and
+  divided by the number of continuation tokens, as in the authors' reference code (which
+  differs in marking all n tokens of a repeat and in decoding with grad in one pass; the
+  two-pass form is cheaper here on CPU).
 * ``L_TAL`` binary cross-entropy between the decoder's attention over trajectory steps A_D
   (B,L,T) and the gold token -> viewpoint-span alignment A_GT, over tokens that have an
   alignment and real steps.
@@ -92,17 +95,14 @@ def greedy_continuation(model: Speaker, enc: Encoded, first: torch.Tensor, state
     return torch.stack(out, 1)
 
 
-def unlikelihood(logits: torch.Tensor, cont: torch.Tensor, prefix: torch.Tensor, n: int = 4,
-                 eos_id: int = EOS) -> tuple[torch.Tensor, dict]:
-    """L_ULS from the logits (B,N,V) that predict the continuation ``cont`` (B,N) after the
-    ground-truth ``prefix`` words (B,k)."""
-    B, k = prefix.shape
+def unlikelihood(logits: torch.Tensor, cont: torch.Tensor, n: int = 4, eos_id: int = EOS
+                 ) -> tuple[torch.Tensor, dict]:
+    """L_ULS from the logits (B,N,V) that predict the greedy continuation ``cont`` (B,N)."""
+    B = cont.shape[0]
     is_eos = cont == eos_id
     cont_valid = (is_eos.cumsum(1) - is_eos.long()) == 0      # up to and including the first <EOS>
     logp = torch.log_softmax(logits, -1).gather(-1, cont.unsqueeze(-1)).squeeze(-1)
-    seq = torch.cat([prefix, cont], 1)
-    valid = torch.cat([torch.ones_like(prefix, dtype=torch.bool), cont_valid], 1)
-    cand = repeated_ngram_mask(seq, valid, n)[:, k:] & cont_valid & ~is_eos
+    cand = repeated_ngram_mask(cont, cont_valid & ~is_eos, n)
     one_minus = (1.0 - logp.exp()).clamp(min=1e-5)
     n_tok = cont_valid.sum().clamp(min=1)
     loss = -(torch.log(one_minus) * cand).sum() / n_tok
@@ -120,7 +120,7 @@ def uls_loss(model: Speaker, enc: Encoded, tokens_in: torch.Tensor, state_k, k: 
     cont = greedy_continuation(model, enc, tokens_in[:, k], state_k, cont_len)
     inp = torch.cat([tokens_in[:, k:k + 1], cont[:, :-1]], 1)       # [w_k, c_1..c_{N-1}] -> c_1..c_N
     logits, _, _ = model.decode(inp, enc, state_k)
-    return unlikelihood(logits, cont, tokens_in[:, 1:k + 1], n, model.cfg.eos_id)
+    return unlikelihood(logits, cont, n, model.cfg.eos_id)
 
 
 def speaker_loss(model: Speaker, batch: dict, cfg: TrainConfig, rng: np.random.Generator | None = None,

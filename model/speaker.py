@@ -160,23 +160,28 @@ class StateBridge(nn.Module):
 @dataclass
 class Encoded:
     """Encoder output the decoder attends to: ``ctx`` (B,T,C), ``mask`` (B,T) bool,
-    initial decoder ``state`` ((1,B,H), (1,B,H)), attention ``keys``/``values`` (B,T,Q)."""
+    initial decoder ``state`` ((1,B,H), (1,B,H)), attention ``keys``/``values`` (B,T,Q), and
+    ``step`` = (keys folded with the query map (B,T,H), key bias (B,T), values folded with
+    the context half of the output combine (B,T,H)) for one-token steps."""
 
     ctx: torch.Tensor
     mask: torch.Tensor
     state: tuple[torch.Tensor, torch.Tensor]
     keys: torch.Tensor | None = None
     values: torch.Tensor | None = None
+    step: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None
+
+    def _map(self, f, state_f) -> "Encoded":
+        g = lambda t: None if t is None else f(t)  # noqa: E731
+        return Encoded(f(self.ctx), f(self.mask),
+                       (state_f(self.state[0]), state_f(self.state[1])), g(self.keys), g(self.values),
+                       None if self.step is None else tuple(f(t) for t in self.step))
 
     def index_select(self, idx: torch.Tensor) -> "Encoded":
-        return Encoded(self.ctx[idx], self.mask[idx], (self.state[0][:, idx], self.state[1][:, idx]),
-                       None if self.keys is None else self.keys[idx],
-                       None if self.values is None else self.values[idx])
+        return self._map(lambda t: t[idx], lambda t: t[:, idx])
 
     def detach(self) -> "Encoded":
-        d = lambda t: None if t is None else t.detach()  # noqa: E731
-        return Encoded(self.ctx.detach(), self.mask, (self.state[0].detach(), self.state[1].detach()),
-                       d(self.keys), d(self.values))
+        return self._map(torch.Tensor.detach, torch.Tensor.detach)
 
 
 # ---------------------------------------------------------------------------- SAS encoder
@@ -368,18 +373,32 @@ class InstructionDecoder(nn.Module):
         o = torch.tanh(self.combine(torch.cat([ctx, h], -1)))
         return self.out(self.drop(o)), attn, state
 
-    def step(self, tok: torch.Tensor, enc: Encoded, state):
-        """One token (B,) -> logits (B,V), attention (B,T), state. Same maths as ``forward``
-        with L = 1, but through ``torch.lstm_cell``: nn.LSTM re-packs its weights on every
-        call, which dominates a one-step call."""
+    def step_memory(self, enc: Encoded) -> Encoded:
+        """Fold the query map and the context half of ``combine`` into the per-step memory:
+        q.k = h.(W_q^T k) + b_q.k and W_c[ctx; h] = attn (V W_c1^T) + W_c2 h, so a step costs
+        two H x H products less (same maths as ``forward``)."""
         enc = self.memory(enc)
+        if enc.step is None:
+            Q = self.query.out_features
+            kq = (enc.keys @ self.query.weight) * self.scale                          # (B,T,H)
+            kb = ((enc.keys @ self.query.bias) * self.scale).masked_fill(~enc.mask, NEG_INF)
+            vc = enc.values @ self.combine.weight[:, :Q].t()                         # (B,T,H)
+            enc.step = (kq, kb, vc)
+        return enc
+
+    def step(self, tok: torch.Tensor, enc: Encoded, state):
+        """One token (B,) -> logits (B,V), attention (B,T), state: ``forward`` with L = 1, but
+        through ``torch.lstm_cell`` (nn.LSTM re-packs its weights on every call, which
+        dominates a one-token call) and the folded memory of :meth:`step_memory`."""
+        kq, kb, vc = self.step_memory(enc).step
         lstm = self.lstm
         h, c = torch.lstm_cell(self.drop(self.embedding(tok)), (state[0][0], state[1][0]), lstm.weight_ih_l0,
                                lstm.weight_hh_l0, lstm.bias_ih_l0, lstm.bias_hh_l0)
-        s = (self.query(self.drop(h)).unsqueeze(1) @ enc.keys.transpose(1, 2)).squeeze(1) * self.scale
-        attn = torch.softmax(s.masked_fill(~enc.mask, NEG_INF), -1)                 # (B,T)
-        ctx = (attn.unsqueeze(1) @ enc.values).squeeze(1)
-        o = torch.tanh(self.combine(torch.cat([ctx, h], -1)))
+        s = torch.baddbmm(kb.unsqueeze(1), self.drop(h).unsqueeze(1), kq.transpose(1, 2)).squeeze(1)
+        attn = torch.softmax(s, -1)                                                   # (B,T)
+        Q = self.query.out_features
+        o = torch.tanh(torch.baddbmm(torch.addmm(self.combine.bias, h, self.combine.weight[:, Q:].t()).unsqueeze(1),
+                                     attn.unsqueeze(1), vc).squeeze(1))
         return self.out(self.drop(o)), attn, (h.unsqueeze(0), c.unsqueeze(0))
 
 

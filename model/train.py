@@ -300,17 +300,21 @@ def plot_learning_curve(log: pd.DataFrame, path: Path, title: str = "") -> None:
         if col in log and log[col].notna().any():
             a.plot(log["iteration"], log[col], label=col)
             drawn = True
-    a.set_xlabel("iteration"), a.set_ylabel("training loss"), a.grid(alpha=0.3)
+    for col in [c for c in log.columns if c.endswith(("_loss", "_tal"))]:  # validation losses
+        d = log[["iteration", col]].dropna()
+        if len(d):
+            a.plot(d["iteration"], d[col], "--o", label=col)
+            drawn = True
+    a.set_xlabel("iteration"), a.set_ylabel("loss"), a.grid(alpha=0.3)
     if drawn:
         a.legend()
-    val = [c for c in log.columns if c.endswith(("_bleu4", "_cider", "_loss")) and c != "loss"]
     drawn = False
-    for col in val:
+    for col in [c for c in log.columns if c.endswith(("_bleu4", "_cider"))]:
         d = log[["iteration", col]].dropna()
         if len(d):
             b.plot(d["iteration"], d[col], marker="o", label=col)
             drawn = True
-    b.set_xlabel("iteration"), b.set_ylabel("validation"), b.grid(alpha=0.3)
+    b.set_xlabel("iteration"), b.set_ylabel("validation BLEU-4 / CIDEr (quick)"), b.grid(alpha=0.3)
     if drawn:
         b.legend()
     fig.suptitle(title)

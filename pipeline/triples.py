@@ -139,6 +139,8 @@ def _finish(frames: list[pd.DataFrame]) -> pd.DataFrame:
 
 def all_triples(objects, knowledge, rooms) -> pd.DataFrame:
     """Geometry + ConceptNet triples per view (re-ranked together) and room triples per viewpoint."""
+    if objects.empty:
+        return _empty()
     views = pd.concat([geometry_triples(objects), conceptnet_triples(objects, knowledge)], ignore_index=True)
     if len(views):
         views = _finish([views.rename(columns={"subj": "class_name_a", "obj": "class_name_b"})

@@ -106,6 +106,32 @@ def code_fingerprint(modules: Iterable[ModuleType]) -> str:
     return h.hexdigest()
 
 
+_STAGE_SRC: dict[type, str] = {}
+
+
+def stage_source(cls: type) -> str:
+    """Source of a task module minus the *other* task classes it defines.
+
+    Several small stages may share a module; editing one must not rerun its siblings, but
+    a change to a module-level helper, or to a base class, counts for every stage using it.
+    """
+    if cls in _STAGE_SRC:
+        return _STAGE_SRC[cls]
+    import ast
+
+    mod = sys.modules[cls.__module__]
+    src = Path(inspect.getfile(mod)).read_text()
+    keep = []
+    for node in ast.parse(src).body:
+        if isinstance(node, ast.ClassDef):
+            other = getattr(mod, node.name, None)
+            if isinstance(other, type) and issubclass(other, luigi.Task) and other not in cls.__mro__:
+                continue
+        keep.append(ast.get_source_segment(src, node) or "")
+    _STAGE_SRC[cls] = "\n".join(keep)
+    return _STAGE_SRC[cls]
+
+
 def _module_files(mod: ModuleType) -> list[Path]:
     path = Path(inspect.getfile(mod))
     if path.name == "__init__.py":
@@ -203,7 +229,14 @@ class Stage(luigi.Task):
         return dict(self.get_params())
 
     def code_modules(self) -> list[ModuleType]:
-        return [sys.modules[type(self).__module__], *self.code]
+        return list(self.code)
+
+    def code_fp(self) -> str:
+        """The stage's own source (its class and the module-level code around it, not the
+        other stages defined in the same module) plus the ``code`` library modules."""
+        h = hashlib.sha256(stage_source(type(self)).encode())
+        h.update(code_fingerprint(self.code_modules()).encode())
+        return h.hexdigest()
 
     def fingerprint(self) -> str:
         fp = self.__dict__.get("_fp")
@@ -212,7 +245,7 @@ class Stage(luigi.Task):
                 "task": self.get_task_family(),
                 "params": self.params_dict(),
                 "dataset": dataset().as_dict(),
-                "code": code_fingerprint(self.code_modules()),
+                "code": self.code_fp(),
                 "inputs": {k: t.fingerprint() for k, t in sorted(_flatten_requires(self.requires()).items())},
                 "external": external_signature(self.external_inputs()),
             }
@@ -232,7 +265,7 @@ class Stage(luigi.Task):
             "task": self.get_task_family(),
             "params": self.params_dict(),
             "dataset": dataset().as_dict(),
-            "code_fingerprint": code_fingerprint(self.code_modules()),
+            "code_fingerprint": self.code_fp(),
             "input_fingerprints": {k: t.fingerprint() for k, t in sorted(reqs.items())},
             "fingerprint": self.fingerprint(),
         }

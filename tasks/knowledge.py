@@ -58,7 +58,7 @@ class KnowledgeTriples(Stage):
         know = conceptnet.load_knowledge(list(self.knowledge))
         rooms = vps[["scan", "viewpoint", "room"]]
         t = triples.all_triples(objects, know, rooms)
-        if objects.empty:  # real data without detections: the room is known, the object is not
+        if t.empty:  # no detections (real data, or a detector that found nothing): the room is known, the object is not
             r = rooms.dropna(subset=["room"])
             t = pd.DataFrame({"scan": r.scan, "viewpoint": r.viewpoint, "view": -1, "k": 0, "subj": "",
                               "rel": "in", "obj": r.room, "source": "room", "weight": 1.0, "selected": True})

@@ -58,14 +58,16 @@ class ViewFeatures(ShardedStage):
 
     stage = "view_features"
     code = (features, camera)
-    backend = luigi.ChoiceParameter(choices=FEATURE_BACKENDS, default="",
-                                    description="empty = descriptor on the embedded world, blind on r2r")
+    backend = luigi.Parameter(default="", description=f"one of {FEATURE_BACKENDS}; empty = descriptor on the "
+                                                      "embedded world, blind on r2r")
     resnet_weights = luigi.Parameter(default="", description="torchvision resnet152 ImageNet state dict (.pth)")
     features_file = luigi.Parameter(default="", description="R2R ResNet-152-imagenet.tsv or an HDF5 feature file")
     angle_dim = luigi.IntParameter(default=128, description="R2R angle features appended to every view (0 = none)")
 
     def chosen_backend(self) -> str:
         if self.backend:
+            if self.backend not in FEATURE_BACKENDS:
+                raise ValueError(f"[ViewFeatures] backend: expected one of {FEATURE_BACKENDS}, got {self.backend!r}")
             return self.backend
         return "descriptor" if dataset().name == "synthetic" else "blind"
 
@@ -287,6 +289,7 @@ def _unseen_scans() -> set[str]:
 class PrecomputeBoxes(ShardedStage):
     """Faster R-CNN over all 36 views of every viewpoint: ``boxes/detections.parquet``
     (scan, viewpoint, view, det, class_id, class_name, score, x1..y2 pixels, roi_row),
+    ``boxes/ground_truth_boxes.parquet`` (instance-buffer boxes, for measurement only),
     ``boxes/roi_features.h5`` ({scan}_{viewpoint} -> (n_detections, D), row ``roi_row``),
     ``boxes/quality.json`` + ``boxes/per_class.parquet``: precision/recall at IoU 0.5 on the
     val_unseen houses against the rendered ground truth.
@@ -331,6 +334,7 @@ class PrecomputeBoxes(ShardedStage):
         gts = pd.concat([pd.read_parquet(t.path("ground_truth_boxes.parquet")) for t in shards], ignore_index=True)
         cols = ["scan", "viewpoint", "view", "det", "class_id", "class_name", "score", "x1", "y1", "x2", "y2", "roi_row"]
         out.write_parquet("detections.parquet", dets[cols])
+        out.write_parquet("ground_truth_boxes.parquet", gts)  # rendered ground truth: for measurement only
         with h5py.File(out.path("roi_features.h5"), "w") as f:
             for t in shards:
                 with h5py.File(t.path("roi_features.h5"), "r") as s:
@@ -429,6 +433,6 @@ class LiftBoxes(ShardedStage):
         vps = pd.read_parquet(d["import"] / "viewpoints.parquet")
         unseen = _unseen_scans()
         q = lift.lifting_errors(obj[obj.scan.isin(unseen)], gt, vps)
-        q["invalid"] = obj[~obj.valid].groupby("reason").size().to_dict()
+        q["invalid"] = obj.loc[~obj["valid"].astype(bool), "reason"].value_counts().to_dict()
         q["boxes"] = len(obj)
         out.write_json("quality.json", q)

@@ -86,7 +86,8 @@ def evaluation_splits(paths: pd.DataFrame) -> list[str]:
 class SpeakerData:
     """Tables and features for one variant: train set (+ path mixing), val sets, eval sets."""
 
-    def __init__(self, task: "Stage", use_pm: bool, use_structural: bool, use_semantic: bool):
+    def __init__(self, task: "Stage", use_pm: bool, use_structural: bool, use_semantic: bool,
+                 extra: tuple[pd.DataFrame, pd.DataFrame] | None = None):
         d = task.input_dirs()
         self.viewpoints = pd.read_parquet(d["import"] / "viewpoints.parquet")
         self.edges = pd.read_parquet(d["import"] / "edges.parquet")
@@ -99,6 +100,9 @@ class SpeakerData:
         if "r4r" in d:
             parts_p.append(pd.read_parquet(d["r4r"] / "paths.parquet"))
             parts_i.append(pd.read_parquet(d["r4r"] / "instructions.parquet"))
+        if extra is not None:  # e.g. augmentation paths to generate for
+            parts_p.append(extra[0])
+            parts_i.append(extra[1])
         cols_p = ["split", "path_id", "scan", "path", "heading", "distance"]
         cols_i = ["split", "instr_id", "path_id", "text", "sub_instructions", "chunk_view"]
         self.paths = pd.concat([p[cols_p] for p in parts_p], ignore_index=True)

@@ -292,6 +292,18 @@ def test_checkpoint_from_another_vocabulary_is_rejected(data, speaker_ckpt, tmp_
                      tmp_path / "y")["resumed_from"] == 2
     with pytest.raises(InputError, match="format"):
         train_arl(acfg(), tmp_path / "y" / "last.pt", data["train"], None, tmp_path / "z")
+    # resuming from another initial speaker (same vocabulary and sizes)
+    other_tf = train_speaker(TrainConfig(iterations=1, batch_size=4, uls_len=6, progress_bar=False, seed=1), MODEL,
+                             data["train"], None, tmp_path / "tf2").last_checkpoint
+    with pytest.raises(InputError, match=r"init\.fingerprint"):
+        train_arl(acfg(iterations=4, val_at_start=False), other_tf, data["train"], None, tmp_path / "y")
+    # model selection must stay on the same val set, and be a known metric
+    train_arl(acfg(iterations=2, val_every=2), speaker_ckpt, data["train"], {"val_seen": data["val"]}, tmp_path / "v")
+    with pytest.raises(InputError, match=r"best\.metric"):
+        train_arl(acfg(iterations=4, val_every=2), speaker_ckpt, data["train"], {"val_unseen": data["val"]},
+                  tmp_path / "v")
+    with pytest.raises(ValueError, match="best_metric"):
+        train_arl(acfg(best_metric="spice"), speaker_ckpt, data["train"], data["val"], tmp_path / "w")
 
 
 def test_plot_arl_from_log(tmp_path):

@@ -11,7 +11,7 @@ import torch
 
 from pipeline.detection import (
     BACKGROUND, DETECTION_COLUMNS, DetectorError, TrainConfig, box_features, box_iou, build_detector, build_kwargs,
-    class_of_objects, compact_vocab, detect_views, evaluate_detections, groundtruth_detections, gt_from_renders,
+    class_of_objects, compact_vocab, detect_rendered_views, detect_views, evaluate_detections, groundtruth_detections, gt_from_renders,
     gt_objects_table, load_detector, load_real_views, load_vocab, load_vocab_synonyms, samples_from_renders,
     save_detector, train_detector,
 )
@@ -276,6 +276,22 @@ def test_detect_views_deterministic_and_counts_empty(small_model, h5, vocab):
     assert len(empty.table) == 0 and empty.roi_features.shape == (0, 128)
     assert empty.stats["n_views"] == 6 and empty.stats["n_empty_views"] == 6
     assert not small_model.training
+
+
+def test_detect_rendered_views_shard(small_model, h5, vocab):
+    vp2 = f"{2:032x}"
+    seen = []
+    r = detect_rendered_views(small_model, h5, vocab, viewpoints=[vp2], top_k=2, score_threshold=0.0,
+                              progress=lambda d, n: seen.append((d, n)))
+    assert list(r.table.columns) == ["scan", "viewpoint", *DETECTION_COLUMNS] and seen == [(1, 1)]
+    assert (r.table["scan"] == "detecthouse").all() and (r.table["viewpoint"] == vp2).all()
+    assert r.stats["n_viewpoints"] == 1 and r.stats["n_views"] == 36 and len(r.table) == 72
+    direct = detect_views(small_model, read_views(h5, vp2)["rgb"], batch_size=12, top_k=2, score_threshold=0.0,
+                          class_names=vocab)
+    pd.testing.assert_frame_equal(r.table.drop(columns=["scan", "viewpoint"]), direct.table)
+    np.testing.assert_array_equal(r.roi_features, direct.roi_features)
+    none = detect_rendered_views(small_model, h5, vocab, viewpoints=[])
+    assert len(none.table) == 0 and none.table["view"].dtype == np.int64 and none.roi_features.shape == (0, 128)
 
 
 def test_real_views_end_to_end(tmp_path):

@@ -88,12 +88,21 @@ def test_code_change_reruns_stage_and_downstream_only(toy):
     luigi_run(toy, "ToyAll")
     before = run_ids(toy)
     src = (toy / "toy_stages.py").read_text()
+    # edit B's code: B and its downstream C rerun, A (same module, upstream) does not
+    (toy / "toy_stages.py").write_text(src.replace("df.assign(y=df.x * self.factor)", "df.assign(y=df.x * self.factor * 1)"))
+    luigi_run(toy, "ToyAll")
+    assert changed(before, run_ids(toy)) == {"b", "c"}
+    # edit C's code: only C
+    mid = run_ids(toy)
+    src = (toy / "toy_stages.py").read_text()
     (toy / "toy_stages.py").write_text(src.replace("df.assign(z=df.y + 1)", "df.assign(z=df.y + 2)"))
     luigi_run(toy, "ToyAll")
-    # the toy module holds all three stages, so all share one code fingerprint... except that
-    # code fingerprints are per *module*: separate modules are what real stages use. Here we
-    # check the file-level rule: every stage defined in the edited module reruns.
-    assert changed(before, run_ids(toy)) == {"a", "b", "c"}
+    assert changed(mid, run_ids(toy)) == {"c"}
+    # a module-level change (an import, a helper) counts for every stage of the module
+    mid = run_ids(toy)
+    (toy / "toy_stages.py").write_text("import os  # noqa\n" + (toy / "toy_stages.py").read_text())
+    luigi_run(toy, "ToyAll")
+    assert changed(mid, run_ids(toy)) == {"a", "b", "c"}
 
 
 def test_code_change_in_library_module_reruns_only_its_users(toy):

@@ -154,6 +154,21 @@ def _padding_checks(m, b, cfg):
 
 
 @pytest.mark.parametrize("arch", ARCHS)
+def test_stepwise_decoder_equals_teacher_forcing(arch):
+    cfg = tiny_cfg(arch)
+    torch.manual_seed(0)
+    m = Speaker(cfg).eval()
+    b = random_batch(cfg, 3, 5, 7, seed=8, ragged=True)
+    with torch.no_grad():
+        enc = m.encode(b)
+        logits, attn, _ = m.decode(b["tokens_in"], enc)
+        state = enc.state
+        for t in range(7):
+            lt, at, state = m.step(b["tokens_in"][:, t], enc, state)
+            assert torch.allclose(lt, logits[:, t], atol=1e-5) and torch.allclose(at, attn[:, t], atol=1e-6)
+
+
+@pytest.mark.parametrize("arch", ARCHS)
 def test_training_step_reduces_loss(arch):
     cfg = tiny_cfg(arch, dropout=0.0, feat_dropout=0.0)
     torch.manual_seed(0)

@@ -13,7 +13,9 @@ from pipeline.detection.data import (
     GT_COLUMNS, groundtruth_detections, gt_from_renders, gt_objects_table, load_real_views, samples_from_renders,
 )
 from pipeline.detection.evaluate import box_iou, evaluate_detections
-from pipeline.detection.infer import DETECTION_COLUMNS, DetectionResult, box_features, detect_views
+from pipeline.detection.infer import (
+    DETECTION_COLUMNS, DetectionResult, box_features, detect_rendered_views, detect_views,
+)
 from pipeline.detection.model import (
     ARCHS, DetectorError, build_detector, build_kwargs, load_detector, read_checkpoint, roi_feature_dim,
     save_detector,
@@ -23,7 +25,7 @@ from pipeline.detection.vocab import BACKGROUND, class_of_objects, compact_vocab
 
 __all__ = [
     "ARCHS", "BACKGROUND", "DETECTION_COLUMNS", "GT_COLUMNS", "DetectionResult", "DetectorError", "TrainConfig",
-    "box_features", "box_iou", "build_detector", "build_kwargs", "class_of_objects", "compact_vocab",
+    "box_features", "box_iou", "detect_rendered_views", "build_detector", "build_kwargs", "class_of_objects", "compact_vocab",
     "detect_views", "evaluate_detections", "groundtruth_detections", "gt_from_renders", "gt_objects_table",
     "load_detector", "load_real_views", "load_vocab", "load_vocab_synonyms", "read_checkpoint",
     "roi_feature_dim", "samples_from_renders", "save_detector", "train_detector",

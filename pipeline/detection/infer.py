@@ -190,3 +190,45 @@ def box_features(model, images, boxes: Sequence[np.ndarray], batch_size: int = 8
     if not out:
         return np.zeros((0, roi_feature_dim(model)), np.float32)
     return torch.cat(out).numpy().astype(np.float32)
+
+
+def detect_rendered_views(model, h5_path, class_names: Sequence[str] | None = None, viewpoints: Sequence[str] | None = None,
+                          batch_size: int = 12, top_k: int = 6, score_threshold: float = 0.2,
+                          nms_iou: float | None = None, progress=None) -> DetectionResult:
+    """:func:`detect_views` over every viewpoint (or the given ones) of a rendered-views
+    HDF5 file (``render_house``), for one PrecomputeBoxes shard. The table gets ``scan``
+    and ``viewpoint`` in front of ``DETECTION_COLUMNS`` (the detections contract) and
+    stays row-aligned with ``roi_features``; ``stats`` sums views over viewpoints and adds
+    ``n_viewpoints``. ``progress(done, total)`` is called after each viewpoint."""
+    import h5py  # noqa: PLC0415
+
+    from pipeline.errors import InputError  # noqa: PLC0415
+    from pipeline.world.render import read_views  # noqa: PLC0415
+
+    try:
+        with h5py.File(h5_path, "r") as f:
+            scan = str(f.attrs["scan"])
+            vps = sorted(k for k in f.keys() if hasattr(f[k], "keys")) if viewpoints is None else list(viewpoints)
+    except (OSError, KeyError) as e:
+        raise InputError(h5_path, None, "scan", "a rendered-views HDF5 file with a 'scan' attribute", str(e)) from e
+    tables, feats = [], []
+    stats = {"n_viewpoints": len(vps), "n_views": 0, "n_empty_views": 0, "n_detections": 0, "seconds": 0.0}
+    for i, vp in enumerate(vps):
+        r = detect_views(model, read_views(h5_path, vp)["rgb"], batch_size=batch_size, top_k=top_k,
+                         score_threshold=score_threshold, class_names=class_names, nms_iou=nms_iou)
+        t = r.table
+        t.insert(0, "viewpoint", vp)
+        t.insert(0, "scan", scan)
+        tables.append(t)
+        feats.append(r.roi_features)
+        for k in ("n_views", "n_empty_views", "n_detections", "seconds"):
+            stats[k] += r.stats[k]
+        if progress is not None:
+            progress(i + 1, len(vps))
+    stats["views_per_s"] = stats["n_views"] / stats["seconds"] if stats["seconds"] > 0 else float("nan")
+    if not tables:
+        dtypes = {"scan": object, "viewpoint": object, "view": np.int64, "det": np.int64, "class_id": np.int64,
+                  "class_name": object}
+        empty = pd.DataFrame({c: pd.Series(dtype=dtypes.get(c, np.float32)) for c in ["scan", "viewpoint", *DETECTION_COLUMNS]})
+        return DetectionResult(empty, np.zeros((0, roi_feature_dim(model)), np.float32), stats)
+    return DetectionResult(pd.concat(tables, ignore_index=True), np.concatenate(feats), stats)

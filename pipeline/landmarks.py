@@ -1,0 +1,67 @@
+"""Landmark grounding: does a generated instruction name objects that are actually there?
+
+For the embedded world (objects matter by construction) the objects *visible along a path*
+are the ground-truth classes seen in the renders of its viewpoints (instance buffers, at
+least ``min_pixels`` pixels). A mention is a class name (one or two words, plurals folded)
+found in the instruction's R2R tokens. Per model and split:
+- ``landmark_precision``: mentions that are visible along the path / all mentions;
+- ``landmark_recall``: distinct visible classes named / distinct visible classes that the
+  human references of the path name (the ones worth naming);
+- ``mentions_per_instruction``.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+
+from pipeline.nlp import r2r_tokenize
+
+
+def _mentions(tokens: list[str], names: dict[tuple[str, ...], str]) -> list[str]:
+    out, i = [], 0
+    while i < len(tokens):
+        for n in (2, 1):
+            key = tuple(t[:-1] if n == 1 and t.endswith("s") and tuple([t[:-1]]) in names else t
+                        for t in tokens[i:i + n])
+            if len(key) == n and key in names:
+                out.append(names[key])
+                i += n
+                break
+        else:
+            i += 1
+    return out
+
+
+def landmark_scores(texts: pd.DataFrame, paths: pd.DataFrame, visible: dict[tuple[str, str], set[str]],
+                    classes: list[str], references: pd.DataFrame | None = None) -> dict:
+    """texts: (path_id, text) one per path; paths: (path_id, scan, path); visible: (scan, vp) -> classes;
+    references: (path_id, text) human instructions (for recall)."""
+    names = {tuple(c.split()): c for c in classes}
+    vis_path = {pid: set().union(*[visible.get((scan, v), set()) for v in path])
+                for pid, scan, path in zip(paths.path_id, paths.scan, paths.path)}
+    n_ment = n_ok = 0
+    rec_num = rec_den = 0
+    ref_named: dict = {}
+    if references is not None:
+        for pid, t in zip(references.path_id, references.text):
+            ref_named.setdefault(pid, set()).update(_mentions(r2r_tokenize(t), names))
+    for pid, t in zip(texts.path_id, texts.text):
+        m = _mentions(r2r_tokenize(str(t)), names)
+        vis = vis_path.get(pid, set())
+        n_ment += len(m)
+        n_ok += sum(x in vis for x in m)
+        worth = ref_named.get(pid, set()) & vis
+        rec_den += len(worth)
+        rec_num += len(worth & set(m))
+    return {"landmark_precision": n_ok / n_ment if n_ment else float("nan"),
+            "landmark_recall": rec_num / rec_den if rec_den else float("nan"),
+            "mentions_per_instruction": n_ment / max(len(texts), 1), "n": int(len(texts))}
+
+
+def visible_classes(gt_boxes: pd.DataFrame, class_names: dict[int, str], min_pixels: int = 20) -> dict:
+    """(scan, viewpoint) -> set of class names visible in any of its 36 views."""
+    g = gt_boxes[gt_boxes["n_pixels"] >= min_pixels]
+    out: dict = {}
+    for (s, v), cls in g.groupby(["scan", "viewpoint"])["class_id"]:
+        out[(s, v)] = {class_names[int(c)] for c in np.unique(cls) if int(c) in class_names}
+    return out
