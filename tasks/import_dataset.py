@@ -20,7 +20,8 @@ class ImportDataset(Stage):
     code = (dataset_io, r2r_io, connectivity)
 
     splits = luigi.ListParameter(default=[], description="splits to import; empty = all splits of the dataset")
-    check_hops = luigi.BoolParameter(default=True, description="require consecutive path viewpoints to share an edge")
+    check_hops = luigi.BoolParameter(default=True, parsing=luigi.BoolParameter.EXPLICIT_PARSING,
+                                     description="require consecutive path viewpoints to share an edge (true|false)")
 
     def requires(self):
         if dataset().name == "synthetic":

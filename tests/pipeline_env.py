@@ -34,13 +34,13 @@ def write_cfg(tmp: Path, extra: str = "") -> Path:
 
 
 def luigi_cmd(tmp: Path, *args: str, local: bool = True, check: bool = True, timeout: int = 600,
-              profile: str | None = None) -> subprocess.CompletedProcess:
+              profile: str | None = None, cwd: Path | None = None) -> subprocess.CompletedProcess:
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     env.pop("LUIGI_CONFIG_PATH", None)
     if profile:
         env["LUIGI_CONFIG_PATH"] = profile
     cmd = [sys.executable, "-m", "luigi", "--module", "tasks", *args] + (["--local-scheduler"] if local else [])
-    p = subprocess.run(cmd, cwd=tmp, env=env, capture_output=True, text=True, timeout=timeout)
+    p = subprocess.run(cmd, cwd=cwd or tmp, env=env, capture_output=True, text=True, timeout=timeout)
     if check:
         assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-6000:]
     return p
