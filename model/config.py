@@ -162,7 +162,7 @@ class TrainConfig:
     uls_ngram: int = 4                # n of the repeated n-grams that ULS penalises
     uls_len: int = 32                 # greedy continuation length
     uls_prefix_max: int = 40          # ground-truth prefix length ~ U[1, min(this, shortest instr)]
-    uls_every: int = 1                # apply ULS every k-th iteration
+    uls_every: int = 1                # apply ULS every k-th iteration (2 ~ the reference code's rate 0.5)
     forcing: str = "teacher"          # "teacher" | "student"
     student_mode: str = "sample"      # student forcing: "sample" | "argmax" previous token
     # --- validation / checkpoints / logs ---

@@ -12,7 +12,8 @@
   continuation in training mode (dropout on, with grad), summed over candidates and
   divided by the number of continuation tokens, as in the authors' reference code (which
   differs in marking all n tokens of a repeat and in decoding with grad in one pass; the
-  two-pass form is cheaper here on CPU).
+  two-pass form is cheaper here on CPU). The grad pass stops at the batch's last
+  candidate and is skipped when there is none: exact, and cheap once repeats are rare.
 * ``L_TAL`` binary cross-entropy between the decoder's attention over trajectory steps A_D
   (B,L,T) and the gold token -> viewpoint-span alignment A_GT, over tokens that have an
   alignment and real steps.
@@ -95,19 +96,21 @@ def greedy_continuation(model: Speaker, enc: Encoded, first: torch.Tensor, state
     return torch.stack(out, 1)
 
 
-def unlikelihood(logits: torch.Tensor, cont: torch.Tensor, n: int = 4, eos_id: int = EOS
-                 ) -> tuple[torch.Tensor, dict]:
-    """L_ULS from the logits (B,N,V) that predict the greedy continuation ``cont`` (B,N)."""
-    B = cont.shape[0]
+def uls_candidates(cont: torch.Tensor, n: int = 4, eos_id: int = EOS) -> tuple[torch.Tensor, torch.Tensor]:
+    """Negative candidates of a continuation (B,N) -> (candidate mask, valid mask), both (B,N):
+    valid = up to and including the first <EOS>; candidate = a valid non-<EOS> token that
+    completes an n-gram seen earlier in the continuation."""
     is_eos = cont == eos_id
-    cont_valid = (is_eos.cumsum(1) - is_eos.long()) == 0      # up to and including the first <EOS>
-    logp = torch.log_softmax(logits, -1).gather(-1, cont.unsqueeze(-1)).squeeze(-1)
-    cand = repeated_ngram_mask(cont, cont_valid & ~is_eos, n)
+    valid = (is_eos.cumsum(1) - is_eos.long()) == 0
+    return repeated_ngram_mask(cont, valid & ~is_eos, n), valid
+
+
+def unlikelihood(logits: torch.Tensor, cont: torch.Tensor, cand: torch.Tensor, n_tokens: int) -> torch.Tensor:
+    """-sum_candidates log(1 - p(c)) / n_tokens; logits (B,N',V) predict cont[:, :N']."""
+    N = logits.shape[1]
+    logp = torch.log_softmax(logits, -1).gather(-1, cont[:, :N].unsqueeze(-1)).squeeze(-1)
     one_minus = (1.0 - logp.exp()).clamp(min=1e-5)
-    n_tok = cont_valid.sum().clamp(min=1)
-    loss = -(torch.log(one_minus) * cand).sum() / n_tok
-    n_cand = int(cand.sum())
-    return loss, {"uls_candidates": n_cand / B, "uls_rep_rate": n_cand / int(n_tok)}
+    return -(torch.log(one_minus) * cand[:, :N]).sum() / max(n_tokens, 1)
 
 
 def uls_loss(model: Speaker, enc: Encoded, tokens_in: torch.Tensor, state_k, k: int, n: int = 4,
@@ -115,12 +118,19 @@ def uls_loss(model: Speaker, enc: Encoded, tokens_in: torch.Tensor, state_k, k: 
     """Sequence-level unlikelihood from the decoder state after [<BOS>, w_1..w_{k-1}].
 
     ``state_k``: decoder (h, c) after those k inputs (with grad); ``tokens_in[:, k]`` is w_k,
-    the last prefix word.
+    the last prefix word. The grad pass stops at the last candidate of the batch (later
+    positions add nothing to the loss) and is skipped when there is none.
     """
     cont = greedy_continuation(model, enc, tokens_in[:, k], state_k, cont_len)
-    inp = torch.cat([tokens_in[:, k:k + 1], cont[:, :-1]], 1)       # [w_k, c_1..c_{N-1}] -> c_1..c_N
+    cand, valid = uls_candidates(cont, n, model.cfg.eos_id)
+    n_tok, n_cand = int(valid.sum()), int(cand.sum())
+    stats = {"uls_candidates": n_cand / cont.shape[0], "uls_rep_rate": n_cand / max(n_tok, 1)}
+    if n_cand == 0:
+        return torch.zeros(()), stats
+    last = int(cand.any(0).nonzero().max()) + 1
+    inp = torch.cat([tokens_in[:, k:k + 1], cont[:, :last - 1]], 1)    # [w_k, c_1..] -> c_1..c_last
     logits, _, _ = model.decode(inp, enc, state_k)
-    return unlikelihood(logits, cont, n, model.cfg.eos_id)
+    return unlikelihood(logits, cont, cand, n_tok), stats
 
 
 def speaker_loss(model: Speaker, batch: dict, cfg: TrainConfig, rng: np.random.Generator | None = None,

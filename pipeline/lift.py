@@ -41,59 +41,89 @@ OUT_COLUMNS = ["cx", "cy", "pos_x", "pos_y", "pos_z", "distance", "size", "exten
 
 
 def view_points(depth: np.ndarray, K: np.ndarray, backend: str = "open3d") -> np.ndarray:
-    """(H, W) z-depth -> (H, W, 3) camera-frame points (OpenCV axes), NaN where depth <= 0/NaN."""
+    """(H, W) or (V, H, W) z-depth -> (..., H, W, 3) camera-frame points (OpenCV axes), NaN where
+    depth <= 0 / NaN.
+
+    open3d backend: all V views go through ONE ``create_from_depth_image`` call on the views
+    stacked into a (V*H, W) image; a pixel of view k then sits k*H rows below its own row, so
+    its y comes out k*H*z/f too large and is corrected exactly afterwards.
+    """
     d = np.ascontiguousarray(depth, np.float32)
+    single = d.ndim == 2
+    if single:
+        d = d[None]
+    V, h, w = d.shape
     bad = ~np.isfinite(d) | (d <= 0)
+    d0 = np.where(bad, 0, d).astype(np.float32)
     if backend == "open3d":
         from pipeline.o3d import import_open3d
 
         o3d = import_open3d()
-        h, w = d.shape
-        intr = o3d.camera.PinholeCameraIntrinsic(w, h, K[0, 0], K[1, 1], K[0, 2] - 0.5, K[1, 2] - 0.5)
         # open3d puts pixel centres at integer coordinates: shift the principal point by half a pixel
+        intr = o3d.camera.PinholeCameraIntrinsic(w, V * h, K[0, 0], K[1, 1], K[0, 2] - 0.5, K[1, 2] - 0.5)
         pcd = o3d.geometry.PointCloud.create_from_depth_image(
-            o3d.geometry.Image(np.where(bad, 0, d)), intr, depth_scale=1.0, depth_trunc=1e6, stride=1,
+            o3d.geometry.Image(d0.reshape(V * h, w)), intr, depth_scale=1.0, depth_trunc=1e6, stride=1,
             project_valid_depth_only=False)
-        pts = np.asarray(pcd.points, dtype=np.float32).reshape(h, w, 3)
+        pts = np.asarray(pcd.points, dtype=np.float32).reshape(V, h, w, 3)
+        pts[..., 1] -= (np.arange(V, dtype=np.float32) * h)[:, None, None] * d0 / np.float32(K[1, 1])
     elif backend == "numpy":
-        pts = camera.backproject(np.where(bad, 0, d), K).reshape(*d.shape, 3).astype(np.float32)
+        pts = camera.backproject(d0, K).reshape(V, h, w, 3).astype(np.float32)
     else:
         raise ValueError(f"backend must be 'open3d' or 'numpy', got {backend!r}")
     pts[bad] = np.nan
-    return pts
+    return pts[0] if single else pts
 
 
-def to_agent_frame(pts_cam: np.ndarray, heading: float, elevation: float) -> np.ndarray:
-    """Camera-frame points -> agent frame (x right, y forward, z up at panorama heading 0)."""
+def to_agent_frame(pts_cam: np.ndarray, heading, elevation) -> np.ndarray:
+    """Camera-frame points -> agent frame (x right, y forward, z up at panorama heading 0).
+    Scalars: one view (..., 3); arrays of V angles: (V, H, W, 3) points."""
     R = camera.camera_rotation(heading, elevation).astype(np.float32)  # world-from-camera
-    return pts_cam @ R.T
+    if R.ndim == 2:
+        return pts_cam @ R.T
+    V = len(R)
+    # batched matmul (einsum without optimisation is ~10x slower here)
+    return np.matmul(pts_cam.reshape(V, -1, 3), R.transpose(0, 2, 1)).reshape(pts_cam.shape)
 
 
-def lift_view(depth: np.ndarray, boxes: np.ndarray, K: np.ndarray, heading: float, elevation: float,
-              camera_height: float = 1.5, min_points: int = 20, backend: str = "open3d") -> pd.DataFrame:
-    """Lift the (N, 4) xyxy pixel boxes of one view. Returns one row per box (OUT_COLUMNS)."""
-    h, w = depth.shape
+def _quantiles(p: np.ndarray, lo: float = 0.02, hi: float = 0.98) -> tuple[np.ndarray, np.ndarray]:
+    """Per-column 2nd/98th percentiles by one sort (np.percentile's overhead dominates small boxes)."""
+    s = np.sort(p, axis=0)
+    n = len(s) - 1
+    return s[int(round(lo * n))], s[int(round(hi * n))]
+
+
+def lift_viewpoint(depth: np.ndarray, boxes: np.ndarray, views: np.ndarray, K: np.ndarray,
+                   headings=None, elevations=None, camera_height: float = 1.5, min_points: int = 20,
+                   backend: str = "open3d") -> pd.DataFrame:
+    """Lift every box of one viewpoint: depth (V, H, W) of its views, boxes (N, 4) xyxy pixels
+    with ``views`` (N,) the view of each box. Angles default to the 36-view convention.
+    Returns one row per box (OUT_COLUMNS), in input order."""
+    V, h, w = depth.shape
     boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
-    pts = to_agent_frame(view_points(depth, K, backend), heading, elevation)
-    # floor rejection: height above floor = z + camera height
-    floor = pts[..., 2] + camera_height < FLOOR_EPS
-    rng = np.linalg.norm(pts, axis=-1)
-    rng[floor] = np.nan
+    views = np.asarray(views, dtype=np.int64).reshape(-1)
+    if headings is None:
+        headings, elevations = camera.view_angles()
+    used = np.unique(views)
+    pts_all = to_agent_frame(view_points(depth[used], K, backend), np.asarray(headings)[used],
+                             np.asarray(elevations)[used])
+    slot = np.searchsorted(used, views)
+    rng_all = np.linalg.norm(pts_all, axis=-1)
+    rng_all[pts_all[..., 2] + camera_height < FLOOR_EPS] = np.nan  # floor rejection
     f = K[1, 1]
     out = np.full((len(boxes), 10), np.nan)
     n_pts = np.zeros(len(boxes), np.int64)
-    reason = np.array(["ok"] * len(boxes), dtype=object)
+    reason = np.full(len(boxes), "ok", dtype=object)
     x1 = np.clip(np.floor(boxes[:, 0]), 0, w).astype(int)
     y1 = np.clip(np.floor(boxes[:, 1]), 0, h).astype(int)
     x2 = np.clip(np.ceil(boxes[:, 2]), 0, w).astype(int)
     y2 = np.clip(np.ceil(boxes[:, 3]), 0, h).astype(int)
     out[:, 0] = (boxes[:, 0] + boxes[:, 2]) / 2 / w
     out[:, 1] = (boxes[:, 1] + boxes[:, 3]) / 2 / h
-    for i in range(len(boxes)):  # a handful of numpy calls per box; boxes per view are few
+    for i in range(len(boxes)):  # a handful of small numpy calls per box
         if x2[i] <= x1[i] or y2[i] <= y1[i]:
             reason[i] = "bad_box"
             continue
-        r = rng[y1[i]:y2[i], x1[i]:x2[i]]
+        r = rng_all[slot[i], y1[i]:y2[i], x1[i]:x2[i]]
         bw, bh = x2[i] - x1[i], y2[i] - y1[i]
         mx, my = int(bw * (1 - CENTRAL) / 2), int(bh * (1 - CENTRAL) / 2)
         centre = r[my:bh - my, mx:bw - mx]
@@ -107,17 +137,18 @@ def lift_view(depth: np.ndarray, boxes: np.ndarray, K: np.ndarray, heading: floa
         tol = np.clip(TOL_SCALE * bw * seed / f, TOL_MIN, TOL_MAX)
         with np.errstate(invalid="ignore"):
             keep = np.abs(r - seed) < tol
-            seed = np.median(r[keep]) if keep.any() else seed
-            keep = np.abs(r - seed) < tol
-        p = pts[y1[i]:y2[i], x1[i]:x2[i]][keep]
+            if keep.any():
+                seed = np.median(r[keep])
+                keep = np.abs(r - seed) < tol
+        p = pts_all[slot[i], y1[i]:y2[i], x1[i]:x2[i]][keep]
         n_pts[i] = len(p)
         if len(p) < min_points:
             reason[i] = "too_few_points"
             continue
-        lo, hi = np.percentile(p, [2, 98], axis=0)
+        lo, hi = _quantiles(p)
         c, ext = (lo + hi) / 2, np.maximum(hi - lo, 1e-3)
         out[i, 2:5] = c
-        out[i, 5] = np.linalg.norm(c)
+        out[i, 5] = np.sqrt(c @ c)
         out[i, 6] = ext.prod()
         out[i, 7:10] = ext
     df = pd.DataFrame(out, columns=OUT_COLUMNS[:10])
@@ -125,6 +156,14 @@ def lift_view(depth: np.ndarray, boxes: np.ndarray, K: np.ndarray, heading: floa
     df["valid"] = reason == "ok"
     df["reason"] = reason
     return df
+
+
+def lift_view(depth: np.ndarray, boxes: np.ndarray, K: np.ndarray, heading: float, elevation: float,
+              camera_height: float = 1.5, min_points: int = 20, backend: str = "open3d") -> pd.DataFrame:
+    """Lift the (N, 4) xyxy pixel boxes of one view (see :func:`lift_viewpoint`)."""
+    boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
+    return lift_viewpoint(np.asarray(depth)[None], boxes, np.zeros(len(boxes), np.int64), K, [heading], [elevation],
+                          camera_height, min_points, backend)
 
 
 # ----------------------------------------------------------------------------- measurement

@@ -383,16 +383,18 @@ class LiftBoxesScan(Stage):
             v = render.read_views(h5, vp)
             K = camera.intrinsics(v["depth"].shape[2], v["depth"].shape[1])
             gv = gts[gts.viewpoint == vp]
-            per_view = []
-            for view, db in dv.groupby("view", sort=True):
-                boxes = db[["x1", "y1", "x2", "y2"]].to_numpy()
-                res = lift.lift_view(v["depth"][view], boxes, K, heads[view], elevs[view],
-                                     camera_height=float(height.get(vp, 1.5)), min_points=self.min_points,
-                                     backend=self.backend)
+            boxes = dv[["x1", "y1", "x2", "y2"]].to_numpy()
+            res = lift.lift_viewpoint(v["depth"], boxes, dv["view"].to_numpy(), K, heads, elevs,
+                                      camera_height=float(height.get(vp, 1.5)), min_points=self.min_points,
+                                      backend=self.backend)
+            match = np.full(len(dv), -1, np.int64)
+            views = dv["view"].to_numpy()
+            for view in np.unique(views):  # ground-truth matching (measurement only), per view
+                sel = np.flatnonzero(views == view)
                 g = gv[gv.view == view]
-                gt_cls = dict(zip(g.object_id, g.class_id))
-                match = lift.match_to_ground_truth(boxes, list(db.class_id), g, gt_cls)
-                per_view.append(pd.concat([db.reset_index(drop=True), res], axis=1).assign(gt_object_id=match))
+                match[sel] = lift.match_to_ground_truth(boxes[sel], list(dv["class_id"].to_numpy()[sel]), g,
+                                                        dict(zip(g.object_id, g.class_id)))
+            per_view = [pd.concat([dv.reset_index(drop=True), res], axis=1).assign(gt_object_id=match)]
             frames.append(lift.fuse_viewpoint(pd.concat(per_view, ignore_index=True)) if self.fuse_views
                           else pd.concat(per_view, ignore_index=True))
             self.progress(n + 1, len(groups), f"{self.scan} viewpoints")

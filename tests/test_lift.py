@@ -70,3 +70,18 @@ def test_invalid_cases_are_recorded_not_raised():
     out = lift.lift_view(depth_nan, np.concatenate([boxes, tiny, degenerate]), K, 0.0, 0.0)
     assert out.reason.tolist() == ["no_depth", "too_few_points", "bad_box"]
     assert not out.valid.any()
+
+
+def test_stacked_open3d_backprojection_matches_per_view_numpy():
+    depth, K, boxes = _render_box_scene()
+    stack = np.stack([depth, depth * 1.5, depth * 0.7])
+    a = lift.view_points(stack, K, "open3d")
+    b = np.stack([lift.view_points(d, K, "numpy") for d in stack])
+    np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4)
+    # a viewpoint's boxes in several views at once = each view on its own
+    heads, elevs = [0.0, 0.5, 1.0], [0.0, -0.5, 0.5]
+    vp = lift.lift_viewpoint(stack, np.repeat(boxes, 3, 0), np.arange(3), K, heads, elevs)
+    for k in range(3):
+        one = lift.lift_view(stack[k], boxes, K, heads[k], elevs[k]).iloc[0]
+        np.testing.assert_allclose(vp.iloc[k][["pos_x", "pos_y", "pos_z", "distance"]].to_numpy(float),
+                                   one[["pos_x", "pos_y", "pos_z", "distance"]].to_numpy(float), rtol=1e-4, atol=1e-4)

@@ -11,7 +11,8 @@ import torch
 from model.config import SpeakerConfig, TrainConfig
 from model.data import ArrayFeatureProvider, SpeakerDataset, collate, random_batch
 from model.decode import beam_search, generate, greedy_decode
-from model.losses import lm_loss, repeated_ngram_mask, speaker_loss, tal_loss, uls_loss
+from model.losses import (greedy_continuation, lm_loss, repeated_ngram_mask, speaker_loss, tal_loss,
+                          uls_candidates, uls_loss, unlikelihood)
 from model.speaker import Speaker, view_adjacency
 from model.vocab import BOS, EOS, PAD, SPECIALS, UNK, Vocab, tokenize
 from pipeline.errors import InputError
@@ -308,6 +309,17 @@ def test_uls_penalises_repetition_with_gradient():
     assert stats["uls_rep_rate"] > 0.4 and loss.item() > 1.0
     loss.backward()
     assert m.decoder.out.bias.grad[7] > 0  # gradient pushes the repeated token down
+    # the truncated grad pass equals scoring the whole continuation
+    with torch.no_grad():
+        cont = greedy_continuation(m, enc, b["tokens_in"][:, 3], st, 8)
+        cand, valid = uls_candidates(cont, 4)
+        full, _, _ = m.decode(torch.cat([b["tokens_in"][:, 3:4], cont[:, :-1]], 1), enc, st)
+        assert loss.item() == pytest.approx(unlikelihood(full, cont, cand, int(valid.sum())).item(), rel=1e-5)
+    # no repeats (the model ends at once): no candidates, zero loss
+    with torch.no_grad():
+        m.decoder.out.bias[EOS] = 50.0
+    zero, stats = uls_loss(m, enc, b["tokens_in"], st, 3, n=4, cont_len=8)
+    assert zero.item() == 0.0 and stats["uls_candidates"] == 0
 
 
 def test_student_forcing_runs():
