@@ -2,7 +2,8 @@
 quality (precision / recall at IoU 0.5) on val_unseen houses after a short CPU training.
 
 Usage: .venv/bin/python bench/bench_detect.py [--budget 180] [--train-houses 3] [--val-houses 2]
-       [--val-viewpoints 8] [--vocab compact|genome] [--threads 2] [--skip-speed] [--skip-quality]
+       [--val-viewpoints 8] [--vocab compact|genome] [--threads 2] [--speed-threads 1 2]
+       [--min-size 120] [--lr 0.02] [--optimizer sgd] [--save det.pt] [--skip-speed] [--skip-quality]
 
 World: houses from `pipeline.world.generate` (WorldConfig(seed=0); train houses from the
 "seen" group, evaluation houses from "val_unseen", so none of their layouts or objects
@@ -13,8 +14,8 @@ Speed (random init, weights=None: nothing is downloaded): `detect_views` on 36 r
 iterations/s (batch 4). Quality: mobilenet_v3 FPN trained from scratch for --budget
 seconds on every render of the train houses (boxes from instance buffers, objects with
 >= --min-pixels visible pixels), then evaluated on --val-viewpoints viewpoints per
-val_unseen house, class-aware and class-agnostic, with the pipeline's top-6 and with a
-looser top-20 / score 0.05 setting. Timings on a shared CPU are noisy: the load average
+val_unseen house, class-aware and class-agnostic, with the pipeline's top-6 at score
+thresholds 0.2 and 0.05 and with a loose top-20 / 0.01 setting (the recall ceiling). Timings on a shared CPU are noisy: the load average
 is printed with them.
 """
 from __future__ import annotations
@@ -144,7 +145,7 @@ def bench_quality(houses, h5s, vocab, cls_map, args):
                       max_size=args.min_size * 4 // 3, anchor_scale=args.anchor_scale,
                       model_kwargs=dict(box_batch_size_per_image=args.box_batch))
     print(f"config: {cfg}")
-    st = train_detector(samples, vocab, cfg, seed=0)
+    st = train_detector(samples, vocab, cfg, out_path=args.save, seed=0)
     L = np.asarray(st["losses"])
     marks = np.linspace(0, len(L) - 1, 6).astype(int) if len(L) else []
     print(f"trained {st['iterations']} iterations x batch {cfg.batch_size} in {st['seconds']:.0f} s "
@@ -155,13 +156,13 @@ def bench_quality(houses, h5s, vocab, cls_map, args):
     print("last-window loss terms: " + ", ".join(f"{k} {v:.3f}" for k, v in st["components_last"].items()))
     model = st["model"]
     gt_val = gt_from_renders(h5s["val_unseen"], cls_map, min_pixels=args.min_pixels)
-    for top_k, thr in ((6, 0.2), (20, 0.05)):
+    for top_k, thr in ((6, 0.2), (6, 0.05), (20, 0.01)):
         dets, s = run_detector_on(model, h5s["val_unseen"], vocab, args.val_viewpoints, top_k, thr)
         gt = _restrict(gt_val, s["keys"])
         print(f"\nval_unseen, top_k={top_k}, score>{thr}: {s['n_views']} views ({s['n_empty_views']} without a "
               f"detection), {s['n_views'] / s['seconds']:.2f} views/s")
         r = report("IoU 0.5", dets, gt, vocab)
-        if top_k == 6:
+        if (top_k, thr) == (6, 0.05):
             pc = r["per_class"].sort_values("n_gt", ascending=False).head(12)
             print(pc.to_string(index=False, float_format=lambda x: f"{x:.2f}"))
     # the same on a few train viewpoints: is the model under-fitting (both poor) or not generalising?
@@ -186,9 +187,10 @@ def main():
     ap.add_argument("--threads", type=int, default=2, help="torch threads for the quality run")
     ap.add_argument("--speed-threads", type=int, nargs="+", default=[1, 2],
                     help="thread counts for the speed table (on a shared CPU, OpenMP spin-waiting can make 2 slower than 1)")
-    ap.add_argument("--min-size", type=int, default=240, help="model input height (renders are 120 px high)")
-    ap.add_argument("--anchor-scale", type=float, default=0.5)
-    ap.add_argument("--box-batch", type=int, default=128, help="sampled ROIs per image in training")
+    ap.add_argument("--min-size", type=int, default=120, help="model input height (renders are 120 px high)")
+    ap.add_argument("--anchor-scale", type=float, default=None, help="default: min_size / 480")
+    ap.add_argument("--box-batch", type=int, default=64, help="sampled ROIs per image in training")
+    ap.add_argument("--save", type=Path, default=None, help="also write the trained checkpoint here")
     ap.add_argument("--skip-speed", action="store_true")
     ap.add_argument("--skip-quality", action="store_true")
     args = ap.parse_args()

@@ -76,13 +76,27 @@ def eval_mode(model: torch.nn.Module):
         model.train(was)
 
 
+@contextmanager
+def single_thread():
+    """Run a latency-bound loop of small ops on one thread. Two OpenMP threads gain little on
+    batch-8 matrix-vector steps, and on a shared CPU every op's fork/join waits for the
+    other thread's time slice: measured here, 32 greedy steps took 0.07 s on one thread and
+    0.6-1.9 s on two while other jobs ran."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(n)
+
+
 @torch.no_grad()
 def greedy_continuation(model: Speaker, enc: Encoded, first: torch.Tensor, state, length: int) -> torch.Tensor:
     """Greedy tokens (B, <= length) after feeding ``first`` (B,) from ``state``, eval mode, no grad;
     stops once every row has produced <EOS>."""
     cfg = model.cfg
     banned = torch.tensor([cfg.pad_id, cfg.unk_id, cfg.bos_id])
-    with eval_mode(model):
+    with eval_mode(model), single_thread():
         tok, st, encd = first, (state[0].detach(), state[1].detach()), enc.detach()
         out = []
         done = torch.zeros(first.shape[0], dtype=torch.bool)

@@ -26,10 +26,25 @@ height = 24
 
 
 def write_cfg(tmp: Path, extra: str = "") -> Path:
-    base = (REPO / "luigi.cfg").read_text().replace("root = artifacts", f"root = {tmp / 'artifacts'}")
-    base = base.replace("data_dir = ../shared/data", f"data_dir = {DATA}")
+    """The repository's luigi.cfg with the artifact root in ``tmp``, overridden by ``extra``."""
+    import configparser
+
+    cp = configparser.ConfigParser(interpolation=None)
+    cp.optionxform = str
+    cp.read_string((REPO / "luigi.cfg").read_text())
+    cp.set("dataset", "root", str(tmp / "artifacts"))
+    cp.set("dataset", "data_dir", str(DATA))
+    over = configparser.ConfigParser(interpolation=None)
+    over.optionxform = str
+    over.read_string(extra)
+    for sec in over.sections():
+        if not cp.has_section(sec):
+            cp.add_section(sec)
+        for k, v in over.items(sec):
+            cp.set(sec, k, v)
     cfg = tmp / "luigi.cfg"
-    cfg.write_text(base + "\n" + extra)
+    with open(cfg, "w") as f:
+        cp.write(f)
     return cfg
 
 

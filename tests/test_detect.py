@@ -214,6 +214,15 @@ def test_checkpoint_errors(tmp_path):
     assert not list(tmp_path.glob(".*tmp*"))  # atomic write left no temporary
 
 
+def test_build_detector_anchors_and_head():
+    assert build_kwargs(5, min_size=240, max_size=320)["anchor_scale"] == 0.5
+    m = build_detector(5, min_size=120, max_size=160, representation_size=256)
+    assert m.rpn.anchor_generator.sizes[0] == (8, 16, 32, 64, 128)  # torchvision's 32..512 x 0.25
+    assert m.roi_heads.box_predictor.cls_score.out_features == 5 and m.roi_heads.box_head.fc7.out_features == 256
+    with pytest.raises(ValueError, match="arch"):
+        build_detector(5, arch="yolo")
+
+
 # -- training ------------------------------------------------------------------------
 
 def test_flip_augmentation_flips_boxes(samples):

@@ -5,10 +5,12 @@ Weights never come from the network: every builder is called with ``weights=None
 depend on something outside the pipeline). A trained detector is a user file written by
 :func:`save_detector` (usually by ``train_detector``) and read by :func:`load_detector`.
 
-The defaults are sized for CPU runs on 160x120 renders: the images are upsampled to
-``min_size`` 240 (objects of 10 px become 20 px) with anchors halved, and the RPN keeps
-150 proposals at test time (torchvision's 320-px mobile settings) instead of 1000, which
-would make the box head cost ~10x the backbone.
+The defaults are sized for CPU runs on 160x120 renders: the model works at the renders'
+native 120 px (``min_size``; upsampling to 240 px costs ~3x per iteration and did not
+buy quality within CPU budgets, see bench/bench_detect.py) with anchors scaled to a
+quarter (8..128 px instead of 32..512), 64 sampled ROIs per training image, and the RPN
+keeps 150 proposals at test time (torchvision's 320-px mobile settings) instead of 1000,
+which would make the box head cost several times the backbone.
 """
 from __future__ import annotations
 
@@ -29,19 +31,20 @@ class DetectorError(InputError):
     """Bad detector checkpoint or configuration; ``file`` is the checkpoint path."""
 
 
-def build_detector(num_classes: int, arch: str = "fasterrcnn_mobilenet_v3_large_fpn", min_size: int = 240,
-                   max_size: int = 320, anchor_scale: float = 0.5, representation_size: int = 1024,
+def build_detector(num_classes: int, arch: str = "fasterrcnn_mobilenet_v3_large_fpn", min_size: int = 120,
+                   max_size: int = 160, anchor_scale: float | None = None, representation_size: int = 1024,
                    rpn_pre_nms_top_n_train: int = 1000, rpn_post_nms_top_n_train: int = 500,
                    rpn_pre_nms_top_n_test: int = 300, rpn_post_nms_top_n_test: int = 150,
-                   rpn_batch_size_per_image: int = 128, box_batch_size_per_image: int = 128,
+                   rpn_batch_size_per_image: int = 128, box_batch_size_per_image: int = 64,
                    box_nms_thresh: float = 0.5, trainable_backbone_layers: int | None = None) -> nn.Module:
     """A randomly initialised torchvision Faster R-CNN with ``num_classes`` classes
     (background included). No weights are downloaded (``weights=None``,
     ``weights_backbone=None``); the backbone uses ordinary (trainable) BatchNorm.
 
     ``min_size``/``max_size``: the model's own resize of every input (boxes come back in
-    input pixels). ``anchor_scale`` multiplies torchvision's anchor sizes (0.5: 16..256 px
-    instead of 32..512, for small renders). ``representation_size``: width of the box
+    input pixels). ``anchor_scale`` multiplies torchvision's anchor sizes; None means
+    ``min_size / 480`` (0.25 at 120 px: 8..128 px instead of 32..512; 0.5 at 240 px), so
+    anchors follow the objects when the input is upsampled. ``representation_size``: width of the box
     head, i.e. the dimension D of the ROI features.
     """
     from torchvision.models.detection import faster_rcnn  # noqa: PLC0415 - heavy import
@@ -52,6 +55,7 @@ def build_detector(num_classes: int, arch: str = "fasterrcnn_mobilenet_v3_large_
         raise ValueError(f"num_classes must be >= 2 (background + at least one class), got {num_classes}")
     if min_size <= 0 or max_size < min_size:
         raise ValueError(f"need 0 < min_size <= max_size, got min_size={min_size}, max_size={max_size}")
+    anchor_scale = default_anchor_scale(min_size) if anchor_scale is None else float(anchor_scale)
     if anchor_scale <= 0:
         raise ValueError(f"anchor_scale must be > 0, got {anchor_scale}")
     builder = getattr(faster_rcnn, arch)
@@ -78,6 +82,12 @@ def build_detector(num_classes: int, arch: str = "fasterrcnn_mobilenet_v3_large_
     return model
 
 
+def default_anchor_scale(min_size: int) -> float:
+    """Anchor scale for a model input height: torchvision's 32..512 px anchors suit
+    ~480-800 px inputs; our 120-px renders hold objects ~4x smaller."""
+    return float(min_size) / 480.0
+
+
 def build_kwargs(num_classes: int, arch: str = ARCHS[0], **kw) -> dict:
     """The full keyword set :func:`build_detector` is called with (defaults filled in),
     stored in checkpoints so a load rebuilds exactly the trained architecture."""
@@ -86,7 +96,10 @@ def build_kwargs(num_classes: int, arch: str = ARCHS[0], **kw) -> dict:
     sig = inspect.signature(build_detector)
     bound = sig.bind(num_classes, arch, **kw)
     bound.apply_defaults()
-    return dict(bound.arguments)
+    out = dict(bound.arguments)
+    if out["anchor_scale"] is None:  # record the resolved value: checkpoints are explicit
+        out["anchor_scale"] = default_anchor_scale(out["min_size"])
+    return out
 
 
 def roi_feature_dim(model: nn.Module) -> int:

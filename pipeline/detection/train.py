@@ -27,9 +27,9 @@ class TrainConfig:
     """CPU-sized defaults; ``configs/`` profiles can scale them up."""
 
     arch: str = "fasterrcnn_mobilenet_v3_large_fpn"
-    min_size: int = 240
-    max_size: int = 320
-    anchor_scale: float = 0.5
+    min_size: int = 120  # model input height; the renders' native 160x120 (see build_detector)
+    max_size: int = 160
+    anchor_scale: float | None = None  # None: min_size / 480 (see build_detector)
     representation_size: int = 1024
     model_kwargs: dict = field(default_factory=dict)  # any other build_detector kwargs
     iterations: int = 300
@@ -43,6 +43,9 @@ class TrainConfig:
     schedule: str = "cosine"  # "cosine" (to 0 at the end of the run) or "constant" after warmup
     hflip: float = 0.5  # probability of a horizontal flip (boxes flipped with the image)
     grad_clip: float | None = 10.0
+    # torch intra-op threads while training. On a CPU shared with other jobs OpenMP's
+    # spin-waiting made 2 threads 3-7x slower than 1 here (bench/bench_detect.py);
+    # OMP_WAIT_POLICY=passive in the environment (read at process start) mostly fixes it.
     num_threads: int = 2
 
 
