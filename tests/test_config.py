@@ -17,7 +17,7 @@ def test_every_stage_parameter_is_in_luigi_cfg():
             continue
         fam = cls.get_task_family()
         assert cp.has_section(fam), f"luigi.cfg has no [{fam}] section"
-        section = text.split(f"[{fam}]", 1)[1].split("\n[", 1)[0]
+        section = text.split(f"\n[{fam}]\n", 1)[1].split("\n[", 1)[0]  # the header line, not a mention
         for n in params:
             assert cp.has_option(fam, n) or f"# {n} =" in section, f"[{fam}] {n} is not in luigi.cfg"
 
