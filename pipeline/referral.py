@@ -110,15 +110,15 @@ def referral_counts(df: pd.DataFrame, nlp, vocab=None, batch_size: int = 256,
     n_docs = len(tt.lens)
     doc_of_tok = tt.doc_of_tok
 
-    # Vocabulary tests once per distinct word; each word has up to 3 candidate forms
-    # (itself and plural-stripped ones), kept as string hashes so tokens test in numpy.
+    # Vocabulary tests once per distinct word; each word has up to 4 candidate forms
+    # (itself and the -ies/-es/-s stripped ones), kept as string hashes so tokens test in numpy.
     strings = nlp.vocab.strings
     uniq, inv = np.unique(tt.lower, return_inverse=True)
-    forms = np.zeros((len(uniq), 3), dtype=np.uint64)
+    forms = np.zeros((len(uniq), 4), dtype=np.uint64)
     for i, h in enumerate(uniq):
         f = _singular(strings[int(h)])
         forms[i, :len(f)] = [strings.add(x) for x in f]
-    tok_forms = forms[inv] if len(uniq) else np.zeros((0, 3), np.uint64)
+    tok_forms = forms[inv] if len(uniq) else np.zeros((0, 4), np.uint64)
     single = np.array([strings.add(v) for v in vocab if " " not in v], dtype=np.uint64)
     in_vocab = np.isin(tok_forms, single).any(axis=1)
     # Two-word names: (previous word, this word or its singular) is a vocabulary name.

@@ -190,3 +190,12 @@ def test_load_vocab_errors(tmp_path):
         load_vocab(f)
     f.write_text("chair\nrefrigerator,fridge\n")
     assert load_vocab(f, rooms=["kitchen"]) == {"chair", "refrigerator", "fridge", "kitchen"}
+
+
+def test_referral_counts_handle_words_with_four_singular_forms(nlp):
+    # "stories" -> stories / story / stori / storie: four candidate forms (a crash on R2R train)
+    from pipeline import referral
+
+    df = pd.DataFrame({"instr_id": ["a"], "text": ["Walk past the stories and the pillows."]})
+    c = referral.referral_counts(df, nlp)
+    assert c.n_objects.iloc[0] >= 1  # pillows -> pillow
