@@ -48,7 +48,7 @@ import numpy as np
 import pandas as pd
 from spacy import symbols as S
 
-from pipeline.errors import InputError
+from pipeline.errors import InputError, require_columns
 
 KINDS = ("tranverb", "ditranverb", "intranverb", "noun", "direction")
 # Integer class codes used inside the vectorised pass (index into KINDS for the first 4).
@@ -115,13 +115,7 @@ def lowercase_docs(nlp, texts):
                   spaces=[bool(t.whitespace_) for t in d])
 
 
-def _require(df, cols, what):
-    if not isinstance(df, pd.DataFrame):
-        raise InputError(what, expected="a pandas DataFrame", got=type(df).__name__)
-    missing = [c for c in cols if c not in df.columns]
-    if missing:
-        raise InputError(df.attrs.get("source", what), field=missing[0],
-                         expected=f"columns {cols}", got=list(df.columns))
+_require = require_columns  # shared check (pipeline.errors)
 
 
 def _text_or_missing(t) -> bool:

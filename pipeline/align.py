@@ -35,7 +35,7 @@ import numpy as np
 import pandas as pd
 
 from pipeline.actions import DITRAN, INTRAN, TRAN, TokenTable, parse_table, table_from_docs
-from pipeline.errors import InputError
+from pipeline.errors import InputError, require_columns
 from pipeline.nlp import r2r_tokenize
 
 # Words that may make up a bare turn ("turn slightly left", "take a sharp right").
@@ -432,13 +432,7 @@ def path_positions(instructions: pd.DataFrame, paths: pd.DataFrame, viewpoints: 
     return positions, heading
 
 
-def _need(df, cols, what):
-    if not isinstance(df, pd.DataFrame):
-        raise InputError(what, expected="a pandas DataFrame", got=type(df).__name__)
-    missing = [c for c in cols if c not in df.columns]
-    if missing:
-        raise InputError(df.attrs.get("source", what), field=missing[0],
-                         expected=f"columns {cols}", got=list(df.columns))
+_need = require_columns  # shared check (pipeline.errors)
 
 
 def align_split(instructions_df: pd.DataFrame, paths_df: pd.DataFrame,

@@ -38,3 +38,16 @@ class InputError(ValueError):
         # cls(message) and lose the structured fields.
         args = (self.file, self.record, self.field, self.expected)
         return (type(self), args + ((self.got,) if self._got_given else ()))
+
+
+def require_columns(df, cols, what: str) -> None:
+    """InputError unless ``df`` is a DataFrame with all ``cols``; names the first missing one.
+    The file named is ``df.attrs['source']`` when the frame came from an artifact, else ``what``."""
+    import pandas as pd
+
+    if not isinstance(df, pd.DataFrame):
+        raise InputError(what, expected="a pandas DataFrame", got=type(df).__name__)
+    missing = [c for c in cols if c not in df.columns]
+    if missing:
+        raise InputError(df.attrs.get("source", what), field=missing[0],
+                         expected=f"columns {cols}", got=list(df.columns))
