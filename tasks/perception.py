@@ -161,6 +161,8 @@ class TrainDetector(Stage):
     min_pixels = luigi.IntParameter(default=20, description="objects with fewer visible pixels are not targets")
     max_views = luigi.IntParameter(default=4000, description="training views sampled from the train houses")
     seed = luigi.IntParameter(default=0)
+    threads = luigi.IntParameter(default=1, description="torch threads (measured: 1 thread trains ~2x more "
+                                                        "iterations than 2 on a shared 2-core CPU)")
 
     @property
     def code(self):
@@ -185,7 +187,7 @@ class TrainDetector(Stage):
                                                  seed=self.seed)
         cfg = detection.TrainConfig(arch=self.arch, min_size=self.min_size, max_size=self.max_size,
                                     iterations=self.iterations, time_budget_s=self.time_budget_s,
-                                    batch_size=self.batch_size, lr=self.lr)
+                                    batch_size=self.batch_size, lr=self.lr, num_threads=self.threads)
         stats = detection.train_detector(samples, names, cfg, out.path("detector.pt"),
                                          progress=lambda i, n: self.progress(i, n, "iterations"), seed=self.seed)
         stats.pop("model", None)
@@ -219,6 +221,7 @@ class PrecomputeBoxesScan(Stage):
     batch_size = luigi.IntParameter(default=36)
     jitter_px = luigi.FloatParameter(default=0.0)
     miss_rate = luigi.FloatParameter(default=0.0)
+    threads = luigi.IntParameter(default=1, significant=False)
 
     @property
     def code(self):
@@ -245,6 +248,9 @@ class PrecomputeBoxesScan(Stage):
         h5 = d["render"] / "views.h5"
         vps = sorted(pd.read_parquet(d["render"] / "views.manifest.parquet").viewpoint.unique())
         model = names = None
+        import torch
+
+        torch.set_num_threads(self.threads)
         if self.backend == "detector":
             ckpt = Path(self.checkpoint) if self.checkpoint else d["detector"] / "detector.pt"
             model, meta = detection.load_detector(ckpt)
@@ -307,6 +313,9 @@ class PrecomputeBoxes(ShardedStage):
     batch_size = luigi.IntParameter(default=36, description="views per detector forward")
     jitter_px = luigi.FloatParameter(default=0.0, description="groundtruth backend: box noise std (pixels)")
     miss_rate = luigi.FloatParameter(default=0.0, description="groundtruth backend: probability of dropping an object")
+    threads = luigi.IntParameter(default=1, significant=False,
+                                 description="torch threads per shard: 1 thread is 2x faster than 2 on a shared "
+                                             "2-core CPU; use --workers 2 to run two scans at once")
 
     @property
     def code(self):
@@ -325,7 +334,8 @@ class PrecomputeBoxes(ShardedStage):
 
         return [PrecomputeBoxesScan(scan=s, backend=self.backend, checkpoint=self.checkpoint, top_k=self.top_k,
                                     score_threshold=self.score_threshold, batch_size=self.batch_size,
-                                    jitter_px=self.jitter_px, miss_rate=self.miss_rate) for s in world_scans()]
+                                    jitter_px=self.jitter_px, miss_rate=self.miss_rate, threads=self.threads)
+                for s in world_scans()]
 
     def merge(self, out, shards):
         from pipeline import detection
