@@ -51,7 +51,6 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import os
-import random
 import tempfile
 import time
 from dataclasses import dataclass, field
@@ -73,8 +72,8 @@ from .losses import eval_mode, lm_loss, speaker_loss
 from .reward import (RewardConfig, RewardModel, pairwise_accuracy, trajectory_visual, visual_dim,
                      words_of_samples, words_of_targets)
 from .speaker import Encoded, Speaker
-from .train import (CKPT_FORMAT, EpochSampler, _atomic_torch_save, _resolve_metric, _rng_states,
-                    _set_rng_states, _val_sets, check_checkpoint, evaluate, load_checkpoint)
+from .train import (CKPT_FORMAT, EpochSampler, _atomic_torch_save, _checked_val_sets, _rng_states, _seed_all,
+                    _selection, _set_rng_states, check_checkpoint, evaluate, load_checkpoint)
 from .vocab import Vocab
 
 ARL_FORMAT = "sas-arl-checkpoint/1"
@@ -595,20 +594,9 @@ def train_arl(cfg: ARLConfig, speaker_checkpoint: str | Path, train_ds: SpeakerD
     # evaluate() reads its limits from a TrainConfig: the ARL run's own limits.
     tf_val_cfg = tf_train_cfg.replace(val_max_paths=cfg.val_max_paths, val_max_instructions=cfg.val_max_instructions,
                                       val_batch_size=cfg.val_batch_size, decode_max_len=cfg.decode_max_len)
-    sets = _val_sets(val_ds)
-    for name, d in sets.items():
-        if d.vocab != vocab or d.dims != train_ds.dims:
-            raise InputError(f"val set {name!r}", None, "vocab/dims", "the training set's vocabulary and "
-                             "feature dims", f"{len(d.vocab)} entries, dims {d.dims}")
-    metric = _resolve_metric(cfg.best_metric, list(sets))
-    if metric is not None and not metric.endswith(tuple(f"_{m}" for m in SELECT_METRICS)):
-        raise ValueError(f"ARLConfig.best_metric: expected one of {SELECT_METRICS} (optionally "
-                         f"'<val set>_' first, val sets {list(sets)}), got {cfg.best_metric!r}")
-    minimise = metric is not None and metric.endswith(("_loss", "_tal"))
-
-    torch.manual_seed(cfg.seed)
-    np.random.seed(cfg.seed % 2**32)
-    random.seed(cfg.seed)
+    sets = _checked_val_sets(val_ds, train_ds)
+    metric, minimise = _selection(cfg.best_metric, sets, SELECT_METRICS, "ARLConfig")
+    _seed_all(cfg.seed)
     model = Speaker(model_cfg)
     model.load_state_dict(init["model"])
     init_fp = state_fingerprint(init["model"])

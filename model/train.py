@@ -281,6 +281,31 @@ def _val_sets(val_ds) -> dict[str, SpeakerDataset]:
     return {d.name: d for d in val_ds}
 
 
+def _checked_val_sets(val_ds, train_ds: SpeakerDataset) -> dict[str, SpeakerDataset]:
+    """Named val sets, each with the training set's vocabulary and feature dims."""
+    sets = _val_sets(val_ds)
+    for name, d in sets.items():
+        if d.vocab != train_ds.vocab or d.dims != train_ds.dims:
+            raise InputError(f"val set {name!r}", None, "vocab/dims", "the training set's vocabulary and "
+                             "feature dims", f"{len(d.vocab)} entries, dims {d.dims}")
+    return sets
+
+
+def _selection(best_metric: str, sets: Mapping, allowed: Sequence[str], owner: str) -> tuple[str | None, bool]:
+    """(resolved selection metric, whether lower is better) for ``<owner>.best_metric``."""
+    metric = _resolve_metric(best_metric, list(sets))
+    if metric is not None and not metric.endswith(tuple(f"_{m}" for m in allowed)):
+        raise ValueError(f"{owner}.best_metric: expected one of {allowed} (optionally "
+                         f"'<val set>_' first, val sets {list(sets)}), got {best_metric!r}")
+    return metric, metric is not None and metric.endswith(("_loss", "_tal"))
+
+
+def _seed_all(seed: int) -> None:
+    torch.manual_seed(seed)
+    np.random.seed(seed % 2**32)
+    random.seed(seed)
+
+
 def _resolve_metric(name: str, sets: Sequence[str]) -> str | None:
     if not sets:
         return None
@@ -360,20 +385,9 @@ def train_speaker(cfg: TrainConfig, model_cfg: SpeakerConfig, train_ds: SpeakerD
     out_dir.mkdir(parents=True, exist_ok=True)
     vocab = train_ds.vocab
     model_cfg = model_cfg.with_dims(train_ds.dims).replace(vocab_size=len(vocab))
-    sets = _val_sets(val_ds)
-    for name, d in sets.items():
-        if d.vocab != vocab or d.dims != train_ds.dims:
-            raise InputError(f"val set {name!r}", None, "vocab/dims", "the training set's vocabulary and "
-                             "feature dims", f"{len(d.vocab)} entries, dims {d.dims}")
-    metric = _resolve_metric(cfg.best_metric, list(sets))
-    if metric is not None and not metric.endswith(tuple(f"_{m}" for m in VAL_METRICS)):
-        raise ValueError(f"TrainConfig.best_metric: expected one of {VAL_METRICS} (optionally "
-                         f"'<val set>_' first, val sets {list(sets)}), got {cfg.best_metric!r}")
-    minimise = metric is not None and metric.endswith(("_loss", "_tal"))
-
-    torch.manual_seed(cfg.seed)
-    np.random.seed(cfg.seed % 2**32)
-    random.seed(cfg.seed)
+    sets = _checked_val_sets(val_ds, train_ds)
+    metric, minimise = _selection(cfg.best_metric, sets, VAL_METRICS, "TrainConfig")
+    _seed_all(cfg.seed)
     model = Speaker(model_cfg)
     try:
         opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, betas=tuple(cfg.betas),
