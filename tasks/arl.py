@@ -16,7 +16,8 @@ import luigi
 from model import arl as model_arl
 from model import reward as model_reward
 from tasks.base import Stage, dataset
-from tasks.speaker import VARIANTS, SpeakerData, TrainSpeaker, speaker_requires
+from tasks.speaker import (VARIANTS, SpeakerData, TrainSpeaker, set_torch_threads, speaker_requires,
+                           torch_threads_param)
 
 
 class TrainARL(Stage):
@@ -34,6 +35,7 @@ class TrainARL(Stage):
     val_every = luigi.IntParameter(default=200)
     val_max_paths = luigi.IntParameter(default=120)
     seed = luigi.IntParameter(default=0)
+    threads = torch_threads_param()
 
     def stage_dir(self):
         return dataset().dataset_dir() / f"arl_{self.reward}"
@@ -56,6 +58,7 @@ class TrainARL(Stage):
     def build(self, out):
         from model import train as model_train
 
+        set_torch_threads(self.threads)
         d = self.input_dirs()
         ckpt = d["speaker"] / "best.pt"
         _, vocab, mc = model_train.load_speaker(ckpt)

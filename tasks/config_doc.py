@@ -7,6 +7,8 @@ tunable, so the file and the code cannot drift apart.
 """
 from __future__ import annotations
 
+import re
+
 import json
 
 import luigi
@@ -34,6 +36,16 @@ def _fmt(v) -> str:
     return "" if v is None else str(v)
 
 
+def _describe(p: luigi.Parameter) -> str:
+    """One-line description; luigi appends ChoiceParameter choices from a *set* (order varies
+    with hash seeds), so rewrite them sorted to keep luigi.cfg stable."""
+    text = " ".join(p.description.split())
+    if isinstance(p, luigi.ChoiceParameter):
+        text = re.sub(r"\s*Choices: \{[^}]*\}$", "", text)
+        text = f"{text} Choices: {{{', '.join(sorted(map(str, p._choices)))}}}".strip()
+    return text
+
+
 def sections() -> str:
     lines = []
     for cls in stage_classes():
@@ -47,7 +59,7 @@ def sections() -> str:
         for n, p in params:
             # luigi's config parser has no inline comments: descriptions go on their own line
             if p.description:
-                lines.append(f"#   {n}: {' '.join(p.description.split())}")
+                lines.append(f"#   {n}: {_describe(p)}")
             default = p._default if p._default is not luigi.parameter._no_value else None
             if default is None:  # optional: unset means "the profile's value" (see the stage's docstring)
                 lines.append(f"# {n} =    (unset: the profile's value)")

@@ -83,6 +83,23 @@ def evaluation_splits(paths: pd.DataFrame) -> list[str]:
     return [s for s in ("val_seen", "val_unseen", "test") if (paths["split"] == s).any()]
 
 
+def torch_threads_param():
+    """``threads``: torch intra-op threads of one training/decoding task. Not significant: it
+    changes speed, not the model (up to float reduction order, see README "Determinism").
+    1 by default because two OpenMP threads on a shared 2-core CPU run 2-7x slower than one
+    (measured); run independent trainings side by side with ``--workers 2`` instead."""
+    return luigi.IntParameter(default=1, significant=False,
+                              description="torch threads (1 = fastest on a shared 2-core CPU; use --workers 2)")
+
+
+def set_torch_threads(n: int) -> None:
+    import torch
+
+    if n < 1:
+        raise ValueError(f"threads must be >= 1, got {n}")
+    torch.set_num_threads(n)
+
+
 class SpeakerData:
     """Tables and features for one variant: train set (+ path mixing), val sets, eval sets."""
 
@@ -152,6 +169,7 @@ class TrainSpeaker(Stage):
     variant = luigi.ChoiceParameter(choices=list(VARIANTS), default="sas")
     profile = luigi.ChoiceParameter(choices=["cpu", "paper"], default="cpu")
     min_word_count = luigi.IntParameter(default=5, description="R2R vocabulary: words seen >= 5 times in train")
+    threads = torch_threads_param()
     locals().update(_config_params())
 
     def stage_dir(self):
@@ -183,6 +201,7 @@ class TrainSpeaker(Stage):
         return dataset().dataset_dir() / ".work" / f"train_{self.variant}-{self.fingerprint()[:16]}"
 
     def build(self, out):
+        set_torch_threads(self.threads)
         tc, mc = self.configs()
         data = SpeakerData(self, use_pm=self.overrides().get("use_pm", False),
                            use_structural=mc.use_structural and mc.arch == "sas",
@@ -221,6 +240,7 @@ class Generate(Stage):
     length_penalty = luigi.FloatParameter(default=1.0, description="beam score = logp / length^penalty")
     max_len = luigi.IntParameter(default=80)
     batch_size = luigi.IntParameter(default=32)
+    threads = torch_threads_param()
 
     def stage_dir(self):
         return dataset().dataset_dir() / f"generate_{self.variant}"
@@ -236,6 +256,7 @@ class Generate(Stage):
         return {**speaker_requires(with_pm=False), "model": self.model_task()}
 
     def build(self, out):
+        set_torch_threads(self.threads)
         ckpt = self.input_dirs()["model"] / "best.pt"
         model, vocab, mc = model_train.load_speaker(ckpt)
         data = SpeakerData(self, use_pm=False, use_structural=mc.use_structural and mc.arch == "sas",
