@@ -243,23 +243,32 @@ def load_speaker(path: str | Path, vocab: Vocab | None = None, model_cfg: Speake
 
 
 # ---------------------------------------------------------------------------- validation
+def _spread(n: int, cap: int | None) -> np.ndarray:
+    """Indices of at most ``cap`` of ``n`` items, evenly spaced (all of them if cap is None)."""
+    if cap is None or cap >= n:
+        return np.arange(n)
+    return np.unique(np.linspace(0, n - 1, cap).round().astype(int))
+
+
 @torch.no_grad()
 def evaluate(model: Speaker, ds: SpeakerDataset, cfg: TrainConfig) -> dict[str, float]:
     """Teacher-forced loss (LM, TAL) and greedy-decoding BLEU-4 / CIDEr-D on one val set."""
     with eval_mode(model):
-        n = len(ds) if cfg.val_max_instructions is None else min(len(ds), cfg.val_max_instructions)
+        # Capped val sets take evenly spaced items, not the first N: R2R files are grouped by
+        # house, so a prefix covers a few houses only (R2R val_seen's first 120 paths gave a
+        # loss 30 % above the whole split's).
+        inst = _spread(len(ds), cfg.val_max_instructions)
         lm_sum = tal_sum = 0.0
         tokens = 0
-        for s in range(0, n, cfg.val_batch_size):
-            b = collate([ds[i] for i in range(s, min(n, s + cfg.val_batch_size))])
+        for s in range(0, len(inst), cfg.val_batch_size):
+            b = collate([ds[int(i)] for i in inst[s:s + cfg.val_batch_size]])
             logits, attn = model(b)
             k = int((b["targets"] != model.cfg.pad_id).sum())
             lm_sum += lm_loss(logits, b["targets"], model.cfg.pad_id).item() * k
             tal_sum += tal_loss(attn, b["tal"], b["tal_mask"], b["step_mask"]).item() * k
             tokens += k
         idx = ds.first_item_per_path()
-        if cfg.val_max_paths is not None:
-            idx = idx[: cfg.val_max_paths]
+        idx = idx[_spread(len(idx), cfg.val_max_paths)]
         refs_by_path = ds.references()
         hyps, refs = [], []
         for s in range(0, len(idx), cfg.val_batch_size):
