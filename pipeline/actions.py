@@ -358,7 +358,8 @@ def parse_actions(texts: pd.DataFrame, nlp, batch_size: int = 256, n_process: in
     ``texts``: DataFrame with columns ``instr_id``, ``sub_idx`` (-1 = whole instruction,
     else the sub-instruction index) and ``text``; ``(instr_id, sub_idx)`` must be unique
     (:func:`explode_instructions` builds it from an instructions table). ``nlp``: a spaCy
-    pipeline with tagger, attribute_ruler and parser (:func:`pipeline.nlp.load_nlp`).
+    pipeline with tagger, attribute rules (spaCy's ``attribute_ruler`` or its exact fast
+    equivalent) and parser (:func:`pipeline.nlp.load_nlp`).
     Texts go through ``nlp.pipe`` in batches of ``batch_size`` (``n_process`` > 1 forks
     spaCy workers).
 

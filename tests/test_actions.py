@@ -31,7 +31,8 @@ def phrases(nlp, text, **kw):
 
 
 def test_load_nlp_keeps_only_needed_components_and_caches(nlp):
-    assert {"tagger", "parser", "attribute_ruler"} <= set(nlp.pipe_names)
+    # attribute_ruler is swapped for its exact fast equivalent (tests/test_nlp.py)
+    assert {"tagger", "parser", "fast_attribute_ruler"} <= set(nlp.pipe_names)
     assert "ner" not in nlp.pipe_names and "lemmatizer" not in nlp.pipe_names
     assert load_nlp() is nlp
 
