@@ -278,8 +278,9 @@ class FastAttributeRuler:
         if len(self._index) > _MAX_SIGNATURES:
             self._reset_cache()
         k = len(self._cond)
-        arr = doc.to_array(self._read)
-        raw = np.ascontiguousarray(arr[:, :k]).view(np.dtype((np.void, 8 * k))).ravel().tolist()
+        arr = doc.to_array(self._read).reshape(n, len(self._read))  # 1-D for one attribute
+        raw = (np.ascontiguousarray(arr[:, :k]).view(np.dtype((np.void, 8 * k))).ravel().tolist()
+               if k else [b""] * n)  # k == 0: rules that test nothing
         ids = list(map(self._index.get, raw))
         if None in ids:  # new signatures (one may occur twice in the doc)
             ids = [self._index[r] if r in self._index else self._add_signature(r) for r in raw]

@@ -180,3 +180,20 @@ def test_serialisation_round_trip(tmp_path):
     other = FastAttributeRuler(nlp.vocab).from_bytes(nlp.get_pipe(FAST_RULER).to_bytes())
     assert other.patterns == nlp.get_pipe(FAST_RULER).patterns
     assert [p["attrs"] for p in other.patterns] == [r["attrs"] for r in RULES]
+
+
+@pytest.mark.parametrize("rules", [
+    [{"patterns": [[{}]], "attrs": {"POS": "X"}},  # tests no attribute at all
+     {"patterns": [[{}, {}]], "attrs": {"POS": "NOUN"}, "index": 1}],
+    [{"patterns": [[{"TAG": "NN"}]], "attrs": {"TAG": "NNS"}}],  # reads and writes one column
+    [],
+])
+@pytest.mark.filterwarnings("ignore:.*W036")  # spaCy: "matcher has no patterns"
+def test_degenerate_rule_sets_match_spacy(rules):
+    nlp = spacy.blank("en")
+    ref = nlp.add_pipe("attribute_ruler")
+    ref.add_patterns(rules)
+    fast = FastAttributeRuler(nlp.vocab)
+    fast.add_patterns(rules)
+    for a, b in zip(hand_docs(nlp.vocab), hand_docs(nlp.vocab)):
+        assert attrs_of(fast(a)) == attrs_of(ref(b))
