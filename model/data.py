@@ -44,7 +44,7 @@ import numpy as np
 import pandas as pd
 import torch
 
-from pipeline.errors import InputError
+from pipeline.errors import InputError, require_columns
 
 from .vocab import BOS, EOS, PAD, Vocab, tokenize
 
@@ -103,12 +103,6 @@ class ArrayFeatureProvider:
         return cls(arrays, dims)
 
 
-def _check_columns(df: pd.DataFrame, cols: Sequence[str], what: str) -> None:
-    missing = [c for c in cols if c not in df.columns]
-    if missing:
-        raise InputError(what, None, missing[0], f"columns {list(cols)}", list(df.columns))
-
-
 class SpeakerDataset(torch.utils.data.Dataset):
     """One item per instruction; see the module docstring for what an item holds."""
 
@@ -117,9 +111,9 @@ class SpeakerDataset(torch.utils.data.Dataset):
                  max_len: int = 80, name: str = "speaker"):
         if max_len < 2:
             raise ValueError("SpeakerDataset: max_len must be >= 2 (one word + <EOS>)")
-        _check_columns(paths_df, ["split", "path_id", "scan", "path", "heading"], "paths")
-        _check_columns(instructions_df, ["split", "instr_id", "path_id", "text"], "instructions")
-        _check_columns(edges_df, ["scan", "src", "dst", "heading", "elevation"], "edges")
+        require_columns(paths_df, ["split", "path_id", "scan", "path", "heading"], "paths")
+        require_columns(instructions_df, ["split", "instr_id", "path_id", "text"], "instructions")
+        require_columns(edges_df, ["scan", "src", "dst", "heading", "elevation"], "edges")
         self.name, self.provider, self.vocab = name, provider, vocab
         self.max_steps, self.max_len = max_steps, max_len
         self.dims = dict(provider.dims)
@@ -155,7 +149,7 @@ class SpeakerDataset(torch.utils.data.Dataset):
     def _check_viewpoints(self, paths, viewpoints_df, lens):
         if viewpoints_df is None:
             return
-        _check_columns(viewpoints_df, ["scan", "viewpoint"], "viewpoints")
+        require_columns(viewpoints_df, ["scan", "viewpoint"], "viewpoints")
         pidx, pos, vp = self._flat(paths, lens)
         key = self._scan[pidx] + "/" + vp
         known = viewpoints_df["scan"].to_numpy(dtype=object) + "/" + viewpoints_df["viewpoint"].to_numpy(dtype=object)

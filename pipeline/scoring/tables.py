@@ -4,16 +4,9 @@ from __future__ import annotations
 
 import pandas as pd
 
-from pipeline.errors import InputError
+from pipeline.errors import InputError, require_columns
 
 from .scorer import SCORES_COLUMNS, Scores
-
-
-def _require(df: pd.DataFrame, columns, source: str) -> None:
-    missing = [c for c in columns if c not in df.columns]
-    if missing:
-        raise InputError(source, field=missing[0], expected=f"columns {list(columns)}",
-                         got=list(df.columns))
 
 
 def hypotheses_from_generations(df: pd.DataFrame, model: str, split: str,
@@ -24,7 +17,8 @@ def hypotheses_from_generations(df: pd.DataFrame, model: str, split: str,
     A path id that occurs twice after the filter is an InputError naming it: scoring would
     otherwise have to pick one generation silently.
     """
-    _require(df, ("model", "split", "path_id", "text") + (("decoding",) if decoding else ()), source)
+    require_columns(df, ["model", "split", "path_id", "text"] + (["decoding"] if decoding else []),
+                    source)
     mask = (df["model"] == model) & (df["split"] == split)
     if decoding is not None:
         mask &= df["decoding"] == decoding
@@ -43,7 +37,7 @@ def hypotheses_from_generations(df: pd.DataFrame, model: str, split: str,
 def references_from_instructions(df: pd.DataFrame, split: str,
                                  source: str = "instructions") -> dict:
     """``path_id -> [texts]`` of one split of the ``instructions`` table (row order kept)."""
-    _require(df, ("split", "path_id", "text"), source)
+    require_columns(df, ["split", "path_id", "text"], source)
     sel = df.loc[df["split"] == split, ["path_id", "text"]]
     grouped = sel.groupby("path_id", sort=False)["text"].agg(list)
     return grouped.to_dict()
