@@ -7,7 +7,9 @@ Prints instructions/s, phrases per instruction, the kind mix, the skipped counts
 machine load (other jobs share the 2 cores) and a check that lower-casing kept spaCy's tokenisation.
 ``--spacy-ruler`` runs spaCy's own attribute_ruler instead of the exact table-driven
 FastAttributeRuler (pipeline/nlp.py) that the stages use: the "before" figure. Run both
-back to back and compare them only at a similar load average.
+back to back and compare them only at a similar load average; the CPU-second figure is the
+steadier one on a shared machine. Batch size 256 (the stage default) beat 64 and 1000, and
+``--n-process 2`` took about 3x the CPU-seconds of one process on the busy 2-core box.
 """
 from __future__ import annotations
 
