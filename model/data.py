@@ -204,14 +204,17 @@ class SpeakerDataset(torch.utils.data.Dataset):
         for j, (iid, text, sub, chunk, p) in enumerate(zip(instr["instr_id"], instr["text"], subs, chunks, pidx)):
             T = int(lens[p])
             sub = [] if sub is None or (not isinstance(sub, str) and len(sub) == 0) else list(sub)
+            if not isinstance(text, str):
+                raise InputError("instructions", iid, "text", "a string", text)
+            # The words are always those of ``text``: FGR2R's sub-instructions drop the
+            # punctuation (and sometimes words) of the instruction, so building targets from
+            # them made val_seen (the split FGR2R covers) a different language from train.
+            words = tokenize(text)
             if sub:
                 toks = [tokenize(s) for s in sub]
-                words = [w for t in toks for w in t]
-                span = self._token_spans(iid, toks, chunk, T)
+                sub_span = self._token_spans(iid, toks, chunk, T)          # one row per sub-instruction
+                span = sub_span[_sub_of_words(words, toks)] if len(sub_span) else np.full((len(words), 2), -1, np.int64)
             else:
-                if not isinstance(text, str):
-                    raise InputError("instructions", iid, "text", "a string", text)
-                words = tokenize(text)
                 span = np.full((len(words), 2), -1, np.int64)
             if not words:
                 raise InputError("instructions", iid, "text", "an instruction with at least one word", text)
@@ -230,9 +233,9 @@ class SpeakerDataset(torch.utils.data.Dataset):
 
     @staticmethod
     def _token_spans(iid, toks, chunk, T) -> np.ndarray:
-        n = sum(len(t) for t in toks)
+        """0-based step span of each sub-instruction, (n_sub, 2); (0, 2) without chunk_view."""
         if chunk is None or (not isinstance(chunk, str) and len(chunk) == 0):
-            return np.full((n, 2), -1, np.int64)
+            return np.zeros((0, 2), np.int64)
         chunk = [list(c) for c in chunk]
         if len(chunk) != len(toks):
             raise InputError("instructions", iid, "chunk_view",
@@ -243,7 +246,7 @@ class SpeakerDataset(torch.utils.data.Dataset):
             k = int(np.argmax(bad))
             raise InputError("instructions", iid, f"chunk_view[{k}]",
                              f"a 1-based span [start, end] with 1 <= start <= end <= {T}", chunk[k])
-        return np.repeat(spans - 1, [len(t) for t in toks], axis=0)
+        return spans - 1
 
     # ------------------------------------------------------------------ access
     def __len__(self) -> int:
@@ -375,3 +378,38 @@ def random_batch(cfg, batch_size: int = 8, n_steps: int = 7, n_tokens: int = 80,
         "n_steps": torch.from_numpy(ns),
         "instr_id": [f"r{b}_0" for b in range(B)], "path_id": list(range(B)),
     }
+
+
+def _is_word(tok: str) -> bool:
+    return any(c.isalnum() for c in tok)
+
+
+def _sub_of_words(words: Sequence[str], sub_tokens: Sequence[Sequence[str]]) -> np.ndarray:
+    """Index of the sub-instruction each token of ``words`` (the instruction) belongs to.
+
+    Word tokens are matched in order against the sub-instructions' word tokens (difflib, so
+    words that a sub-instruction dropped or changed still get a neighbour's index);
+    punctuation and unmatched words take the index of the previous word (the first ones that
+    of the next)."""
+    import difflib
+
+    sub_words = [(w, k) for k, toks in enumerate(sub_tokens) for w in toks if _is_word(w)]
+    out = np.full(len(words), -1, np.int64)
+    w_idx = [i for i, w in enumerate(words) if _is_word(w)]
+    a = [words[i] for i in w_idx]
+    b = [w for w, _ in sub_words]
+    if a == b:  # the common case: same words, only punctuation differs
+        out[w_idx] = [k for _, k in sub_words]
+    else:
+        sm = difflib.SequenceMatcher(None, a, b, autojunk=False)
+        for blk in sm.get_matching_blocks():
+            for d in range(blk.size):
+                out[w_idx[blk.a + d]] = sub_words[blk.b + d][1]
+    known = out >= 0
+    if not known.any():
+        return np.zeros(len(words), np.int64)
+    idx = np.where(known, np.arange(len(words)), -1)
+    np.maximum.accumulate(idx, out=idx)                       # forward fill from the previous word
+    first = int(np.argmax(known))
+    idx[:first] = first                                       # leading tokens: the next word's
+    return out[idx]

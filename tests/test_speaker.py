@@ -210,11 +210,22 @@ def test_dataset_items_actions_tokens_alignment(real):
         np.testing.assert_allclose(it["actions"][t], want, atol=1e-6)
         prev = g["heading"]
     assert not it["actions"][-1].any()  # STOP = zeros
-    # tokens = concatenated sub-instruction tokens, spans = their chunk_view
+    # tokens = the instruction text's tokens (punctuation kept, unlike FGR2R's sub-instructions);
+    # each word's span = the chunk_view of the sub-instruction holding it, punctuation = the
+    # previous word's (checked by walking the sub-instructions' words in step with the text)
     subs, chunks = row["sub_instructions"], row["chunk_view"]
-    words = [w for s in subs for w in tokenize(s)]
+    words = tokenize(row["text"])
     assert ds.vocab.decode(it["tokens"]) == words and it["tokens"][0] == BOS and it["tokens"][-1] == EOS
-    want = np.repeat(np.asarray(chunks) - 1, [len(tokenize(s)) for s in subs], axis=0)
+    sub_words = [(w, k) for k, sub in enumerate(subs) for w in tokenize(sub) if w.isalnum()]
+    assert [w for w in words if w.isalnum()] == [w for w, _ in sub_words]  # the fixture's row has the same words
+    owner, pos = [], 0
+    for w in words:
+        if w.isalnum():
+            owner.append(sub_words[pos][1])
+            pos += 1
+        else:
+            owner.append(owner[-1])
+    want = (np.asarray(chunks) - 1)[owner]
     np.testing.assert_array_equal(it["tal_span"][:-1], want)
     assert (it["tal_span"][-1] == -1).all()
     b = collate([ds[0], ds[3], ds[7]])
@@ -225,6 +236,16 @@ def test_dataset_items_actions_tokens_alignment(real):
         assert tal0[j, s:e_ + 1].all() and tal0[j].sum() == e_ - s + 1
     assert not b["tal_mask"][0, len(words)]  # <EOS> target has no alignment
     assert b["targets"][0, len(words)] == EOS and (b["targets"][0, len(words) + 1:] == PAD).all()
+
+
+def test_sub_instruction_of_each_word_survives_dropped_and_changed_words():
+    from model.data import _sub_of_words
+
+    subs = [["walk", "into", "bedroom"], ["walk", "past", "bedroom", "door"]]
+    words = "walk into the bedroom . then walk past bedroom door .".split()
+    np.testing.assert_array_equal(_sub_of_words(words, subs), [0, 0, 0, 0, 0, 0, 1, 1, 1, 1, 1])
+    np.testing.assert_array_equal(_sub_of_words(", go right".split(), [["go", "right"]]), [0, 0, 0])
+    np.testing.assert_array_equal(_sub_of_words("a b".split(), [["x"], ["y"]]), [0, 0])  # nothing matches
 
 
 @needs_data
