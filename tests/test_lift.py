@@ -85,3 +85,152 @@ def test_stacked_open3d_backprojection_matches_per_view_numpy():
         one = lift.lift_view(stack[k], boxes, K, heads[k], elevs[k]).iloc[0]
         np.testing.assert_allclose(vp.iloc[k][["pos_x", "pos_y", "pos_z", "distance"]].to_numpy(float),
                                    one[["pos_x", "pos_y", "pos_z", "distance"]].to_numpy(float), rtol=1e-4, atol=1e-4)
+
+
+# ----------------------------------------------------------------------------- multi-box scenes
+
+def _raycast(objects, heading=0.0, elevation=0.0, wall_y=5.0, width=160, height=120):
+    """Depth and instance ids (1..len(objects), 0 = wall/floor) of one view from the origin (camera
+    1.5 m above the floor) of axis-aligned boxes ``objects`` [(lo, hi), ...] in the agent frame, a
+    wall at y = wall_y and the floor; plus the instance-buffer boxes (xyxy, x2/y2 exclusive) of the
+    objects that are visible, like the groundtruth detection backend makes them."""
+    K = camera.intrinsics(width, height)
+    d = camera.pixel_rays(width, height, K).reshape(-1, 3) @ camera.camera_rotation(heading, elevation).T
+    t = np.full(len(d), np.inf)
+    inst = np.zeros(len(d), np.int64)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for k, (lo, hi) in enumerate(objects, start=1):
+            t1, t2 = np.asarray(lo) / d, np.asarray(hi) / d
+            tmin, tmax = np.nanmax(np.minimum(t1, t2), axis=1), np.nanmin(np.maximum(t1, t2), axis=1)
+            hit = (tmax >= tmin) & (tmin > 0) & (tmin < t)
+            t, inst = np.where(hit, tmin, t), np.where(hit, k, inst)
+        for tt in (np.where(d[:, 1] > 0, wall_y / d[:, 1], np.inf), np.where(d[:, 2] < 0, -1.5 / d[:, 2], np.inf)):
+            inst = np.where(tt < t, 0, inst)
+            t = np.minimum(t, tt)
+    inst = inst.reshape(height, width)
+    boxes = {}
+    for k in range(1, len(objects) + 1):
+        ys, xs = np.nonzero(inst == k)
+        if len(ys):
+            boxes[k] = np.array([xs.min(), ys.min(), xs.max() + 1, ys.max() + 1], float)
+    return t.reshape(height, width).astype(np.float32), inst, boxes, K
+
+
+def _measured_pixels_precision(depth, inst, box, k, K, heading=0.0, elevation=0.0):
+    _, pix = lift.lift_viewpoint(depth[None], box[None], [0], K, [heading], [elevation], backend="numpy",
+                                 return_pixels=True)
+    return float((inst[pix.y, pix.x] == k).mean()), len(pix)
+
+
+def test_object_against_a_wall_keeps_only_its_own_pixels():
+    # a cabinet touching the wall behind it: the wall beside and above it is continuous with its top
+    # face in depth, only the concave crease separates them
+    lo, hi = (-0.45, 3.0, -1.5), (0.45, 3.6, -0.6)
+    depth, inst, boxes, K = _raycast([(lo, hi)], wall_y=3.6)
+    r = lift.lift_view(depth, boxes[1][None], K, 0.0, 0.0).iloc[0]
+    precision, n = _measured_pixels_precision(depth, inst, boxes[1], 1, K)
+    assert precision == 1.0 and n > 100
+    assert r.valid and not r.truncated
+    assert [r.extent_x, r.extent_y, r.extent_z] == pytest.approx([0.9, 0.6, 0.9], rel=0.1)
+    assert r["size"] == pytest.approx(0.9 * 0.6 * 0.9, rel=0.25)
+
+
+def test_neighbour_on_the_same_support_is_excluded():
+    # a kettle standing on a counter, a second object right behind it: the kettle's box holds counter
+    # top and the neighbour's pixels; neither may enter its extent
+    counter = ((-1.0, 2.8, -1.5), (1.0, 3.4, -0.6))
+    kettle = ((-0.1, 3.0, -0.6), (0.1, 3.2, -0.35))
+    behind = ((-0.3, 3.25, -0.6), (0.3, 3.4, -0.1))
+    depth, inst, boxes, K = _raycast([counter, kettle, behind], wall_y=3.4)
+    precision, _ = _measured_pixels_precision(depth, inst, boxes[2], 2, K)
+    assert precision > 0.95
+    r = lift.lift_view(depth, boxes[2][None], K, 0.0, 0.0, min_points=5).iloc[0]
+    assert r.valid
+    assert r.extent_z == pytest.approx(0.25, abs=0.05)
+    assert r.pos_z == pytest.approx(-0.475, abs=0.05)
+
+
+def test_truncated_box_is_flagged_and_fused_with_the_neighbouring_view():
+    # a table cut by the right border of view 0 (heading 0) is whole in the next view (heading 30 deg)
+    table = ((1.8, 3.0, -1.5), (3.0, 3.4, -0.75))
+    h0, h1 = 0.0, np.deg2rad(30.0)
+    d0, _, b0, K = _raycast([table], heading=h0, wall_y=6.0)
+    d1, _, b1, _ = _raycast([table], heading=h1, wall_y=6.0)
+    res = lift.lift_viewpoint(np.stack([d0, d1]), np.stack([b0[1], b1[1]]), [0, 1], K, [h0, h1], [0.0, 0.0])
+    assert res.truncated.tolist() == [True, False]
+    assert res.extent_x[0] < 0.9 * 1.2  # a lower bound from the cut view
+    fused = lift.fuse_viewpoint(res.assign(view=[0, 1], class_id=7))
+    assert fused.object_group.tolist() == [0, 0]
+    true_size = 1.2 * 0.4 * 0.75
+    assert fused["size"].tolist() == pytest.approx([true_size] * 2, rel=0.3)
+    assert fused.size_view[0] < fused["size"][0]
+
+
+def test_same_class_objects_seen_in_one_view_are_not_fused():
+    # two chairs touching side by side, fronts flush: one view's detections are two objects, whatever
+    # their 3-D overlap; their shared front plane runs into each other's ring, so both boxes fall back
+    # to all their pixels
+    a, b = ((-0.5, 3.0, -1.5), (0.0, 3.5, -0.6)), ((0.0, 3.0, -1.5), (0.5, 3.5, -0.6))
+    depth, _, boxes, K = _raycast([a, b])
+    res = lift.lift_viewpoint(depth[None], np.stack([boxes[1], boxes[2]]), [0, 0], K, [0.0], [0.0])
+    fused = lift.fuse_viewpoint(res.assign(view=0, class_id=3))
+    assert res.valid.all()
+    assert fused.object_group.nunique() == 2
+    assert fused["size"].tolist() == pytest.approx(res["size"].tolist())
+    assert res.extent_x.tolist() == pytest.approx([0.5, 0.5], rel=0.15)
+
+
+def test_floor_completion_restores_a_hidden_lower_part():
+    # a step behind a lower step: only its top part is visible above the front step
+    front, back = ((-0.5, 3.0, -1.5), (0.5, 3.3, -1.25)), ((-0.5, 3.3, -1.5), (0.5, 3.6, -1.0))
+    depth, _, boxes, K = _raycast([front, back])
+    res = lift.lift_viewpoint(depth[None], boxes[2][None], [0], K, [0.0], [0.0], camera_height=1.5, min_points=5)
+    obj = res.assign(view=0, class_id=5, class_name="stairs")
+    assert obj.extent_z[0] < 0.35  # measured: only the visible part above the front step
+    plain = lift.fuse_viewpoint(obj, camera_height=1.5)
+    done = lift.fuse_viewpoint(obj, camera_height=1.5, floor_classes=["stairs"])
+    assert not plain.amodal_floor[0] and done.amodal_floor[0]
+    assert done.extent_z[0] == pytest.approx(0.5, abs=0.03)
+    assert done.pos_z[0] == pytest.approx(-1.25, abs=0.03)
+    assert done.size_measured[0] == pytest.approx(plain["size"][0])
+    other = lift.fuse_viewpoint(obj, camera_height=1.5, floor_classes=["chair"])
+    assert other.extent_z[0] == pytest.approx(obj.extent_z[0])
+
+
+def test_backends_agree_on_a_viewpoint():
+    table = ((1.2, 3.0, -1.5), (2.4, 3.8, -0.75))
+    views = [_raycast([table], heading=h) for h in (0.0, np.deg2rad(30.0))]
+    depth = np.stack([v[0] for v in views])
+    boxes = np.stack([v[2][1] for v in views])
+    K = views[0][3]
+    args = (depth, boxes, [0, 1], K, [0.0, np.deg2rad(30.0)], [0.0, 0.0])
+    a, b = lift.lift_viewpoint(*args, backend="open3d"), lift.lift_viewpoint(*args, backend="numpy")
+    cols = ["pos_x", "pos_y", "pos_z", "distance", "size", "extent_x", "extent_y", "extent_z"]
+    np.testing.assert_allclose(a[cols].to_numpy(float), b[cols].to_numpy(float), rtol=1e-4, atol=1e-4)
+    assert a.n_points.tolist() == b.n_points.tolist()
+
+
+def test_floor_standing_classes_come_from_the_given_scans():
+    gt = __import__("pandas").DataFrame({
+        "scan": ["a"] * 4 + ["b"] * 2, "class_name": ["chair", "chair", "picture", "lamp", "lamp", "lamp"],
+        "cz": [0.45, 0.46, 1.5, 0.9, 0.25, 0.25], "ez": [0.9, 0.92, 0.6, 0.5, 0.5, 0.5]})
+    vps = __import__("pandas").DataFrame({"scan": ["a", "b"], "z": [1.5, 1.5], "height": [1.5, 1.5]})
+    assert lift.floor_standing_classes(gt, vps, ["a"]) == ["chair"]  # the lamp of scan a is on a table
+    assert lift.floor_standing_classes(gt, vps, ["b"]) == ["lamp"]
+
+
+def test_lifting_errors_reports_all_and_untruncated_boxes():
+    pd = __import__("pandas")
+    gt = pd.DataFrame({"scan": "s", "object_id": [1, 2], "cx": [0.0, 0.0], "cy": [2.0, 4.0], "cz": [1.5, 1.5],
+                       "ex": 1.0, "ey": 1.0, "ez": 1.0})
+    vps = pd.DataFrame({"scan": ["s"], "viewpoint": ["v"], "x": [0.0], "y": [0.0], "z": [1.5]})
+    obj = pd.DataFrame({"scan": "s", "viewpoint": "v", "gt_object_id": [1, 2, -1, 2], "valid": [True, True, True, False],
+                        "distance": [2.2, 4.0, 1.0, 9.0], "size": [1.0, 0.5, 3.0, 9.0], "truncated": [False, True, False, False],
+                        "size_measured": [0.5, 0.5, 3.0, 9.0], "distance_measured": [2.2, 4.0, 1.0, 9.0]})
+    q = lift.lifting_errors(obj, gt, vps)
+    assert q["n"] == 2 and q["matched"] == 3 and q["matched_invalid"] == 1
+    assert q["median_rel_size_error"] == pytest.approx(0.25)   # errors 0 and 0.5
+    assert q["median_rel_distance_error"] == pytest.approx(0.05)
+    assert q["untruncated"]["n"] == 1 and q["untruncated"]["median_rel_size_error"] == pytest.approx(0.0)
+    assert q["measured_only"]["median_rel_size_error"] == pytest.approx(0.5)
+    assert "definition" in q
