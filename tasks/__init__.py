@@ -26,6 +26,7 @@ from tasks.derive import DeriveR4R, MixPaths  # noqa: E402,F401
 from tasks.knowledge import KnowledgeTriples  # noqa: E402,F401
 from tasks.speaker import Generate, TrainSpeaker  # noqa: E402,F401
 from tasks.arl import TrainARL  # noqa: E402,F401
+from tasks.floors import Floors  # noqa: E402,F401
 from tasks.evaluate import Ablation, ExportAugmentation, Score  # noqa: E402,F401
 from tasks.report import Report  # noqa: E402,F401
 from tasks.all import All  # noqa: E402,F401

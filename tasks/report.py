@@ -42,6 +42,10 @@ class Report(Stage):
                 "gen": {m: Generate(variant=m) for m in self.models},
                 "train": {m: Generate(variant=m).model_task() for m in self.models},
                 "augment": ExportAugmentation()}
+        if self.floor_models():
+            from tasks.floors import Floors
+
+            reqs["floors"] = Floors()
         if self.include_ablation:
             reqs["ablation"] = Ablation()
         if dataset().name == "synthetic":
@@ -50,6 +54,10 @@ class Report(Stage):
 
             reqs.update(boxes=PrecomputeBoxes(), lift=LiftBoxes(), world=BuildWorld())
         return reqs
+
+    def floor_models(self) -> list[str]:
+        """The non-learnt floor rows Score adds (its ``floors``), labelled apart in every table."""
+        return list(Score(models=self.models).floors)
 
     def build(self, out):
         d = self.input_dirs()
@@ -100,6 +108,7 @@ class Report(Stage):
             ablation=(d["ablation"] / "ablation.parquet") if "ablation" in d else None,
             examples=self._examples(d), viewpoints=d["import"] / "viewpoints.parquet",
             edges=d["import"] / "edges.parquet", rooms=rooms,
+            model_labels={m: f"{m} — floor (not learnt)" for m in self.floor_models()},
             sources={"path_mixing": rel(d["mix"] / "stats.parquet"), "alignment": rel(d["align"] / "alignment.json"),
                      **({"detection": rel(d["boxes"] / "quality.json"), "lifting": rel(d["lift"] / "quality.json")}
                         if synthetic else {}), **sources},
@@ -116,6 +125,9 @@ class Report(Stage):
         p = paths[paths.split == split]
         pick = p.sample(min(self.n_examples, len(p)), random_state=self.seed)
         gens = {m: pd.read_parquet(d[f"gen.{m}"] / "generations.parquet") for m in self.models}
+        if "floors" in d:
+            g = pd.read_parquet(d["floors"] / "generations.parquet")
+            gens.update({m: g[g.model == m] for m in self.floor_models()})
         out = []
         objects = None
         if "world" in d:
