@@ -374,8 +374,10 @@ class LiftBoxesScan(Stage):
     fuse_views = luigi.BoolParameter(default=True)
 
     def requires(self):
+        from tasks.world import BuildWorld
+
         boxes = [t for t in PrecomputeBoxes().shards() if t.scan == self.scan][0]
-        return {"boxes": boxes, "render": render_shard(self.scan), "import": ImportDataset()}
+        return {"boxes": boxes, "render": render_shard(self.scan), "import": ImportDataset(), "world": BuildWorld()}
 
     def build(self, out):
         from pipeline.world import render
@@ -387,6 +389,9 @@ class LiftBoxesScan(Stage):
         height = dict(zip(vps[vps.scan == self.scan].viewpoint, vps[vps.scan == self.scan].height))
         h5 = d["render"] / "views.h5"
         heads, elevs = camera.view_angles()
+        # amodal floor completion: classes standing on the floor in the TRAIN houses' ground truth
+        gt_objects = pd.read_parquet(d["world"] / "ground_truth" / "objects.parquet")
+        floor = lift.floor_standing_classes(gt_objects, vps, _train_scans_from_config()) if self.fuse_views else []
         frames = []
         groups = list(dets.groupby("viewpoint", sort=True))
         for n, (vp, dv) in enumerate(groups):
@@ -405,11 +410,11 @@ class LiftBoxesScan(Stage):
                 match[sel] = lift.match_to_ground_truth(boxes[sel], list(dv["class_id"].to_numpy()[sel]), g,
                                                         dict(zip(g.object_id, g.class_id)))
             per_view = [pd.concat([dv.reset_index(drop=True), res], axis=1).assign(gt_object_id=match)]
-            frames.append(lift.fuse_viewpoint(pd.concat(per_view, ignore_index=True)) if self.fuse_views
-                          else pd.concat(per_view, ignore_index=True))
+            frame = pd.concat(per_view, ignore_index=True)
+            frames.append(lift.fuse_viewpoint(frame, float(height.get(vp, 1.5)), floor) if self.fuse_views else frame)
             self.progress(n + 1, len(groups), f"{self.scan} viewpoints")
         cols = ["scan", "viewpoint", "view", "det", "class_id", "class_name", "score", "roi_row"] + lift.OUT_COLUMNS + \
-            ["gt_object_id"] + (["size_view", "distance_view", "object_group"] if self.fuse_views else [])
+            ["gt_object_id"] + (lift.FUSED_COLUMNS if self.fuse_views else [])
         df = pd.concat(frames, ignore_index=True)[cols] if frames else pd.DataFrame(columns=cols)
         out.write_parquet("objects3d.parquet", df)
 
@@ -444,7 +449,10 @@ class LiftBoxes(ShardedStage):
         gt = pd.read_parquet(d["world"] / "ground_truth" / "objects.parquet")
         vps = pd.read_parquet(d["import"] / "viewpoints.parquet")
         unseen = _unseen_scans()
-        q = lift.lifting_errors(obj[obj.scan.isin(unseen)], gt, vps)
+        q = {"split": "val_unseen", "backend": PrecomputeBoxes().backend,
+             **lift.lifting_errors(obj[obj.scan.isin(unseen)], gt, vps)}
         q["invalid"] = obj.loc[~obj["valid"].astype(bool), "reason"].value_counts().to_dict()
         q["boxes"] = len(obj)
+        if self.fuse_views:
+            q["floor_classes"] = lift.floor_standing_classes(gt, vps, _train_scans_from_config())
         out.write_json("quality.json", q)
