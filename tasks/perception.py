@@ -141,7 +141,7 @@ def _class_of_object(world_dir, class_names) -> dict:
 
 
 class TrainDetector(Stage):
-    """Fine-tune a torchvision Faster R-CNN on the embedded world's train-house renders
+    """Train a torchvision Faster R-CNN on the embedded world's train-house renders
     (boxes from the instance buffers). Writes ``detector/detector.pt`` + ``train_stats.json``.
 
     The class vocabulary is the compact list of Visual Genome names the world uses
@@ -150,16 +150,22 @@ class TrainDetector(Stage):
     """
 
     stage = "detector"
-    arch = luigi.ChoiceParameter(choices=["fasterrcnn_mobilenet_v3_large_fpn", "fasterrcnn_resnet50_fpn"],
-                                 default="fasterrcnn_mobilenet_v3_large_fpn")
-    iterations = luigi.IntParameter(default=300)
-    time_budget_s = luigi.FloatParameter(default=180.0, description="stop training after this many seconds")
-    batch_size = luigi.IntParameter(default=4)
-    lr = luigi.FloatParameter(default=0.02)
+    arch = luigi.ChoiceParameter(choices=["fasterrcnn_tiny", "fasterrcnn_mobilenet_v3_large_fpn", "fasterrcnn_resnet50_fpn"],
+                                 default="fasterrcnn_tiny",
+                                 description="fasterrcnn_tiny (default) is a small backbone for the 160x120 "
+                                             "renders; the torchvision FPN archs are for real images.")
+    iterations = luigi.IntParameter(default=800, description="training iterations (the run is deterministic when "
+                                                             "it stops here, before time_budget_s)")
+    time_budget_s = luigi.FloatParameter(default=240.0, description="stop training after this many seconds (a "
+                                                                    "cap for slow or shared CPUs)")
+    batch_size = luigi.IntParameter(default=8)
+    optimizer = luigi.ChoiceParameter(choices=["adamw", "sgd"], default="adamw")
+    lr = luigi.FloatParameter(default=1e-3)
     min_size = luigi.IntParameter(default=120, description="detector input short side (the renders' native 120)")
     max_size = luigi.IntParameter(default=160)
     min_pixels = luigi.IntParameter(default=20, description="objects with fewer visible pixels are not targets")
-    max_views = luigi.IntParameter(default=4000, description="training views sampled from the train houses")
+    max_views = luigi.IntParameter(default=4000, description="training views sampled from the train houses "
+                                                             "(held in memory as one uint8 array, 57.6 kB each)")
     seed = luigi.IntParameter(default=0)
     threads = luigi.IntParameter(default=1, description="torch threads (measured: 1 thread trains ~2x more "
                                                         "iterations than 2 on a shared 2-core CPU)")
@@ -183,11 +189,12 @@ class TrainDetector(Stage):
         names = [detection.BACKGROUND] + _world_classes(d["world"])
         coo = _class_of_object(d["world"], names)
         h5s = [t.path("views.h5") for t in _flatten(self.requires()["render"])]
-        samples = detection.samples_from_renders(h5s, coo, min_pixels=self.min_pixels, max_views=self.max_views,
-                                                 seed=self.seed)
+        samples = detection.samples_from_renders(h5s, coo, min_pixels=self.min_pixels,
+                                                 max_views=self.max_views, seed=self.seed)
         cfg = detection.TrainConfig(arch=self.arch, min_size=self.min_size, max_size=self.max_size,
                                     iterations=self.iterations, time_budget_s=self.time_budget_s,
-                                    batch_size=self.batch_size, lr=self.lr, num_threads=self.threads)
+                                    batch_size=self.batch_size, optimizer=self.optimizer, lr=self.lr,
+                                    num_threads=self.threads)
         stats = detection.train_detector(samples, names, cfg, out.path("detector.pt"),
                                          progress=lambda i, n: self.progress(i, n, "iterations"), seed=self.seed)
         stats.pop("model", None)

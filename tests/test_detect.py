@@ -215,12 +215,55 @@ def test_checkpoint_errors(tmp_path):
 
 
 def test_build_detector_anchors_and_head():
-    assert build_kwargs(5, min_size=240, max_size=320)["anchor_scale"] == 0.5
-    m = build_detector(5, min_size=120, max_size=160, representation_size=256)
+    assert build_kwargs(5, "fasterrcnn_mobilenet_v3_large_fpn", min_size=240, max_size=320)["anchor_scale"] == 0.5
+    m = build_detector(5, "fasterrcnn_mobilenet_v3_large_fpn", min_size=120, max_size=160, representation_size=256)
     assert m.rpn.anchor_generator.sizes[0] == (8, 16, 32, 64, 128)  # torchvision's 32..512 x 0.25
     assert m.roi_heads.box_predictor.cls_score.out_features == 5 and m.roi_heads.box_head.fc7.out_features == 256
     with pytest.raises(ValueError, match="arch"):
         build_detector(5, arch="yolo")
+
+
+def test_tiny_arch_is_a_torchvision_faster_rcnn():
+    from torchvision.models.detection import FasterRCNN
+
+    kw = build_kwargs(5)  # the default arch; None arguments resolved for the checkpoint
+    assert kw["arch"] == "fasterrcnn_tiny" and kw["anchor_scale"] == 1.0 and kw["representation_size"] == 256
+    assert kw["rpn_post_nms_top_n_test"] == 50 and all(v is not None for k, v in kw.items() if k != "trainable_backbone_layers")
+    m = build_detector(**kw)
+    assert isinstance(m, FasterRCNN) and m.roi_heads.box_predictor.cls_score.out_features == 5
+    assert m.rpn.anchor_generator.sizes == ((8, 16, 32), (48, 80, 128))
+    assert m.rpn.post_nms_top_n() == 150 and not m.eval().rpn.training and m.rpn.post_nms_top_n() == 50
+    # anchors follow the model input: at 240 px (renders upsampled 2x) they double
+    assert build_detector(5, min_size=240, max_size=320).rpn.anchor_generator.sizes[0] == (16, 32, 64)
+    feats = m.backbone(torch.zeros(2, 3, 128, 160))
+    assert list(feats) == ["0", "1"] and feats["0"].shape[-2:] == (16, 20) and feats["1"].shape[-2:] == (8, 10)
+
+
+def test_fast_roi_align_matches_torchvision():
+    """The gather-based pooling of the tiny arch is torchvision's RoIAlign (aligned=False,
+    sampling ratio 2), forward and backward, for boxes inside the image."""
+    from torchvision.ops import MultiScaleRoIAlign
+
+    from pipeline.detection.tiny import FastRoIAlign
+
+    g = torch.Generator().manual_seed(0)
+    feat = torch.randn(3, 8, 16, 20, generator=g, requires_grad=True)
+    shapes = [(120, 160), (120, 160), (100, 150)]
+    boxes = []
+    for n in (5, 0, 7):  # an image with no box too
+        xy = torch.rand(n, 2, generator=g) * torch.tensor([140.0, 90.0])
+        wh = torch.rand(n, 2, generator=g) * 40 + 0.3  # some boxes under 1 feature pixel
+        boxes.append(torch.cat([xy, (xy + wh).minimum(torch.tensor([160.0, 120.0]))], 1))
+    ref = MultiScaleRoIAlign(["0"], 7, 2)({"0": feat, "1": feat[:, :, ::2, ::2]}, boxes, shapes)
+    out = FastRoIAlign("0", 7, 2)({"0": feat}, boxes, shapes)
+    assert out.shape == ref.shape == (12, 8, 7, 7)
+    torch.testing.assert_close(out, ref, rtol=1e-4, atol=1e-5)
+    w = torch.randn(ref.shape, generator=g)
+    (g_ref,) = torch.autograd.grad((ref * w).sum(), feat)
+    (g_out,) = torch.autograd.grad((out * w).sum(), feat)
+    torch.testing.assert_close(g_out, g_ref, rtol=1e-4, atol=1e-4)
+    empty = FastRoIAlign("0", 7, 2)({"0": feat}, [boxes[1]] * 3, shapes)
+    assert empty.shape == (0, 8, 7, 7)
 
 
 # -- training ------------------------------------------------------------------------
@@ -235,14 +278,14 @@ def test_flip_augmentation_flips_boxes(samples):
 
 
 def test_short_training_lowers_loss_and_saves(samples, vocab, tmp_path):
-    cfg = TrainConfig(iterations=16, batch_size=4, lr=0.01, warmup_iters=2, **SMALL_TRAIN)
+    cfg = TrainConfig(iterations=16, batch_size=4, lr=2e-3, warmup_iters=2, **SMALL_TRAIN)
     out = tmp_path / "det.pt"
     seen = []
     st = train_detector(samples, vocab, cfg, out, progress=lambda i, n: seen.append((i, n)), seed=0)
     assert st["iterations"] == 16 and seen[-1] == (16, 16) and st["stopped_by"] == "iterations"
     assert st["loss_last"] < 0.8 * st["loss_first"], st["losses"]
     model, info = load_detector(out, vocab)
-    assert info["training"]["iterations"] == 16 and info["training"]["config"]["lr"] == 0.01
+    assert info["training"]["iterations"] == 16 and info["training"]["config"]["lr"] == 2e-3
     sd = st["model"].state_dict()
     assert all(torch.equal(v, sd[k]) for k, v in model.state_dict().items())
 

@@ -59,7 +59,7 @@ def _pooled(model, feats, boxes: list[torch.Tensor], image_sizes) -> torch.Tenso
     return rh.box_head(rh.box_roi_pool(feats, boxes, image_sizes))
 
 
-@torch.no_grad()
+@torch.inference_mode()
 def _detect_batch(model, imgs: list[torch.Tensor], top_k: int, score_threshold: float, nms_iou: float):
     from torchvision.ops import boxes as box_ops  # noqa: PLC0415
 
@@ -162,7 +162,7 @@ def detect_views(model, images, batch_size: int = 8, top_k: int = 6, score_thres
     return DetectionResult(table, roi, stats)
 
 
-@torch.no_grad()
+@torch.inference_mode()
 def box_features(model, images, boxes: Sequence[np.ndarray], batch_size: int = 8) -> np.ndarray:
     """Box-head ROI features of given boxes (e.g. ground-truth boxes): ``boxes[i]`` is an
     (n_i, 4) xyxy array in ``images[i]``'s pixels. Returns (sum n_i, D) float32 in the

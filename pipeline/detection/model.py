@@ -5,12 +5,14 @@ Weights never come from the network: every builder is called with ``weights=None
 depend on something outside the pipeline). A trained detector is a user file written by
 :func:`save_detector` (usually by ``train_detector``) and read by :func:`load_detector`.
 
-The defaults are sized for CPU runs on 160x120 renders: the model works at the renders'
-native 120 px (``min_size``; upsampling to 240 px costs ~3x per iteration and did not
-buy quality within CPU budgets, see bench/bench_detect.py) with anchors scaled to a
-quarter (8..128 px instead of 32..512), 64 sampled ROIs per training image, and the RPN
-keeps 150 proposals at test time (torchvision's 320-px mobile settings) instead of 1000,
-which would make the box head cost several times the backbone.
+The defaults are sized for CPU runs on 160x120 renders: the ``fasterrcnn_tiny`` arch
+(:mod:`.tiny`: a seven-layer backbone with stride-8/16 maps, anchors 8..128 px) at the
+renders' native 120 px (``min_size``; upsampling to 240 px costs ~3x per iteration and
+did not buy quality within CPU budgets), 64 sampled ROIs per training image, and few RPN
+proposals (300 -> 150 in training, 200 -> 50 at test time, instead of torchvision's
+2000/1000: a view holds <= 19 objects and keeps 6, and every proposal costs a box-head
+pass). torchvision's mobilenet_v3 / resnet50 FPN archs remain for real images and user
+checkpoints, with their anchors scaled to a quarter at 120 px and 150 test proposals.
 """
 from __future__ import annotations
 
@@ -22,7 +24,20 @@ from torch import nn
 
 from pipeline.errors import InputError
 
-ARCHS = ("fasterrcnn_mobilenet_v3_large_fpn", "fasterrcnn_resnet50_fpn")
+TINY = "fasterrcnn_tiny"
+ARCHS = (TINY, "fasterrcnn_mobilenet_v3_large_fpn", "fasterrcnn_resnet50_fpn")
+# Per-arch values of the build_detector arguments left at None. The torchvision archs keep
+# torchvision's 320-px mobile settings scaled to 120 px; the tiny one keeps fewer test
+# proposals (<= 19 objects per view, top_k 6) and a narrower box head (ROI features D).
+_ARCH_DEFAULTS = {
+    TINY: dict(representation_size=256, rpn_pre_nms_top_n_train=300, rpn_post_nms_top_n_train=150,
+               rpn_pre_nms_top_n_test=200, rpn_post_nms_top_n_test=50),
+    "fasterrcnn_mobilenet_v3_large_fpn": dict(representation_size=1024, rpn_pre_nms_top_n_train=1000,
+                                              rpn_post_nms_top_n_train=500, rpn_pre_nms_top_n_test=300,
+                                              rpn_post_nms_top_n_test=150),
+    "fasterrcnn_resnet50_fpn": dict(representation_size=1024, rpn_pre_nms_top_n_train=1000, rpn_post_nms_top_n_train=500,
+                                    rpn_pre_nms_top_n_test=300, rpn_post_nms_top_n_test=150),
+}
 CHECKPOINT_FORMAT = 1
 _REQUIRED_KEYS = ("format", "model_state", "arch", "class_names", "build")
 
@@ -31,43 +46,56 @@ class DetectorError(InputError):
     """Bad detector checkpoint or configuration; ``file`` is the checkpoint path."""
 
 
-def build_detector(num_classes: int, arch: str = "fasterrcnn_mobilenet_v3_large_fpn", min_size: int = 120,
-                   max_size: int = 160, anchor_scale: float | None = None, representation_size: int = 1024,
-                   rpn_pre_nms_top_n_train: int = 1000, rpn_post_nms_top_n_train: int = 500,
-                   rpn_pre_nms_top_n_test: int = 300, rpn_post_nms_top_n_test: int = 150,
+def build_detector(num_classes: int, arch: str = TINY, min_size: int = 120,
+                   max_size: int = 160, anchor_scale: float | None = None, representation_size: int | None = None,
+                   rpn_pre_nms_top_n_train: int | None = None, rpn_post_nms_top_n_train: int | None = None,
+                   rpn_pre_nms_top_n_test: int | None = None, rpn_post_nms_top_n_test: int | None = None,
                    rpn_batch_size_per_image: int = 128, box_batch_size_per_image: int = 64,
-                   box_nms_thresh: float = 0.5, trainable_backbone_layers: int | None = None) -> nn.Module:
+                   box_nms_thresh: float = 0.5, trainable_backbone_layers: int | None = None,
+                   tiny_width: int = 32) -> nn.Module:
     """A randomly initialised torchvision Faster R-CNN with ``num_classes`` classes
     (background included). No weights are downloaded (``weights=None``,
     ``weights_backbone=None``); the backbone uses ordinary (trainable) BatchNorm.
 
+    ``arch``: ``fasterrcnn_tiny`` (the embedded world's default: :mod:`.tiny`, a small
+    conv backbone for 160x120 renders, ``tiny_width`` scaling its layers) or torchvision's
+    mobilenet_v3 / resnet50 FPN builders (for real images and user checkpoints).
     ``min_size``/``max_size``: the model's own resize of every input (boxes come back in
-    input pixels). ``anchor_scale`` multiplies torchvision's anchor sizes; None means
-    ``min_size / 480`` (0.25 at 120 px: 8..128 px instead of 32..512; 0.5 at 240 px), so
-    anchors follow the objects when the input is upsampled. ``representation_size``: width of the box
-    head, i.e. the dimension D of the ROI features.
+    input pixels). ``anchor_scale`` multiplies the arch's anchor sizes; None means
+    ``min_size / 120`` for tiny (its anchors are sized for 120-px renders) and
+    ``min_size / 480`` for torchvision's (32..512 px, sized for ~480-800 px inputs), so
+    anchors follow the objects when the input is resized. ``representation_size``: width
+    of the box head, i.e. the dimension D of the ROI features. Arguments left at None take
+    the arch's value from ``_ARCH_DEFAULTS``.
     """
-    from torchvision.models.detection import faster_rcnn  # noqa: PLC0415 - heavy import
-
     if arch not in ARCHS:
         raise ValueError(f"arch must be one of {ARCHS}, got {arch!r}")
     if int(num_classes) < 2:
         raise ValueError(f"num_classes must be >= 2 (background + at least one class), got {num_classes}")
     if min_size <= 0 or max_size < min_size:
         raise ValueError(f"need 0 < min_size <= max_size, got min_size={min_size}, max_size={max_size}")
-    anchor_scale = default_anchor_scale(min_size) if anchor_scale is None else float(anchor_scale)
+    d = _ARCH_DEFAULTS[arch]
+    representation_size = int(d["representation_size"] if representation_size is None else representation_size)
+    anchor_scale = default_anchor_scale(min_size, arch) if anchor_scale is None else float(anchor_scale)
     if anchor_scale <= 0:
         raise ValueError(f"anchor_scale must be > 0, got {anchor_scale}")
-    builder = getattr(faster_rcnn, arch)
-    model = builder(
-        weights=None, weights_backbone=None, num_classes=int(num_classes),
-        trainable_backbone_layers=trainable_backbone_layers,
+    given = dict(rpn_pre_nms_top_n_train=rpn_pre_nms_top_n_train, rpn_post_nms_top_n_train=rpn_post_nms_top_n_train,
+                 rpn_pre_nms_top_n_test=rpn_pre_nms_top_n_test, rpn_post_nms_top_n_test=rpn_post_nms_top_n_test)
+    common = dict(
         min_size=int(min_size), max_size=int(max_size),
-        rpn_pre_nms_top_n_train=rpn_pre_nms_top_n_train, rpn_post_nms_top_n_train=rpn_post_nms_top_n_train,
-        rpn_pre_nms_top_n_test=rpn_pre_nms_top_n_test, rpn_post_nms_top_n_test=rpn_post_nms_top_n_test,
+        **{k: int(d[k] if v is None else v) for k, v in given.items()},
         rpn_batch_size_per_image=rpn_batch_size_per_image, box_batch_size_per_image=box_batch_size_per_image,
         box_nms_thresh=box_nms_thresh,
     )
+    from torchvision.models.detection import faster_rcnn  # noqa: PLC0415 - heavy import
+
+    if arch == TINY:
+        from pipeline.detection.tiny import tiny_parts  # noqa: PLC0415
+
+        return faster_rcnn.FasterRCNN(**tiny_parts(int(num_classes), anchor_scale, representation_size,
+                                                   width=int(tiny_width)), **common)
+    model = getattr(faster_rcnn, arch)(weights=None, weights_backbone=None, num_classes=int(num_classes),
+                                       trainable_backbone_layers=trainable_backbone_layers, **common)
     if anchor_scale != 1.0:
         # Same number of anchors per location, so the RPN head built for the defaults fits.
         from torchvision.models.detection.anchor_utils import AnchorGenerator  # noqa: PLC0415
@@ -77,15 +105,16 @@ def build_detector(num_classes: int, arch: str = "fasterrcnn_mobilenet_v3_large_
         model.rpn.anchor_generator = AnchorGenerator(sizes, old.aspect_ratios)
     if representation_size != model.roi_heads.box_predictor.cls_score.in_features:
         in_ch = model.roi_heads.box_head.fc6.in_features
-        model.roi_heads.box_head = faster_rcnn.TwoMLPHead(in_ch, int(representation_size))
-        model.roi_heads.box_predictor = faster_rcnn.FastRCNNPredictor(int(representation_size), int(num_classes))
+        model.roi_heads.box_head = faster_rcnn.TwoMLPHead(in_ch, representation_size)
+        model.roi_heads.box_predictor = faster_rcnn.FastRCNNPredictor(representation_size, int(num_classes))
     return model
 
 
-def default_anchor_scale(min_size: int) -> float:
-    """Anchor scale for a model input height: torchvision's 32..512 px anchors suit
-    ~480-800 px inputs; our 120-px renders hold objects ~4x smaller."""
-    return float(min_size) / 480.0
+def default_anchor_scale(min_size: int, arch: str = TINY) -> float:
+    """Anchor scale for a model input height: the tiny arch's anchors are sized for the
+    120-px renders; torchvision's 32..512 px anchors suit ~480-800 px inputs, and our
+    120-px renders hold objects ~4x smaller."""
+    return float(min_size) / (120.0 if arch == TINY else 480.0)
 
 
 def build_kwargs(num_classes: int, arch: str = ARCHS[0], **kw) -> dict:
@@ -97,8 +126,12 @@ def build_kwargs(num_classes: int, arch: str = ARCHS[0], **kw) -> dict:
     bound = sig.bind(num_classes, arch, **kw)
     bound.apply_defaults()
     out = dict(bound.arguments)
-    if out["anchor_scale"] is None:  # record the resolved value: checkpoints are explicit
-        out["anchor_scale"] = default_anchor_scale(out["min_size"])
+    # record the resolved values: checkpoints are explicit
+    if out["anchor_scale"] is None:
+        out["anchor_scale"] = default_anchor_scale(out["min_size"], out["arch"])
+    for k, v in _ARCH_DEFAULTS.get(out["arch"], {}).items():
+        if out[k] is None:
+            out[k] = v
     return out
 
 

@@ -26,17 +26,19 @@ from pipeline.errors import InputError
 class TrainConfig:
     """CPU-sized defaults; ``configs/`` profiles can scale them up."""
 
-    arch: str = "fasterrcnn_mobilenet_v3_large_fpn"
+    arch: str = "fasterrcnn_tiny"  # see pipeline.detection.tiny; torchvision's archs for real images
     min_size: int = 120  # model input height; the renders' native 160x120 (see build_detector)
     max_size: int = 160
-    anchor_scale: float | None = None  # None: min_size / 480 (see build_detector)
-    representation_size: int = 1024
+    anchor_scale: float | None = None  # None: the arch's default for min_size (see build_detector)
+    representation_size: int | None = None  # None: the arch's default (tiny 256, torchvision 1024)
     model_kwargs: dict = field(default_factory=dict)  # any other build_detector kwargs
     iterations: int = 300
     time_budget_s: float | None = None  # stop early when this many seconds have passed
-    batch_size: int = 4
-    optimizer: str = "sgd"  # "sgd" (momentum) or "adamw"
-    lr: float = 0.02
+    batch_size: int = 8
+    # AdamW learned ~5x more per iteration than SGD from random weights on the renders
+    # (tiny arch, 400 iterations of 8: class-aware mAP 0.20 vs 0.04 on val_unseen).
+    optimizer: str = "adamw"  # "adamw" or "sgd" (momentum)
+    lr: float = 1e-3
     momentum: float = 0.9
     weight_decay: float = 1e-4
     warmup_iters: int = 20
@@ -46,7 +48,7 @@ class TrainConfig:
     # torch intra-op threads while training. On a CPU shared with other jobs OpenMP's
     # spin-waiting made 2 threads 3-7x slower than 1 here (bench/bench_detect.py);
     # OMP_WAIT_POLICY=passive in the environment (read at process start) mostly fixes it.
-    num_threads: int = 2
+    num_threads: int = 1
 
 
 def _check_samples(samples, num_classes: int) -> int:
@@ -141,7 +143,7 @@ def train_detector(samples: Sequence, class_names: Sequence[str], cfg: TrainConf
         n = len(samples)
         order, pos = rng.permutation(n), 0
         losses, comps = [], []
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         it, stopped_by = 0, "iterations"
         while it < cfg.iterations:
             elapsed = time.perf_counter() - t0
@@ -174,13 +176,13 @@ def train_detector(samples: Sequence, class_names: Sequence[str], cfg: TrainConf
             it += 1
             if progress is not None:
                 progress(it, cfg.iterations)
-        seconds = time.perf_counter() - t0
+        seconds, cpu_seconds = time.perf_counter() - t0, time.process_time() - c0
     finally:
         torch.set_num_threads(prev_threads)
 
     win = max(5, len(losses) // 10)
     stats = {
-        "iterations": it, "seconds": seconds, "iters_per_s": it / seconds if seconds > 0 else 0.0,
+        "iterations": it, "seconds": seconds, "cpu_seconds": cpu_seconds, "iters_per_s": it / seconds if seconds > 0 else 0.0,
         "images_per_s": it * min(cfg.batch_size, n) / seconds if seconds > 0 else 0.0, "stopped_by": stopped_by,
         "loss_first": float(np.mean(losses[:win])) if losses else float("nan"),
         "loss_last": float(np.mean(losses[-win:])) if losses else float("nan"),
