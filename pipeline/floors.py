@@ -7,7 +7,7 @@ Two baselines that read nothing but the training instructions and the path geome
   "medoid"). Similarity = mean of unigram-type F1 and bigram-type F1 (sets of distinct
   uni-/bigrams, not clipped counts: a set overlap is a sparse matrix product, so all 14k R2R
   train instructions are scored against the sample in about a second with numpy alone).
-  It never looks at evaluation references. Ties: the smallest instr_id.
+  It never looks at evaluation references. Ties: the smallest instr_id (string order).
 * **retrieval** — for each evaluation path, the train path with the most similar turn
   pattern, and that path's *first* instruction. A path's pattern is one symbol per move
   (:func:`turn_symbols`); similarity = Levenshtein distance between the symbol sequences,

@@ -203,3 +203,22 @@ def test_floors_on_r2r_val_unseen_land_near_the_issue_figures():
         assert bleu - 1.5 <= got[m]["BLEU-4"] <= 20.0, (m, got[m])
         assert cider - 1.5 <= got[m]["CIDEr"] <= 25.0, (m, got[m])
     assert res["retrieval"].edit_distance.mean() < 1.5  # most val paths have a near-identical train pattern
+
+
+def test_report_lists_floor_rows_after_the_trained_model_labelled_not_learnt(tmp_path):
+    from pipeline.report import ReportInputs, build_report
+    from tasks.report import Report
+
+    task = Report(models=["sas"])
+    assert task.floor_models() == ["floor_constant", "floor_retrieval"]  # [Score] floors default
+    rows = [{"model": m, "split": s, "metric": k, "value": v, "n": 783, "note": "tokenizer=r2r"}
+            for m, v in (("sas", 0.3), ("floor_constant", 0.15), ("floor_retrieval", 0.11))
+            for s in ("val_seen", "val_unseen") for k in ("BLEU-4", "CIDEr", "METEOR", "ROUGE-L", "SPICE")]
+    labels = {m: f"{m} — floor (not learnt)" for m in task.floor_models()}
+    build_report(ReportInputs(dataset="r2r", scores=pd.DataFrame(rows), model_labels=labels), tmp_path)
+    md = (tmp_path / "report.md").read_text()
+    table1 = md[md.index("Table 1"):]
+    lines = [ln for ln in table1.splitlines() if ln.startswith("| sas ") or "floor (not learnt)" in ln][:3]
+    assert [ln.split("|")[1].strip() for ln in lines] == [
+        "sas", "floor_constant — floor (not learnt)", "floor_retrieval — floor (not learnt)"]
+    assert "| 15.0 |" in lines[1] or " 15.0 " in lines[1]
