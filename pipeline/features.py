@@ -135,7 +135,11 @@ class ResNetFeatures:
                 "internet and set [ViewFeatures] resnet_weights; this pipeline never downloads from a hub.")
         net = torchvision.models.resnet152(weights=None)
         state = torch.load(p, map_location="cpu", weights_only=True)
-        missing, unexpected = net.load_state_dict(state, strict=False)
+        try:
+            missing, unexpected = net.load_state_dict(state, strict=False)
+        except RuntimeError as exc:  # same keys, other shapes (e.g. a resnet18/50 file)
+            raise InputError(str(p), "state_dict", "shapes", "a torchvision resnet152 state dict",
+                             str(exc).splitlines()[1] if "\n" in str(exc) else str(exc)) from exc
         if [m for m in missing if not m.startswith("fc.")] or unexpected:
             raise InputError(str(p), "state_dict", "keys", "a torchvision resnet152 state dict",
                              f"missing {missing[:3]}, unexpected {unexpected[:3]}")

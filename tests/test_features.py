@@ -68,3 +68,33 @@ def test_angle_features_layout():
     a = features.angle_features(128)
     assert a.shape == (36, 128)
     np.testing.assert_allclose(a[12, :4], [0, 1, 0, 1], atol=1e-6)  # heading 0, elevation 0
+
+
+def test_resnet_backend_runs_a_user_weights_file_on_real_views(tmp_path):
+    """The resnet152 path end to end on two real 640x480 Matterport views: a torchvision
+    resnet152 state dict from a file (random weights here: no ImageNet file offline; the
+    loading, preprocessing and pooling are what is tested), (V, 2048) finite and repeatable,
+    and a state dict of another architecture is refused naming the file."""
+    torch = pytest.importorskip("torch")
+    torchvision = pytest.importorskip("torchvision")
+    from pathlib import Path
+
+    from pipeline.detection.data import load_real_views
+
+    views = Path(__file__).resolve().parents[2] / "shared" / "data" / "views" / "17DRP5sb8fy_10c252c90fa24ef3b698c6f54d984c5c"
+    if not views.is_dir():
+        pytest.skip("../shared/data/views not present")
+    torch.manual_seed(0)
+    w = tmp_path / "resnet152.pth"
+    torch.save(torchvision.models.resnet152(weights=None).state_dict(), w)
+    rgb = np.stack(load_real_views(views, indices=[12, 13]))
+    assert rgb.shape == (2, 480, 640, 3)
+    net = features.ResNetFeatures(w, batch_size=2)
+    a, b = net(rgb), net(rgb)
+    assert a.shape == (2, 2048) and a.dtype == np.float32 and np.isfinite(a).all()
+    np.testing.assert_array_equal(a, b)
+    assert not np.allclose(a[0], a[1])  # two different views give different features
+    bad = tmp_path / "resnet18.pth"
+    torch.save(torchvision.models.resnet18(weights=None).state_dict(), bad)
+    with pytest.raises(InputError, match="resnet18.pth.*resnet152 state dict"):
+        features.ResNetFeatures(bad)
