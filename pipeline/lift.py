@@ -71,6 +71,7 @@ without it so both can be reported.
 """
 from __future__ import annotations
 
+import numba
 import numpy as np
 import pandas as pd
 
@@ -138,139 +139,369 @@ def to_agent_frame(pts_cam: np.ndarray, heading, elevation) -> np.ndarray:
     # batched matmul (einsum without optimisation is ~10x slower here)
     return np.matmul(pts_cam.reshape(V, -1, 3), R.transpose(0, 2, 1)).reshape(pts_cam.shape)
 
-
 def blocking_pixels(depth: np.ndarray) -> np.ndarray:
     """(V, H, W) z-depth -> bool: pixels the background flood cannot pass (see the module doc):
-    invalid depth, or a concave crease / far side of a depth edge along the row or the column."""
-    z = np.asarray(depth, np.float32)
-    valid = np.isfinite(z) & (z > 0)
-    w = np.zeros_like(z)
-    np.divide(1.0, z, out=w, where=valid)
-    blocked = ~valid
-    thr = np.float32(CREASE) * w
-    # w[i-1] + w[i+1] - 2 w[i] > 0: the pixel lies behind the chord of its neighbours
-    blocked[..., 1:-1] |= (w[..., 2:] + w[..., :-2] - 2 * w[..., 1:-1]) > thr[..., 1:-1]
-    blocked[..., 1:-1, :] |= (w[..., 2:, :] + w[..., :-2, :] - 2 * w[..., 1:-1, :]) > thr[..., 1:-1, :]
-    return blocked
+    invalid depth, or a concave crease / far side of a depth edge along the row or the column.
+    (The lifting kernels evaluate the same rule per box; this is the whole-image view of it.)"""
+    z = np.ascontiguousarray(depth, np.float32)
+    return _blocking_map(z.reshape((-1,) + z.shape[-2:]), np.float32(CREASE)).reshape(z.shape)
 
 
-class _BlockLines:
-    """First / last blocking pixel on a line segment, for many (line, position) queries at once.
-    ``blocked`` is (lines, length); built once per viewpoint from the sorted flat positions of
-    the blocking pixels, each query batch is one searchsorted (no per-pixel tables)."""
-
-    def __init__(self, blocked: np.ndarray):
-        self.m = blocked.shape[1]
-        self.pos = np.flatnonzero(blocked)
-
-    def first_at_or_after(self, line: np.ndarray, j: np.ndarray) -> np.ndarray:
-        """Smallest position >= j that is blocking, else the line length."""
-        q = line * self.m + j
-        k = np.searchsorted(self.pos, q)
-        hit = np.append(self.pos, np.iinfo(np.int64).max)[k]
-        return np.where(hit < (line + 1) * self.m, hit - line * self.m, self.m)
-
-    def last_at_or_before(self, line: np.ndarray, j: np.ndarray) -> np.ndarray:
-        """Largest position <= j that is blocking, else -1."""
-        q = line * self.m + j
-        k = np.searchsorted(self.pos, q, side="right") - 1
-        hit = np.where(k >= 0, self.pos[np.maximum(k, 0)] if len(self.pos) else -1, -1)
-        return np.where(hit >= line * self.m, hit - line * self.m, -1)
+def _njit(fn):
+    """``numba.njit`` with the compiled code cached on disk (this package's __pycache__, else numba's
+    user cache dir), so only the first process of a checkout pays the compile (see
+    bench/bench_lift.py). Where no cache location is writable numba cannot cache at all: the kernels
+    are then compiled in memory by every process. ``error_model='numpy'``: x / 0 is inf/NaN like in
+    numpy (the rules below rely on it), not a ZeroDivisionError."""
+    try:
+        return numba.njit(cache=True, error_model="numpy")(fn)
+    except RuntimeError:  # "cannot cache function ...: no locator available"
+        return numba.njit(error_model="numpy")(fn)
 
 
-def _segment_reduce(values: np.ndarray, seg: np.ndarray, n: int, ufunc) -> np.ndarray:
-    """ufunc.reduceat over the runs of equal, ascending ``seg`` ids; NaN for ids without values."""
-    out = np.full((n,) + values.shape[1:], np.nan, dtype=np.float64)
-    if len(values):
-        starts = np.flatnonzero(np.r_[True, seg[1:] != seg[:-1]])
-        out[seg[starts]] = ufunc.reduceat(values, starts, axis=0)
-    return out
+# The kernels below replicate the float32 / float64 arithmetic of the rules (and of the numpy
+# implementation they replaced, operation by operation, so that the results are bit-identical): the
+# float32 constants and the evaluation order are deliberate. Tunables are passed as arguments
+# (numba freezes module globals at compile time).
+
+@_njit
+def _blocking_region(z, v, r0, r1, c0, c1, crease):
+    """Rows r0..r1 x columns c0..c1 of view v: the blocking pixels (see blocking_pixels), and the
+    inverse depth (float32, 0 where invalid) of that window grown by 1 px (clipped to the image)
+    with its offset. Computed once per box, so the per-pixel loops below touch plain buffers."""
+    h, w = z.shape[1], z.shape[2]
+    one, two = np.float32(1.0), np.float32(2.0)
+    R0, R1, C0, C1 = max(r0 - 1, 0), min(r1 + 1, h - 1), max(c0 - 1, 0), min(c1 + 1, w - 1)
+    inv = np.zeros((R1 - R0 + 1, C1 - C0 + 1), np.float32)
+    for y in range(R0, R1 + 1):
+        for x in range(C0, C1 + 1):
+            zz = z[v, y, x]
+            if np.isfinite(zz) and zz > 0:
+                inv[y - R0, x - C0] = one / zz
+    blk = np.empty((r1 - r0 + 1, c1 - c0 + 1), np.bool_)
+    for y in range(r0, r1 + 1):
+        iy = y - R0
+        for x in range(c0, c1 + 1):
+            ix = x - C0
+            zz = z[v, y, x]
+            b = not (np.isfinite(zz) and zz > 0)
+            if not b:
+                # w[i-1] + w[i+1] - 2 w[i] > CREASE w[i]: the pixel lies behind the chord of its neighbours
+                wc = inv[iy, ix]
+                thr = crease * wc
+                if 1 <= x <= w - 2 and (inv[iy, ix + 1] + inv[iy, ix - 1]) - two * wc > thr:
+                    b = True
+                elif 1 <= y <= h - 2 and (inv[iy + 1, ix] + inv[iy - 1, ix]) - two * wc > thr:
+                    b = True
+            blk[y - r0, x - c0] = b
+    return blk, inv, R0, C0
 
 
-def _gap_inliers(p: np.ndarray, seg: np.ndarray, n: int, gap: np.ndarray) -> np.ndarray:
-    """Per segment and axis: keep the points in the run of occupied histogram bins (width = gap)
-    around the fullest bin: clusters separated by more than 2 x gap are always dropped, points
-    closer than gap to their neighbours never. ``gap`` is (n, 3), per segment and axis.
-    Vectorised over all segments (no sort): one bincount per axis on (segment, bin)."""
-    keep = np.ones(len(p), bool)
-    if not len(p):
-        return keep
-    rows = np.arange(n)
-    idx = np.arange(_GAP_BINS)
-    for a in range(3):
-        width = gap[:, a][seg]
-        lo = _segment_reduce(p[:, a], seg, n, np.minimum)
-        b = np.minimum(((p[:, a] - lo[seg]) / width).astype(np.int64), _GAP_BINS - 1)  # float32 p is fine
-        counts = np.bincount(seg * _GAP_BINS + b, minlength=n * _GAP_BINS).reshape(n, _GAP_BINS)
-        mode = counts.argmax(1)
-        empty = counts == 0
-        left = np.maximum.accumulate(np.where(empty, idx, -1), axis=1)[rows, mode]
-        right = np.minimum.accumulate(np.where(empty, idx, _GAP_BINS)[:, ::-1], axis=1)[:, ::-1][rows, mode]
-        keep &= (b > left[seg]) & (b < right[seg])
-    return keep
-
-
-def _rect_pixels(ids, ya, yb, xa, xb, h: int, w: int):
-    """(id, y, x) of every pixel of the rectangles [ya, yb) x [xa, xb) (clipped to the image)."""
-    ya, yb = np.clip(ya, 0, h), np.clip(yb, 0, h)
-    xa, xb = np.clip(xa, 0, w), np.clip(xb, 0, w)
-    rh, rw = np.maximum(yb - ya, 0), np.maximum(xb - xa, 0)
-    npx = rh * rw
-    r = np.repeat(np.arange(len(ids)), npx)
-    k = np.arange(len(r)) - np.repeat(np.cumsum(npx) - npx, npx)
-    rwr = rw[r]
-    return ids[r], ya[r] + k // rwr, xa[r] + k % rwr
-
-
-def _ring_planes(z: np.ndarray, blocked: np.ndarray, K: np.ndarray, slot: np.ndarray, bid, ys, ye, xs, xe, x1, x2,
-                 y1, y2, n: int):
-    """The planes that show in each box's ring (the RING-px frame around it): (n, PLANE_K, 3) plane
-    vectors m (camera frame, m . p = 1 on the plane; NaN padding). A ring pixel contributes its local
-    plane (central differences of 1/z, which is affine on a plane) where it is smooth both ways; the
-    planes are clustered by quantised normal and log-distance, and a cluster counts when it holds
-    PLANE_SUPPORT of the ring. ``z`` is (V, H, W); box i (ids ``bid``) is in view ``slot[i]``."""
+@_njit
+def _blocking_map(z, crease):
     V, h, w = z.shape
-    parts = [_rect_pixels(bid, ys, y1, xs, xe + 1, h, w), _rect_pixels(bid, y2, ye + 1, xs, xe + 1, h, w),
-             _rect_pixels(bid, y1, y2, xs, x1, h, w), _rect_pixels(bid, y1, y2, x2, xe + 1, h, w)]
-    box = np.concatenate([q[0] for q in parts])
-    ry = np.concatenate([q[1] for q in parts])
-    rx = np.concatenate([q[2] for q in parts])
-    ring_n = np.bincount(box, minlength=n)
-    inner = (ry > 0) & (ry < h - 1) & (rx > 0) & (rx < w - 1)
-    box, ry, rx = box[inner], ry[inner], rx[inner]
-    out = np.full((n, PLANE_K, 3), np.nan)
-    if not len(box):
-        return out
-    f = float(K[0, 0])
-    flat = (slot[box] * h + ry) * w + rx
-    zf, bf = z.reshape(-1), blocked.reshape(-1)
-    zc, zl, zr, zu, zd = zf[flat], zf[flat - 1], zf[flat + 1], zf[flat - w], zf[flat + w]
-    with np.errstate(invalid="ignore", divide="ignore"):
-        wc, wl, wr, wu, wd = 1 / zc, 1 / zl, 1 / zr, 1 / zu, 1 / zd
-        smooth = (np.abs(wl + wr - 2 * wc) <= CREASE * wc) & (np.abs(wu + wd - 2 * wc) <= CREASE * wc)
-    smooth &= ~bf[flat] & ~bf[flat - 1] & ~bf[flat + 1] & ~bf[flat - w] & ~bf[flat + w]
-    smooth &= np.isfinite(wl + wr + wu + wd + wc) & (zc > 0)
-    box, ry, rx, wc = box[smooth], ry[smooth], rx[smooth], wc[smooth]
-    if not len(box):
-        return out
-    gx, gy = (wr - wl)[smooth] / 2 * f, (wd - wu)[smooth] / 2 * f  # d(1/z) / d(normalised image coordinate)
-    xt, yt = (rx + 0.5 - K[0, 2]) / f, (ry + 0.5 - K[1, 2]) / K[1, 1]
-    m = np.stack([gx, gy, wc - xt * gx - yt * gy], 1)
-    norm = np.linalg.norm(m, axis=1)
-    q = np.round(m / norm[:, None] / 0.05).astype(np.int64) + 20
-    key = ((box * 41 + q[:, 0]) * 41 + q[:, 1]) * 41 + q[:, 2]
-    key = key * 4096 + (np.round(np.log(1 / norm) / 0.02).astype(np.int64) + 2048)
-    uk, inv, cnt = np.unique(key, return_inverse=True, return_counts=True)
-    cbox = uk // (4096 * 41 ** 3)
-    mean = np.stack([np.bincount(inv, m[:, k]) for k in range(3)], 1) / cnt[:, None]
-    okc = cnt >= np.maximum(3, PLANE_SUPPORT * ring_n[cbox])
-    order = np.lexsort((-cnt, cbox))
-    order = order[okc[order]]
-    cb = cbox[order]
-    rank = np.arange(len(cb)) - np.searchsorted(cb, cb)
-    top = rank < PLANE_K
-    out[cb[top], rank[top]] = mean[order[top]]
+    out = np.empty((V, h, w), np.bool_)
+    for v in range(V):
+        out[v] = _blocking_region(z, v, 0, h - 1, 0, w - 1, crease)[0]
     return out
+
+
+@_njit
+def _ring_planes(h, w, blk, r0, c0, inv, R0, C0, x1, y1, x2, y2, ring, fx, fy, cx, cy, crease, support, plane_k):
+    """The planes that show in box (x1, y1, x2, y2)'s ring (the ``ring``-px frame around it):
+    (n_planes, 3) float32 plane vectors m (camera frame, m . p = 1 on the plane), most supported first.
+    A ring pixel contributes its local plane (central differences of 1/z, which is affine on a plane)
+    where it is smooth both ways; the planes are clustered by quantised normal and log-distance, and a
+    cluster counts when it holds ``support`` of the ring's pixels. ``blk``: blocking pixels of the
+    box's neighbourhood, offset (r0, c0); ``inv`` its inverse depth, offset (R0, C0); (h, w) the
+    image size."""
+    two = np.float32(2.0)
+    f32 = np.float32(fx)
+    xs, xe, ys, ye = x1 - ring, x2 - 1 + ring, y1 - ring, y2 - 1 + ring
+    rects = ((ys, y1, xs, xe + 1), (y2, ye + 1, xs, xe + 1), (y1, y2, xs, x1), (y1, y2, x2, xe + 1))
+    ring_n = 0
+    for ya, yb, xa, xb in rects:
+        ring_n += max(min(max(yb, 0), h) - min(max(ya, 0), h), 0) * max(min(max(xb, 0), w) - min(max(xa, 0), w), 0)
+    keys = np.empty(ring_n, np.int64)
+    ms = np.empty((ring_n, 3))
+    k = 0
+    for ya, yb, xa, xb in rects:
+        for y in range(max(ya, 1), min(yb, h - 1)):
+            for x in range(max(xa, 1), min(xb, w - 1)):
+                by, bx = y - r0, x - c0  # (the 5 pixels not blocking: all have valid depth)
+                if blk[by, bx] or blk[by, bx - 1] or blk[by, bx + 1] or blk[by - 1, bx] or blk[by + 1, bx]:
+                    continue
+                iy, ix = y - R0, x - C0
+                wc, wl, wr, wu, wd = inv[iy, ix], inv[iy, ix - 1], inv[iy, ix + 1], inv[iy - 1, ix], inv[iy + 1, ix]
+                if not (abs((wl + wr) - two * wc) <= crease * wc and abs((wu + wd) - two * wc) <= crease * wc):
+                    continue
+                gx = np.float64((wr - wl) / two * f32)  # d(1/z) / d(normalised image coordinate)
+                gy = np.float64((wd - wu) / two * f32)
+                xt, yt = ((x + 0.5) - cx) / fx, ((y + 0.5) - cy) / fy
+                m2 = (np.float64(wc) - xt * gx) - yt * gy
+                norm = np.sqrt((gx * gx + gy * gy) + m2 * m2)
+                q0 = np.int64(np.rint(gx / norm / 0.05)) + 20
+                q1 = np.int64(np.rint(gy / norm / 0.05)) + 20
+                q2 = np.int64(np.rint(m2 / norm / 0.05)) + 20
+                keys[k] = ((q0 * 41 + q1) * 41 + q2) * 4096 + (np.int64(np.rint(np.log(1 / norm) / 0.02)) + 2048)
+                ms[k, 0], ms[k, 1], ms[k, 2] = gx, gy, m2
+                k += 1
+    # clusters in ascending key order, members summed in ring order (stable sort)
+    order = np.argsort(keys[:k], kind="mergesort")
+    ccnt = np.empty(k, np.int64)
+    cmean = np.empty((k, 3))
+    nc = 0
+    i = 0
+    need = max(3.0, support * ring_n)
+    while i < k:
+        key = keys[order[i]]
+        s0 = s1 = s2 = 0.0
+        j = i
+        while j < k and keys[order[j]] == key:
+            s0 += ms[order[j], 0]
+            s1 += ms[order[j], 1]
+            s2 += ms[order[j], 2]
+            j += 1
+        c = j - i
+        if c >= need:
+            ccnt[nc] = c
+            cmean[nc, 0], cmean[nc, 1], cmean[nc, 2] = s0 / c, s1 / c, s2 / c
+            nc += 1
+        i = j
+    rank = np.argsort(-ccnt[:nc], kind="mergesort")  # most supported first, ties by key
+    npl = min(nc, plane_k)
+    out = np.empty((npl, 3), np.float32)
+    for r in range(npl):
+        for a in range(3):
+            out[r, a] = np.float32(cmean[rank[r], a])
+    return out
+
+
+@_njit
+def _select_pixels(z, views, x1, y1, x2, y2, good, fx, fy, cx, cy, crease, ring, plane_eps, support, plane_k,
+                   planes_on, keep_min):
+    """Rule 1 (flood), 1b (ring planes) and the whole-box fallback for every box: the kept pixels
+    (y, x), box-major and row-major within a box, with each box's start and count, and whether
+    the box fell back to all its pixels."""
+    V, h, w = z.shape
+    n = len(x1)
+    total = 0
+    for i in range(n):
+        if good[i]:
+            total += (x2[i] - x1[i]) * (y2[i] - y1[i])
+    out_y = np.empty(total, np.int32)
+    out_x = np.empty(total, np.int32)
+    start = np.zeros(n, np.int64)
+    count = np.zeros(n, np.int64)
+    undo = np.zeros(n, np.bool_)
+    one = np.float32(1.0)
+    pos = 0
+    for i in range(n):
+        start[i] = pos
+        if not good[i]:
+            continue
+        v, bx1, by1, bx2, by2 = views[i], x1[i], y1[i], x2[i], y2[i]
+        xs, xe, ys, ye = bx1 - ring, bx2 - 1 + ring, by1 - ring, by2 - 1 + ring
+        r0, r1 = max(ys - 1, 0), min(ye + 1, h - 1)
+        c0, c1 = max(xs - 1, 0), min(xe + 1, w - 1)
+        blk, inv, R0, C0 = _blocking_region(z, v, r0, r1, c0, c1, crease)
+        # 1. flood per box row: the first blocking pixel L from the left ring start, the last one R
+        # from the right; pixels in (L, R) were not reached. Same per box column (U, D). A scan that
+        # meets no blocking pixel inside the box reached the whole line.
+        nh, nw = by2 - by1, bx2 - bx1
+        L = np.empty(nh, np.int64)
+        R = np.empty(nh, np.int64)
+        for y in range(by1, by2):
+            a, b = bx1 - 1, bx2
+            if xs >= 0:
+                a = bx2 - 1
+                for x in range(xs, bx2):
+                    if blk[y - r0, x - c0]:
+                        a = x
+                        break
+            if xe < w:
+                b = bx1
+                for x in range(xe, bx1 - 1, -1):
+                    if blk[y - r0, x - c0]:
+                        b = x
+                        break
+            L[y - by1], R[y - by1] = a, b
+        U = np.empty(nw, np.int64)
+        D = np.empty(nw, np.int64)
+        for x in range(bx1, bx2):
+            a, b = by1 - 1, by2
+            if ys >= 0:
+                a = by2 - 1
+                for y in range(ys, by2):
+                    if blk[y - r0, x - c0]:
+                        a = y
+                        break
+            if ye < h:
+                b = by1
+                for y in range(ye, by1 - 1, -1):
+                    if blk[y - r0, x - c0]:
+                        b = y
+                        break
+            U[x - bx1], D[x - bx1] = a, b
+        if planes_on:
+            planes = _ring_planes(h, w, blk, r0, c0, inv, R0, C0, bx1, by1, bx2, by2, ring, fx, fy, cx, cy, crease, support,
+                                  plane_k)
+        else:
+            planes = np.empty((0, 3), np.float32)
+        # 1b. drop candidates on a ring plane
+        for y in range(by1, by2):
+            yt = np.float32(((y + 0.5) - cy) / fy)
+            for x in range(max(L[y - by1] + 1, bx1), min(R[y - by1], bx2)):
+                if not (U[x - bx1] < y < D[x - bx1]):
+                    continue
+                zp = z[v, y, x]
+                xt = np.float32(((x + 0.5) - cx) / fx)
+                on = False
+                for k in range(planes.shape[0]):
+                    if abs(zp * ((planes[k, 0] * xt + planes[k, 1] * yt) + planes[k, 2]) - one) < plane_eps:
+                        on = True
+                        break
+                if not on:
+                    out_y[pos], out_x[pos] = y, x
+                    pos += 1
+        if pos - start[i] < keep_min * nw * nh:  # background removal undid the object: all pixels
+            undo[i] = True
+            pos = start[i]
+            for y in range(by1, by2):
+                for x in range(bx1, bx2):
+                    out_y[pos], out_x[pos] = y, x
+                    pos += 1
+        count[i] = pos - start[i]
+    return out_y[:pos], out_x[:pos], start, count, undo
+
+
+@_njit
+def _ray_points(z, views, start, count, py, px, rays):
+    """numpy-backend back-projection of the selected pixels: depth x cached agent-frame ray (float32),
+    NaN where the depth is missing."""
+    V, h, w = z.shape
+    p = np.full((len(py), 3), np.nan, np.float32)
+    for i in range(len(start)):
+        for j in range(start[i], start[i] + count[i]):
+            zz = z[views[i], py[j], px[j]]
+            if np.isfinite(zz) and zz > 0:
+                r = (views[i] * h + py[j]) * w + px[j]
+                p[j, 0], p[j, 1], p[j, 2] = zz * rays[r, 0], zz * rays[r, 1], zz * rays[r, 2]
+    return p
+
+
+@_njit
+def _any_depth(z, v, y1, y2, x1, x2):
+    for y in range(y1, y2):
+        for x in range(x1, x2):
+            if np.isfinite(z[v, y, x]) and z[v, y, x] > 0:
+                return True
+    return False
+
+
+@_njit
+def _measure(z, views, x1, y1, x2, y2, good, start, count, py, px, p, f, central, tol_scale, tol_min, tol_max,
+             gap_min, gap_px, graze_min, nbins, min_points):
+    """Rules 2-3 and the extents of every box from its selected points p (agent frame, float32, NaN =
+    no depth): res (n, 8) = centre xyz, distance, size, extent xyz (NaN unless valid), the number of
+    points kept, a status per good box (0 ok, 1 no_depth, 2 too_few_points) and the per-point keep
+    mask."""
+    n = len(x1)
+    res = np.full((n, 8), np.nan)
+    n_pts = np.zeros(n, np.int64)
+    status = np.zeros(n, np.int64)
+    keep = np.zeros(len(p), np.bool_)
+    r = np.empty(len(p), np.float32)
+    bins = np.empty((len(p), 3), np.int16)
+    counts = np.empty((3, nbins), np.int64)
+    lo, gap = np.empty(3), np.empty(3)
+    left, right = np.empty(3, np.int64), np.empty(3, np.int64)
+    for i in range(n):
+        if not good[i]:
+            continue
+        s, e = start[i], start[i] + count[i]
+        bw, bh = x2[i] - x1[i], y2[i] - y1[i]
+        mx, my = np.int64(bw * (1 - central) / 2), np.int64(bh * (1 - central) / 2)
+        # 2. depth gate around the seed range (mean range of the central window, else of all points)
+        n_a = n_c = 0
+        s_a = s_c = 0.0
+        for j in range(s, e):
+            if not np.isfinite(p[j, 0]):
+                continue
+            r[j] = np.sqrt((p[j, 0] * p[j, 0] + p[j, 1] * p[j, 1]) + p[j, 2] * p[j, 2])
+            n_a += 1
+            s_a += r[j]
+            qx, qy = px[j] - x1[i], py[j] - y1[i]
+            if mx <= qx < bw - mx and my <= qy < bh - my:
+                n_c += 1
+                s_c += r[j]
+        if n_a == 0:  # no depth at all (not just none left after the flood) is "no_depth"
+            status[i] = 2 if _any_depth(z, views[i], y1[i], y2[i], x1[i], x2[i]) else 1
+            continue
+        seed = s_c / n_c if n_c > 0 else s_a / n_a
+        tol = min(max(tol_scale * max(bw, bh) * seed / f, tol_min), tol_max)
+        n_g = 0
+        s_z = 0.0
+        lo[:] = np.inf
+        for j in range(s, e):
+            if np.isfinite(p[j, 0]) and abs(r[j] - seed) < tol:
+                keep[j] = True
+                n_g += 1
+                s_z += p[j, 2]
+                for a in range(3):
+                    lo[a] = min(lo[a], p[j, a])
+        # 3. gap test per axis on the gated points: bins of the gap size from each axis' minimum; the
+        # run of occupied bins around the fullest one stays. The gap grows for faces seen at grazing
+        # angles.
+        sin_a = abs(s_z / max(n_g, 1)) / seed
+        sin_a = 0.0 if np.isnan(sin_a) else min(max(sin_a, 0.0), 1.0)
+        step = gap_px * seed / f
+        gap[0] = gap[1] = max(gap_min, step / max(sin_a, graze_min))
+        gap[2] = max(gap_min, step / max(np.sqrt(1 - sin_a * sin_a), graze_min))
+        counts[:] = 0
+        for j in range(s, e):
+            if keep[j]:
+                for a in range(3):
+                    b = min(np.int64((np.float64(p[j, a]) - lo[a]) / gap[a]), nbins - 1)
+                    bins[j, a] = b
+                    counts[a, b] += 1
+        for a in range(3):
+            mode = np.argmax(counts[a])
+            left[a], right[a] = -1, nbins
+            for b in range(mode - 1, -1, -1):
+                if counts[a, b] == 0:
+                    left[a] = b
+                    break
+            for b in range(mode + 1, nbins):
+                if counts[a, b] == 0:
+                    right[a] = b
+                    break
+        # extents: the full min..max of what is left
+        lo0 = lo1 = lo2 = np.inf
+        hi0 = hi1 = hi2 = -np.inf
+        k = 0
+        for j in range(s, e):
+            if not keep[j]:
+                continue
+            if not (left[0] < bins[j, 0] < right[0] and left[1] < bins[j, 1] < right[1]
+                    and left[2] < bins[j, 2] < right[2]):
+                keep[j] = False
+                continue
+            k += 1
+            lo0, hi0 = min(lo0, p[j, 0]), max(hi0, p[j, 0])
+            lo1, hi1 = min(lo1, p[j, 1]), max(hi1, p[j, 1])
+            lo2, hi2 = min(lo2, p[j, 2]), max(hi2, p[j, 2])
+        n_pts[i] = k
+        if k < min_points:
+            status[i] = 2
+            continue
+        c0, c1, c2 = (lo0 + hi0) / 2, (lo1 + hi1) / 2, (lo2 + hi2) / 2
+        e0, e1, e2 = max(hi0 - lo0, 1e-3), max(hi1 - lo1, 1e-3), max(hi2 - lo2, 1e-3)
+        res[i, 0], res[i, 1], res[i, 2] = c0, c1, c2
+        res[i, 3] = np.sqrt((c0 * c0 + c1 * c1) + c2 * c2)
+        res[i, 4] = (e0 * e1) * e2
+        res[i, 5], res[i, 6], res[i, 7] = e0, e1, e2
+    return res, n_pts, status, keep
 
 
 _RAYS: dict = {}
@@ -294,29 +525,22 @@ def _agent_rays(h: int, w: int, K: np.ndarray, headings, elevations) -> np.ndarr
         _RAYS[key] = np.concatenate([rays @ r.T for r in R]).astype(np.float32)
     return _RAYS[key]
 
-
-def _pixel_points(depth: np.ndarray, flat: np.ndarray, K: np.ndarray, headings, elevations,
-                  backend: str) -> np.ndarray:
-    """Agent-frame points (n, 3) of the pixels ``flat`` (indices into the (V, H, W) stack), NaN where
-    depth is missing. Only these pixels are back-projected: with open3d, ONE
+def _pixel_points(depth: np.ndarray, flat: np.ndarray, K: np.ndarray, headings, elevations) -> np.ndarray:
+    """open3d backend: agent-frame points (n, 3) float32 of the pixels ``flat`` (indices into the
+    (V, H, W) stack), NaN where depth is missing. Only these pixels are back-projected, with ONE
     ``create_from_depth_image`` call on the image rows that hold them, stacked, with every other
     pixel's depth set to 0 (``project_valid_depth_only`` then returns the wanted pixels in
-    row-major order); the numpy twin multiplies the depth by cached ray directions."""
+    row-major order)."""
+    from pipeline.o3d import import_open3d
+
+    o3d = import_open3d()
     V, h, w = depth.shape
     z = depth.reshape(-1)
     zf = z[flat]
     ok = np.isfinite(zf) & (zf > 0)
     out = np.full((len(flat), 3), np.nan, np.float32)
-    if backend == "numpy":
-        out[ok] = zf[ok, None] * _agent_rays(h, w, K, headings, elevations)[flat[ok]]
-        return out
-    if backend != "open3d":
-        raise ValueError(f"backend must be 'open3d' or 'numpy', got {backend!r}")
-    from pipeline.o3d import import_open3d
-
-    o3d = import_open3d()
-    # only the image rows holding wanted pixels go to open3d, stacked: a pixel of stacked row i that
-    # is row v of its view comes out with y too large by (i - v) z / f, corrected exactly afterwards
+    # a pixel of stacked row i that is row v of its view comes out with y too large by (i - v) z / f,
+    # corrected exactly afterwards
     fo = flat[ok]
     grow = fo // w                                    # global row (view * h + row) of each pixel
     rowmask = np.zeros(V * h, bool)
@@ -349,13 +573,19 @@ def lift_viewpoint(depth: np.ndarray, boxes: np.ndarray, views: np.ndarray, K: n
     Returns one row per box (OUT_COLUMNS), in input order; with ``return_pixels`` also a
     DataFrame (box, view, y, x) of the pixels each box was measured from (for inspection/tests).
 
-    All boxes are processed together: the flood is evaluated per box row / column from
-    per-view "next blocking pixel" tables, then the surviving pixels of all boxes are
-    enumerated into one flat list (box-major) and every later step is a gather, a bincount or
-    a reduceat over that list. ``camera_height`` is kept for the API (the floor is removed by
-    the flood, not by a height cut: a 2 cm rug would not survive one).
+    Two compiled passes over each box's own pixels (no whole-image work): :func:`_select_pixels`
+    (rules 1, 1b and the whole-box fallback) gives the pixels to measure, the backend
+    back-projects only those, and :func:`_measure` applies rules 2-3 and takes the extents.
+    Depth is used as float32. ``camera_height`` is kept for the API (the floor is removed by the
+    flood, not by a height cut: a 2 cm rug would not survive one).
     """
-    depth = np.asarray(depth)
+    if backend not in ("open3d", "numpy"):
+        raise ValueError(f"backend must be 'open3d' or 'numpy', got {backend!r}")
+    if min_points < 1:
+        raise ValueError(f"min_points must be >= 1, got {min_points}")
+    depth = np.ascontiguousarray(depth, np.float32)
+    if depth.ndim != 3:
+        raise ValueError(f"depth must be (V, H, W), got shape {depth.shape}")
     V, h, w = depth.shape
     boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
     views = np.asarray(views, dtype=np.int64).reshape(-1)
@@ -366,143 +596,34 @@ def lift_viewpoint(depth: np.ndarray, boxes: np.ndarray, views: np.ndarray, K: n
         raise ValueError(f"views must index the {V} depth images, got {views.min()}..{views.max()}")
     if headings is None:
         headings, elevations = camera.view_angles()
-    f = float(K[1, 1])
     x1 = np.clip(np.floor(boxes[:, 0]), 0, w).astype(np.int64)
     y1 = np.clip(np.floor(boxes[:, 1]), 0, h).astype(np.int64)
     x2 = np.clip(np.ceil(boxes[:, 2]), 0, w).astype(np.int64)
     y2 = np.clip(np.ceil(boxes[:, 3]), 0, h).astype(np.int64)
     good = (x2 > x1) & (y2 > y1)
-    bw, bh = np.where(good, x2 - x1, 0), np.where(good, y2 - y1, 0)
-    out = np.full((n, 10), np.nan)
-    out[:, 0] = (boxes[:, 0] + boxes[:, 2]) / 2 / w
-    out[:, 1] = (boxes[:, 1] + boxes[:, 3]) / 2 / h
-    n_pts = np.zeros(n, np.int64)
-    reason = np.where(good, "ok", "bad_box").astype(object)
-    truncated = good & ((x1 <= 0) | (y1 <= 0) | (x2 >= w) | (y2 >= h))
-    undo = np.zeros(n, bool)
-    if good.any():
-        used = np.unique(views[good])
-        slot = np.searchsorted(used, views)
-        d_used = depth[used]
-        blocked = blocking_pixels(d_used)
-        rows = _BlockLines(blocked.reshape(-1, w))                      # lines = (view, row)
-        cols = _BlockLines(blocked.transpose(0, 2, 1).reshape(-1, h))   # lines = (view, column)
-        xs, xe, ys, ye = x1 - RING, x2 - 1 + RING, y1 - RING, y2 - 1 + RING
-
-        # 1. background flood, per box row: pixels x <= L are reached from the left ring start
-        # (no blocking pixel in [xs, x-1]), pixels x >= R from the right one. Same per box column.
-        rb = np.repeat(np.arange(n), bh)                      # box of each box row
-        ry = y1[rb] + np.arange(len(rb)) - np.repeat(np.cumsum(bh) - bh, bh)
-        line = slot[rb] * h + ry
-        L = np.where(xs[rb] >= 0, rows.first_at_or_after(line, np.maximum(xs[rb], 0)), x1[rb] - 1)
-        R = np.where(xe[rb] < w, rows.last_at_or_before(line, np.minimum(xe[rb], w - 1)), x2[rb])
-        cb = np.repeat(np.arange(n), bw)                      # box of each box column
-        cx_ = x1[cb] + np.arange(len(cb)) - np.repeat(np.cumsum(bw) - bw, bw)
-        line = slot[cb] * w + cx_
-        U = np.where(ys[cb] >= 0, cols.first_at_or_after(line, np.maximum(ys[cb], 0)), y1[cb] - 1)
-        D = np.where(ye[cb] < h, cols.last_at_or_before(line, np.minimum(ye[cb], h - 1)), y2[cb])
-        # candidate pixels: inside the row interval (L, R), enumerated row by row
-        a = np.maximum(L + 1, x1[rb]).astype(np.int64)
-        length = np.maximum(np.minimum(R, x2[rb]).astype(np.int64) - a, 0)
-        pr = np.repeat(np.arange(len(rb)), length)           # box row of each candidate
-        px = a[pr] + np.arange(len(pr)) - np.repeat(np.cumsum(length) - length, length)
-        pb, py = rb[pr], ry[pr]
-        ci = (np.cumsum(bw) - bw)[pb] + px - x1[pb]          # box column of each candidate
-        cand = (U[ci] < py) & (py < D[ci])
-        pb, px, py = pb[cand], px[cand], py[cand]
-        if PLANES:
-            # 1b. pixels on a plane that also shows in the ring: the same wall, floor or neighbour
-            # continuing into the box where the straight-line flood could not reach (a room corner,
-            # the neighbour's own edges are in the way)
-            planes = _ring_planes(d_used, blocked, K, slot, np.flatnonzero(good), ys[good], ye[good], xs[good], xe[good],
-                                  x1[good], x2[good], y1[good], y2[good], n)
-            zp = d_used[slot[pb], py, px]
-            xt = ((px + 0.5 - K[0, 2]) / K[0, 0]).astype(np.float32)
-            yt = ((py + 0.5 - K[1, 2]) / K[1, 1]).astype(np.float32)
-            off = np.ones(len(pb), bool)
-            for k in range(PLANE_K):  # most boxes have 1-3 ring planes: test slot k only where it exists
-                has = np.isfinite(planes[:, k, 0])
-                if not has.any():
-                    break
-                i = np.flatnonzero(has[pb] & off)
-                m = planes[pb[i], k].astype(np.float32)
-                with np.errstate(invalid="ignore"):
-                    on = np.abs(zp[i] * (m[:, 0] * xt[i] + m[:, 1] * yt[i] + m[:, 2]) - 1) < PLANE_EPS
-                off[i[on]] = False
-            pb, px, py = pb[off], px[off], py[off]
-        # A box holds its object, so background removal that leaves under KEEP_MIN of the box took the
-        # object for background: a neighbour flush with it (side-by-side cabinets, the next step of a
-        # staircase) continues its faces into the ring. Those boxes fall back to all their pixels,
-        # cleaned by the depth gate and the gap test only.
-        undo = good & (np.bincount(pb, minlength=n) < KEEP_MIN * bw * bh)
-        if undo.any():
-            uid, uy, ux = _rect_pixels(np.flatnonzero(undo), y1[undo], y2[undo], x1[undo], x2[undo], h, w)
-            keep_b = ~undo[pb]
-            pb, px, py = np.concatenate([pb[keep_b], uid]), np.concatenate([px[keep_b], ux]), np.concatenate([py[keep_b], uy])
-            order = np.argsort(pb, kind="stable")  # keep the list box-major
-            pb, px, py = pb[order], px[order], py[order]
-        p = _pixel_points(depth, (views[pb] * h + py) * w + px, K, headings, elevations, backend)
-        fin = np.isfinite(p[:, 0])
-        n_valid = np.bincount(pb[fin], minlength=n)
-        # a box with no valid depth at all (not just none left after the flood) is "no_depth"
-        empty = np.flatnonzero(good & (n_valid == 0))
-        no_depth = np.zeros(n, bool)
-        no_depth[empty] = [not (np.isfinite(zb) & (zb > 0)).any()
-                           for zb in (d_used[slot[i], y1[i]:y2[i], x1[i]:x2[i]] for i in empty)]
-        sel = np.flatnonzero(fin)
-        p, kb = p[sel], pb[sel]
-        r = np.sqrt(np.einsum("ij,ij->i", p, p))
-
-        # 2. depth gate around the seed range (mean range of the kept central window, else of all kept)
-        mx, my = (bw * (1 - CENTRAL) / 2).astype(np.int64), (bh * (1 - CENTRAL) / 2).astype(np.int64)
-        qx, qy = px[sel] - x1[kb], py[sel] - y1[kb]
-        cen = (qx >= mx[kb]) & (qx < (bw - mx)[kb]) & (qy >= my[kb]) & (qy < (bh - my)[kb])
-        cnt_c = np.bincount(kb, cen, minlength=n)
-        cnt_a = np.bincount(kb, minlength=n)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            seed = np.where(cnt_c > 0, np.bincount(kb, r * cen, minlength=n) / cnt_c,
-                            np.bincount(kb, r, minlength=n) / cnt_a)
-        tol = np.clip(TOL_SCALE * np.maximum(bw, bh) * seed / f, TOL_MIN, TOL_MAX)
-        g1 = np.abs(r - seed[kb]) < tol[kb]
-        sel, p, kb = sel[g1], p[g1], kb[g1]
-
-        # 3. gap rejection per axis, then the full extent of what is left. Neighbouring pixels are
-        # r/f apart on a face seen head-on but r/(f sin a) on a face seen at a grazing angle a: a
-        # table top seen from 1.5 m has rows ~10 cm apart along the line of sight. The gap per axis
-        # therefore scales with the ray's depression angle a to the box (horizontal axes: 1/sin a,
-        # vertical: 1/cos a), up to 1 / GRAZE_MIN.
-        seed = np.nan_to_num(seed, nan=1.0)
-        cnt = np.bincount(kb, minlength=n)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            sin_a = np.abs(np.bincount(kb, p[:, 2], minlength=n) / np.maximum(cnt, 1)) / seed
-        sin_a = np.clip(np.nan_to_num(sin_a), 0, 1)
-        step = GAP_PX * seed / f
-        gap = np.maximum(GAP_MIN, np.stack([step / np.maximum(sin_a, GRAZE_MIN)] * 2 +
-                                           [step / np.maximum(np.sqrt(1 - sin_a ** 2), GRAZE_MIN)], 1))
-        g2 = _gap_inliers(p, kb, n, gap)
-        sel, p, kb = sel[g2], p[g2], kb[g2]
-        n_pts = np.bincount(kb, minlength=n)
-        lo = _segment_reduce(p, kb, n, np.minimum)
-        hi = _segment_reduce(p, kb, n, np.maximum)
-        ok = good & (n_pts >= min_points)
-        reason[good & no_depth] = "no_depth"
-        reason[good & ~no_depth & (n_pts < min_points)] = "too_few_points"
-        c, ext = (lo + hi) / 2, np.maximum(hi - lo, 1e-3)
-        out[ok, 2:5] = c[ok]
-        out[ok, 5] = np.linalg.norm(c[ok], axis=1)
-        out[ok, 6] = ext[ok].prod(1)
-        out[ok, 7:10] = ext[ok]
-    df = pd.DataFrame(out, columns=OUT_COLUMNS[:10])
-    df["n_points"] = n_pts
-    df["valid"] = reason == "ok"
-    df["reason"] = reason
-    df["truncated"] = truncated
-    df["whole_box"] = undo
+    fx, fy, cx, cy = float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])
+    py, px, start, count, undo = _select_pixels(
+        depth, views, x1, y1, x2, y2, good, fx, fy, cx, cy, np.float32(CREASE), RING, np.float32(PLANE_EPS),
+        PLANE_SUPPORT, PLANE_K, PLANES, KEEP_MIN)
+    if backend == "numpy":
+        p = _ray_points(depth, views, start, count, py, px, _agent_rays(h, w, K, headings, elevations))
+    else:
+        box = np.repeat(np.arange(n), count)
+        p = _pixel_points(depth, (views[box] * h + py) * w + px, K, headings, elevations)
+    res, n_pts, status, keep = _measure(
+        depth, views, x1, y1, x2, y2, good, start, count, py, px, p, fy, CENTRAL, TOL_SCALE, TOL_MIN, TOL_MAX,
+        GAP_MIN, GAP_PX, GRAZE_MIN, _GAP_BINS, min_points)
+    reason = np.array(["ok", "no_depth", "too_few_points"], dtype=object)[status]
+    reason[~good] = "bad_box"
+    cols = {"cx": (boxes[:, 0] + boxes[:, 2]) / 2 / w, "cy": (boxes[:, 1] + boxes[:, 3]) / 2 / h}
+    cols.update({c: res[:, k] for k, c in enumerate(OUT_COLUMNS[2:10])})
+    cols.update({"n_points": n_pts, "valid": reason == "ok", "reason": reason,
+                 "truncated": good & ((x1 <= 0) | (y1 <= 0) | (x2 >= w) | (y2 >= h)), "whole_box": undo})
+    df = pd.DataFrame(cols)
     if return_pixels:
-        if good.any():
-            pix = pd.DataFrame({"box": kb, "view": views[kb], "y": py[sel], "x": px[sel]})
-        else:
-            pix = pd.DataFrame({"box": [], "view": [], "y": [], "x": []}, dtype=np.int64)
+        box = np.repeat(np.arange(n), count)[keep]
+        pix = pd.DataFrame({"box": box, "view": views[box], "y": py[keep].astype(np.int64),
+                            "x": px[keep].astype(np.int64)})
         return df, pix
     return df
 
@@ -621,27 +742,55 @@ def _associate(lo: np.ndarray, hi: np.ndarray, cls: np.ndarray, view: np.ndarray
                min_overlap: float) -> np.ndarray:
     """Group labels (0..G-1): greedy merging of same-class boxes of different views by decreasing
     3-D overlap, never putting two boxes of one view in a group."""
+    cls_code = np.unique(np.asarray(cls), return_inverse=True)[1].astype(np.int64).reshape(-1)
+    view_code = np.unique(np.asarray(view), return_inverse=True)[1].astype(np.int64).reshape(-1)
+    return _associate_kernel(np.ascontiguousarray(lo, np.float64), np.ascontiguousarray(hi, np.float64),
+                             cls_code, view_code, margin, min_overlap)
+
+
+@_njit
+def _associate_kernel(lo, hi, cls, view, margin, min_overlap):
+    n = len(lo)
     a, b = lo - margin, hi + margin
-    inter = np.clip(np.minimum(b[:, None], b[None]) - np.maximum(a[:, None], a[None]), 0, None).prod(-1)
-    vol = (b - a).prod(-1)
-    ov = inter / np.minimum(vol[:, None], vol[None])
-    i, j = np.nonzero(np.triu((cls[:, None] == cls[None]) & (view[:, None] != view[None]) & (ov >= min_overlap), 1))
-    parent = np.arange(len(lo))
-    members = {k: {int(view[k])} for k in range(len(lo))}
-
-    def root(k):
-        while parent[k] != k:
-            k = parent[k]
-        return k
-
-    for k in np.argsort(-ov[i, j], kind="stable"):
-        ra, rb = root(i[k]), root(j[k])
-        if ra == rb or members[ra] & members[rb]:
+    vol = np.empty(n)
+    for k in range(n):
+        vol[k] = ((b[k, 0] - a[k, 0]) * (b[k, 1] - a[k, 1])) * (b[k, 2] - a[k, 2])
+    # candidate pairs i < j (row-major), overlap = intersection / smaller volume
+    pi, pj, pov = [], [], []
+    for i in range(n):
+        for j in range(i + 1, n):
+            if cls[i] != cls[j] or view[i] == view[j]:
+                continue
+            inter = 1.0
+            for d in range(3):
+                inter *= max(min(b[i, d], b[j, d]) - max(a[i, d], a[j, d]), 0.0)
+            ov = inter / min(vol[i], vol[j])
+            if ov >= min_overlap:
+                pi.append(i)
+                pj.append(j)
+                pov.append(-ov)
+    parent = np.arange(n)
+    members = np.zeros((n, view.max() + 1 if n else 1), np.bool_)  # views in each group (at its root)
+    for k in range(n):
+        members[k, view[k]] = True
+    for k in np.argsort(np.array(pov), kind="mergesort"):  # decreasing overlap, stable
+        ra, rb = pi[k], pj[k]
+        while parent[ra] != ra:
+            ra = parent[ra]
+        while parent[rb] != rb:
+            rb = parent[rb]
+        if ra == rb or np.any(members[ra] & members[rb]):
             continue
         ra, rb = min(ra, rb), max(ra, rb)
         parent[rb] = ra
-        members[ra] |= members.pop(rb)
-    return np.unique([root(k) for k in range(len(lo))], return_inverse=True)[1]
+        members[ra] |= members[rb]
+    roots = np.empty(n, np.int64)
+    for k in range(n):
+        r = k
+        while parent[r] != r:
+            r = parent[r]
+        roots[k] = r
+    return np.searchsorted(np.unique(roots), roots)
 
 
 def fuse_viewpoint(obj: pd.DataFrame, camera_height: float = 1.5, floor_classes=(),
@@ -659,7 +808,9 @@ def fuse_viewpoint(obj: pd.DataFrame, camera_height: float = 1.5, floor_classes=
     """
     valid = obj["valid"].to_numpy(bool)
     size, dist = obj["size"].to_numpy(float), obj["distance"].to_numpy(float)
-    pos, ext = obj[_POS].to_numpy(float, copy=True), obj[_EXT].to_numpy(float, copy=True)
+    # plain numpy per column: pandas multi-column selection / concat cost more than the fusion itself
+    pos = np.stack([obj[c].to_numpy(float) for c in _POS], 1)
+    ext = np.stack([obj[c].to_numpy(float) for c in _EXT], 1)
     cols = {"size_view": size, "distance_view": dist, "size_measured": size.copy(), "distance_measured": dist.copy(),
             "object_group": np.full(len(obj), -1, np.int64), "amodal_floor": np.zeros(len(obj), bool)}
     v = np.flatnonzero(valid)
@@ -671,7 +822,8 @@ def fuse_viewpoint(obj: pd.DataFrame, camera_height: float = 1.5, floor_classes=
             if "class_name" not in obj:
                 raise ValueError("fuse_viewpoint: floor_classes needs a class_name column")
             names = obj["class_name"].to_numpy(object)[v]
-            on_floor = pd.Index(list(floor_classes)).get_indexer(names) >= 0
+            floor_set = set(floor_classes)
+            on_floor = np.fromiter((c in floor_set for c in names), bool, len(names))
             on_floor &= lo[:, 2] > -camera_height
             lo_c[on_floor, 2] = -camera_height
             cols["amodal_floor"][v[on_floor]] = True
@@ -698,6 +850,6 @@ def fuse_viewpoint(obj: pd.DataFrame, camera_height: float = 1.5, floor_classes=
     cols.update({"distance": dist, "size": size})
     cols.update({c: pos[:, k] for k, c in enumerate(_POS)})
     cols.update({c: ext[:, k] for k, c in enumerate(_EXT)})
-    new = pd.DataFrame(cols, index=obj.index)
-    return pd.concat([obj.drop(columns=[c for c in cols if c in obj]), new], axis=1)[
-        list(obj.columns) + [c for c in cols if c not in obj]]
+    data = {c: cols[c] if c in cols else obj[c].array for c in obj.columns}
+    data.update({c: a for c, a in cols.items() if c not in data})
+    return pd.DataFrame(data, index=obj.index)
