@@ -3,8 +3,8 @@ detection quality (precision / recall at IoU 0.5) on val_unseen houses after the
 TrainDetector budget, plus the PrecomputeBoxes time this implies for a world.
 
 Usage: .venv/bin/python bench/bench_detect.py [--artifacts artifacts/synthetic] [--train-houses 6]
-       [--val-houses 2] [--iterations 800] [--budget 240] [--threads 1] [--speed-threads 1 2]
-       [--arch fasterrcnn_tiny] [--optimizer adamw] [--lr 1e-3] [--batch-size 8] [--save det.pt]
+       [--val-houses 2] [--iterations 2000] [--budget 240] [--threads 1] [--speed-threads 1 2]
+       [--arch fasterrcnn_tiny] [--optimizer adamw] [--lr 1e-3] [--batch-size 4] [--save det.pt]
        [--skip-speed] [--skip-quality]
 
 World: with ``--artifacts`` the renders of an existing embedded-world run (its
@@ -15,8 +15,8 @@ layouts or objects were seen in training), rendered at 160x120 into a temporary 
 
 Speed (random init, weights=None: nothing is downloaded): ``detect_views`` on the 36
 renders of a viewpoint (160x120, batch 36 as PrecomputeBoxes runs it) and on 6 real
-Matterport views (640x480), and training iterations/s (batch 8), per arch and thread
-count. Wall and process-CPU seconds are both printed: on a shared CPU the wall clock
+Matterport views (640x480), and training iterations/s (batch 4, the default), per arch
+and thread count. Wall and process-CPU seconds are both printed: on a shared CPU the wall clock
 mostly measures the other jobs. Quality: the TrainDetector defaults (TrainConfig(), i.e.
 the tiny arch, AdamW, ``--iterations`` capped by ``--budget`` seconds) on every render of
 the train houses (at most 4,000 views, as TrainDetector samples them), evaluated on every
@@ -115,7 +115,7 @@ def bench_speed(train_h5, cls_map, vocab, threads: int):
     samples = samples_from_renders(train_h5[:1], cls_map, min_pixels=20, max_views=200, seed=0, keep_empty=False)
     print(f"\n== speed ({threads} threads, {len(vocab)} classes, random init; {load()}) ==")
     print(f"{'arch @ model input height':<40} {'160x120 views/s wall (cpu)':>27} {'640x480 views/s':>16} "
-          f"{'train it/s wall (cpu), bs 8':>28} {'images/s':>9} {'D':>5}")
+          f"{'train it/s wall (cpu), bs 4':>28} {'images/s':>9} {'D':>5}")
     tiny_views_s = float("nan")
     for arch, min_size in SPEED_CONFIGS:
         torch.manual_seed(0)
@@ -129,14 +129,14 @@ def bench_speed(train_h5, cls_map, vocab, threads: int):
         rr = detect_views(m, real, batch_size=6, top_k=6, score_threshold=0.0) if real is not None else None
         iters = 8 if arch == "fasterrcnn_tiny" else 3
         stamps = []
-        st = train_detector(samples, vocab, TrainConfig(arch=arch, iterations=iters + 1, batch_size=8,
+        st = train_detector(samples, vocab, TrainConfig(arch=arch, iterations=iters + 1, batch_size=4,
                                                         num_threads=threads, warmup_iters=1, **kw),
                             progress=lambda i, n: stamps.append((time.perf_counter(), time.process_time())))
         it_w = iters / (stamps[-1][0] - stamps[0][0])  # the first iteration (warm-up) is excluded
         it_c = iters / (stamps[-1][1] - stamps[0][1])
         print(f"{arch + ' @ ' + str(min_size):<40} {36 / wall:>17.1f} ({36 / cpu:>6.1f}) "
               f"{(rr.stats['views_per_s'] if rr else float('nan')):>16.2f} {it_w:>18.2f} ({it_c:>6.2f}) "
-              f"{it_w * 8:>9.1f} {roi_feature_dim(m):>5}")
+              f"{it_w * 4:>9.1f} {roi_feature_dim(m):>5}")
         del st
         if arch == "fasterrcnn_tiny":
             tiny_views_s = 36 / wall
@@ -210,7 +210,7 @@ def main():
     ap.add_argument("--train-houses", type=int, default=6, help="without --artifacts (the default world has 6)")
     ap.add_argument("--val-houses", type=int, default=2)
     ap.add_argument("--arch", default=d.arch)
-    ap.add_argument("--iterations", type=int, default=800, help="TrainDetector's default")
+    ap.add_argument("--iterations", type=int, default=2000, help="TrainDetector's default")
     ap.add_argument("--budget", type=float, default=240.0, help="training seconds cap (TrainDetector's default)")
     ap.add_argument("--optimizer", choices=("sgd", "adamw"), default=d.optimizer)
     ap.add_argument("--lr", type=float, default=d.lr)

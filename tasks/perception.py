@@ -154,11 +154,11 @@ class TrainDetector(Stage):
                                  default="fasterrcnn_tiny",
                                  description="fasterrcnn_tiny (default) is a small backbone for the 160x120 "
                                              "renders; the torchvision FPN archs are for real images.")
-    iterations = luigi.IntParameter(default=800, description="training iterations (the run is deterministic when "
+    iterations = luigi.IntParameter(default=2000, description="training iterations (the run is deterministic when "
                                                              "it stops here, before time_budget_s)")
     time_budget_s = luigi.FloatParameter(default=240.0, description="stop training after this many seconds (a "
                                                                     "cap for slow or shared CPUs)")
-    batch_size = luigi.IntParameter(default=8)
+    batch_size = luigi.IntParameter(default=4)
     optimizer = luigi.ChoiceParameter(choices=["adamw", "sgd"], default="adamw")
     lr = luigi.FloatParameter(default=1e-3)
     min_size = luigi.IntParameter(default=120, description="detector input short side (the renders' native 120)")
@@ -224,7 +224,7 @@ class PrecomputeBoxesScan(Stage):
     backend = luigi.Parameter()
     checkpoint = luigi.Parameter(default="")
     top_k = luigi.IntParameter(default=6)
-    score_threshold = luigi.FloatParameter(default=0.05)
+    score_threshold = luigi.FloatParameter(default=0.3)
     batch_size = luigi.IntParameter(default=36)
     jitter_px = luigi.FloatParameter(default=0.0)
     miss_rate = luigi.FloatParameter(default=0.0)
@@ -316,7 +316,8 @@ class PrecomputeBoxes(ShardedStage):
     backend = luigi.ChoiceParameter(choices=["detector", "groundtruth"], default="detector")
     checkpoint = luigi.Parameter(default="", description="a detector checkpoint (pipeline.detection format)")
     top_k = luigi.IntParameter(default=6, description="boxes kept per view (paper: K = 6)")
-    score_threshold = luigi.FloatParameter(default=0.05)
+    score_threshold = luigi.FloatParameter(default=0.3, description="detector backend: boxes scoring at most this "
+                                                                    "are dropped (0.3: best P/R balance on val_unseen)")
     batch_size = luigi.IntParameter(default=36, description="views per detector forward")
     jitter_px = luigi.FloatParameter(default=0.0, description="groundtruth backend: box noise std (pixels)")
     miss_rate = luigi.FloatParameter(default=0.0, description="groundtruth backend: probability of dropping an object")

@@ -52,13 +52,14 @@ def build_detector(num_classes: int, arch: str = TINY, min_size: int = 120,
                    rpn_pre_nms_top_n_test: int | None = None, rpn_post_nms_top_n_test: int | None = None,
                    rpn_batch_size_per_image: int = 128, box_batch_size_per_image: int = 64,
                    box_nms_thresh: float = 0.5, trainable_backbone_layers: int | None = None,
-                   tiny_width: int = 32) -> nn.Module:
+                   tiny_width: int = 24, tiny_pool: int = 5) -> nn.Module:
     """A randomly initialised torchvision Faster R-CNN with ``num_classes`` classes
     (background included). No weights are downloaded (``weights=None``,
     ``weights_backbone=None``); the backbone uses ordinary (trainable) BatchNorm.
 
     ``arch``: ``fasterrcnn_tiny`` (the embedded world's default: :mod:`.tiny`, a small
-    conv backbone for 160x120 renders, ``tiny_width`` scaling its layers) or torchvision's
+    conv backbone for 160x120 renders, ``tiny_width`` scaling its layers, ``tiny_pool`` the
+    ROI pooling grid) or torchvision's
     mobilenet_v3 / resnet50 FPN builders (for real images and user checkpoints).
     ``min_size``/``max_size``: the model's own resize of every input (boxes come back in
     input pixels). ``anchor_scale`` multiplies the arch's anchor sizes; None means
@@ -93,7 +94,7 @@ def build_detector(num_classes: int, arch: str = TINY, min_size: int = 120,
         from pipeline.detection.tiny import tiny_parts  # noqa: PLC0415
 
         return faster_rcnn.FasterRCNN(**tiny_parts(int(num_classes), anchor_scale, representation_size,
-                                                   width=int(tiny_width)), **common)
+                                                   width=int(tiny_width), pool_size=int(tiny_pool)), **common)
     model = getattr(faster_rcnn, arch)(weights=None, weights_backbone=None, num_classes=int(num_classes),
                                        trainable_backbone_layers=trainable_backbone_layers, **common)
     if anchor_scale != 1.0:

@@ -4,10 +4,12 @@ The renders are flat-shaded boxes whose classes differ mostly by base colour and
 procedural texture, 5..100 px across: ImageNet-sized backbones (mobilenet_v3 FPN, 4.3M
 backbone parameters, five feature maps down to stride 64) spend most of a CPU second per
 image on capacity these images do not need and cannot be trained in a few CPU minutes from
-random weights. This one is seven 3x3 conv + BatchNorm + ReLU layers (~0.4M parameters)
-with a two-level top-down merge (stride 8 and 16, FPN-style), so torchvision's
+random weights. This one is seven 3x3 conv + BatchNorm + ReLU layers (0.2M parameters at
+width 24) with a two-level top-down merge (stride 8 and 16, FPN-style), so torchvision's
 ``FasterRCNN`` (RPN + RoIHeads, unchanged) runs on it with anchors sized for the objects'
-pixel sizes and a light RPN head.
+pixel sizes, a light RPN head and 5x5 ROI pooling. Width 24 / 5x5 pooling cost 32 % less
+per training iteration than width 32 / 7x7 and, given the same CPU time (2000 instead of
+1600 iterations of 4), detected slightly better (val_unseen mAP 0.38 vs 0.36).
 """
 from __future__ import annotations
 
@@ -36,7 +38,7 @@ class TinyBackbone(nn.Module):
     (the stride-16 map is upsampled and added into the stride-8 one, so small-object
     features see the large receptive field too). ``width`` scales every layer."""
 
-    def __init__(self, width: int = 32, out_channels: int = 96):
+    def __init__(self, width: int = 24, out_channels: int = 96):
         super().__init__()
         c1, c2, c3 = width, 2 * width, 4 * width
         self.stem = nn.Sequential(_conv(3, c1, 2), _conv(c1, c2, 2))  # stride 4
@@ -139,8 +141,8 @@ class FastRoIAlign(MultiScaleRoIAlign):
         return out.view(-1, p, p, c).permute(0, 3, 1, 2)
 
 
-def tiny_parts(num_classes: int, anchor_scale: float, representation_size: int, width: int = 32,
-               out_channels: int = 96, pool_size: int = 7) -> dict:
+def tiny_parts(num_classes: int, anchor_scale: float, representation_size: int, width: int = 24,
+               out_channels: int = 96, pool_size: int = 5) -> dict:
     """The ``FasterRCNN`` constructor arguments that make the tiny detector: backbone,
     anchor generator, RPN head, ROI pooling (stride-8 map only: nearly every box is under
     the level mapper's stride-16 threshold anyway) and a two-layer box head."""

@@ -34,14 +34,16 @@ class TrainConfig:
     model_kwargs: dict = field(default_factory=dict)  # any other build_detector kwargs
     iterations: int = 300
     time_budget_s: float | None = None  # stop early when this many seconds have passed
-    batch_size: int = 8
+    # 4 images x 1600 iterations learned a little more than 8 x 800 for the same CPU time
+    batch_size: int = 4
     # AdamW learned ~5x more per iteration than SGD from random weights on the renders
-    # (tiny arch, 400 iterations of 8: class-aware mAP 0.20 vs 0.04 on val_unseen).
+    # (tiny arch, 400 iterations of 8: class-aware mAP 0.20 vs 0.04 on val_unseen), and
+    # more at 1e-3 than at 5e-4 or 2e-3.
     optimizer: str = "adamw"  # "adamw" or "sgd" (momentum)
     lr: float = 1e-3
     momentum: float = 0.9
     weight_decay: float = 1e-4
-    warmup_iters: int = 20
+    warmup_iters: int = 100
     schedule: str = "cosine"  # "cosine" (to 0 at the end of the run) or "constant" after warmup
     hflip: float = 0.5  # probability of a horizontal flip (boxes flipped with the image)
     grad_clip: float | None = 10.0
