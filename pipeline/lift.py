@@ -167,33 +167,31 @@ def _njit(fn):
 @_njit
 def _blocking_region(z, v, r0, r1, c0, c1, crease):
     """Rows r0..r1 x columns c0..c1 of view v: the blocking pixels (see blocking_pixels), and the
-    inverse depth (float32, 0 where invalid) of that window grown by 1 px (clipped to the image)
-    with its offset. Computed once per box, so the per-pixel loops below touch plain buffers."""
+    inverse depth (float32, 0 where invalid or outside the image) of that window grown by 1 px,
+    with its offset. Computed once per box, so the per-pixel loops below touch plain buffers;
+    branch-free so that the compiler vectorises it."""
     h, w = z.shape[1], z.shape[2]
-    one, two = np.float32(1.0), np.float32(2.0)
-    R0, R1, C0, C1 = max(r0 - 1, 0), min(r1 + 1, h - 1), max(c0 - 1, 0), min(c1 + 1, w - 1)
-    inv = np.zeros((R1 - R0 + 1, C1 - C0 + 1), np.float32)
-    for y in range(R0, R1 + 1):
-        for x in range(C0, C1 + 1):
+    one, two, zero = np.float32(1.0), np.float32(2.0), np.float32(0.0)
+    R0, C0 = r0 - 1, c0 - 1
+    inv = np.zeros((r1 - r0 + 3, c1 - c0 + 3), np.float32)
+    for y in range(max(R0, 0), min(r1 + 1, h - 1) + 1):
+        for x in range(max(C0, 0), min(c1 + 1, w - 1) + 1):
             zz = z[v, y, x]
-            if np.isfinite(zz) and zz > 0:
-                inv[y - R0, x - C0] = one / zz
+            inv[y - R0, x - C0] = one / zz if (zz > 0) & (zz < np.inf) else zero
     blk = np.empty((r1 - r0 + 1, c1 - c0 + 1), np.bool_)
     for y in range(r0, r1 + 1):
         iy = y - R0
+        in_col = (y >= 1) & (y <= h - 2)
         for x in range(c0, c1 + 1):
             ix = x - C0
             zz = z[v, y, x]
-            b = not (np.isfinite(zz) and zz > 0)
-            if not b:
-                # w[i-1] + w[i+1] - 2 w[i] > CREASE w[i]: the pixel lies behind the chord of its neighbours
-                wc = inv[iy, ix]
-                thr = crease * wc
-                if 1 <= x <= w - 2 and (inv[iy, ix + 1] + inv[iy, ix - 1]) - two * wc > thr:
-                    b = True
-                elif 1 <= y <= h - 2 and (inv[iy + 1, ix] + inv[iy - 1, ix]) - two * wc > thr:
-                    b = True
-            blk[y - r0, x - c0] = b
+            wc = inv[iy, ix]
+            thr = crease * wc
+            # w[i-1] + w[i+1] - 2 w[i] > CREASE w[i]: the pixel lies behind the chord of its neighbours
+            d_row = (inv[iy, ix + 1] + inv[iy, ix - 1]) - two * wc
+            d_col = (inv[iy + 1, ix] + inv[iy - 1, ix]) - two * wc
+            blk[y - r0, x - c0] = (not ((zz > 0) & (zz < np.inf))) | ((x >= 1) & (x <= w - 2) & (d_row > thr)) | \
+                (in_col & (d_col > thr))
     return blk, inv, R0, C0
 
 
@@ -222,9 +220,16 @@ def _ring_planes(h, w, blk, r0, c0, inv, R0, C0, x1, y1, x2, y2, ring, fx, fy, c
     ring_n = 0
     for ya, yb, xa, xb in rects:
         ring_n += max(min(max(yb, 0), h) - min(max(ya, 0), h), 0) * max(min(max(xb, 0), w) - min(max(xa, 0), w), 0)
-    keys = np.empty(ring_n, np.int64)
-    ms = np.empty((ring_n, 3))
-    k = 0
+    # clusters (in order of first appearance) found through an open-addressing hash table on the key;
+    # members are summed in ring order
+    size = 1
+    while size < 2 * ring_n:
+        size *= 2
+    table = np.full(size, -1, np.int64)
+    ckey = np.empty(ring_n, np.int64)
+    ccnt = np.zeros(ring_n, np.int64)
+    csum = np.zeros((ring_n, 3))
+    nc = 0
     for ya, yb, xa, xb in rects:
         for y in range(max(ya, 1), min(yb, h - 1)):
             for x in range(max(xa, 1), min(xb, w - 1)):
@@ -243,46 +248,45 @@ def _ring_planes(h, w, blk, r0, c0, inv, R0, C0, x1, y1, x2, y2, ring, fx, fy, c
                 q0 = np.int64(np.rint(gx / norm / 0.05)) + 20
                 q1 = np.int64(np.rint(gy / norm / 0.05)) + 20
                 q2 = np.int64(np.rint(m2 / norm / 0.05)) + 20
-                keys[k] = ((q0 * 41 + q1) * 41 + q2) * 4096 + (np.int64(np.rint(np.log(1 / norm) / 0.02)) + 2048)
-                ms[k, 0], ms[k, 1], ms[k, 2] = gx, gy, m2
-                k += 1
-    # clusters in ascending key order, members summed in ring order (stable sort)
-    order = np.argsort(keys[:k], kind="mergesort")
-    ccnt = np.empty(k, np.int64)
-    cmean = np.empty((k, 3))
-    nc = 0
-    i = 0
+                key = ((q0 * 41 + q1) * 41 + q2) * 4096 + (np.int64(np.rint(np.log(1 / norm) / 0.02)) + 2048)
+                slot = (np.uint64(key) * np.uint64(0x9E3779B97F4A7C15)) >> np.uint64(40)
+                slot = np.int64(slot) & (size - 1)
+                while table[slot] >= 0 and ckey[table[slot]] != key:
+                    slot = (slot + 1) & (size - 1)
+                c = table[slot]
+                if c < 0:
+                    c = table[slot] = nc
+                    ckey[nc] = key
+                    nc += 1
+                ccnt[c] += 1
+                csum[c, 0] += gx
+                csum[c, 1] += gy
+                csum[c, 2] += m2
+    # the supported clusters, most pixels first, ties by ascending key
     need = max(3.0, support * ring_n)
-    while i < k:
-        key = keys[order[i]]
-        s0 = s1 = s2 = 0.0
-        j = i
-        while j < k and keys[order[j]] == key:
-            s0 += ms[order[j], 0]
-            s1 += ms[order[j], 1]
-            s2 += ms[order[j], 2]
-            j += 1
-        c = j - i
-        if c >= need:
-            ccnt[nc] = c
-            cmean[nc, 0], cmean[nc, 1], cmean[nc, 2] = s0 / c, s1 / c, s2 / c
-            nc += 1
-        i = j
-    rank = np.argsort(-ccnt[:nc], kind="mergesort")  # most supported first, ties by key
-    npl = min(nc, plane_k)
-    out = np.empty((npl, 3), np.float32)
-    for r in range(npl):
+    out = np.empty((plane_k, 3), np.float32)
+    npl = 0
+    while npl < plane_k:
+        best = -1
+        for c in range(nc):
+            if ccnt[c] >= need and (best < 0 or ccnt[c] > ccnt[best]
+                                    or (ccnt[c] == ccnt[best] and ckey[c] < ckey[best])):
+                best = c
+        if best < 0:
+            break
         for a in range(3):
-            out[r, a] = np.float32(cmean[rank[r], a])
-    return out
+            out[npl, a] = np.float32(csum[best, a] / ccnt[best])
+        ccnt[best] = -1
+        npl += 1
+    return out[:npl]
 
 
 @_njit
 def _select_pixels(z, views, x1, y1, x2, y2, good, fx, fy, cx, cy, crease, ring, plane_eps, support, plane_k,
                    planes_on, keep_min):
     """Rule 1 (flood), 1b (ring planes) and the whole-box fallback for every box: the kept pixels
-    (y, x), box-major and row-major within a box, with each box's start and count, and whether
-    the box fell back to all its pixels."""
+    (y, x) with their depth, box-major and row-major within a box (without gaps), each box's start
+    and count, and whether the box fell back to all its pixels."""
     V, h, w = z.shape
     n = len(x1)
     total = 0
@@ -290,11 +294,15 @@ def _select_pixels(z, views, x1, y1, x2, y2, good, fx, fy, cx, cy, crease, ring,
         if good[i]:
             total += (x2[i] - x1[i]) * (y2[i] - y1[i])
     out_y = np.empty(total, np.int32)
+    out_z = np.empty(total, np.float32)
     out_x = np.empty(total, np.int32)
     start = np.zeros(n, np.int64)
     count = np.zeros(n, np.int64)
     undo = np.zeros(n, np.bool_)
     one = np.float32(1.0)
+    xt_col = np.empty(w, np.float32)  # normalised image x of each column's pixel centres
+    for x in range(w):
+        xt_col[x] = np.float32(((x + 0.5) - cx) / fx)
     pos = 0
     for i in range(n):
         start[i] = pos
@@ -355,39 +363,24 @@ def _select_pixels(z, views, x1, y1, x2, y2, good, fx, fy, cx, cy, crease, ring,
                 if not (U[x - bx1] < y < D[x - bx1]):
                     continue
                 zp = z[v, y, x]
-                xt = np.float32(((x + 0.5) - cx) / fx)
+                xt = xt_col[x]
                 on = False
                 for k in range(planes.shape[0]):
                     if abs(zp * ((planes[k, 0] * xt + planes[k, 1] * yt) + planes[k, 2]) - one) < plane_eps:
                         on = True
                         break
                 if not on:
-                    out_y[pos], out_x[pos] = y, x
+                    out_y[pos], out_x[pos], out_z[pos] = y, x, zp
                     pos += 1
         if pos - start[i] < keep_min * nw * nh:  # background removal undid the object: all pixels
             undo[i] = True
             pos = start[i]
             for y in range(by1, by2):
                 for x in range(bx1, bx2):
-                    out_y[pos], out_x[pos] = y, x
+                    out_y[pos], out_x[pos], out_z[pos] = y, x, z[v, y, x]
                     pos += 1
         count[i] = pos - start[i]
-    return out_y[:pos], out_x[:pos], start, count, undo
-
-
-@_njit
-def _ray_points(z, views, start, count, py, px, rays):
-    """numpy-backend back-projection of the selected pixels: depth x cached agent-frame ray (float32),
-    NaN where the depth is missing."""
-    V, h, w = z.shape
-    p = np.full((len(py), 3), np.nan, np.float32)
-    for i in range(len(start)):
-        for j in range(start[i], start[i] + count[i]):
-            zz = z[views[i], py[j], px[j]]
-            if np.isfinite(zz) and zz > 0:
-                r = (views[i] * h + py[j]) * w + px[j]
-                p[j, 0], p[j, 1], p[j, 2] = zz * rays[r, 0], zz * rays[r, 1], zz * rays[r, 2]
-    return p
+    return out_y[:pos], out_x[:pos], out_z[:pos], start, count, undo
 
 
 @_njit
@@ -400,103 +393,154 @@ def _any_depth(z, v, y1, y2, x1, x2):
 
 
 @_njit
-def _measure(z, views, x1, y1, x2, y2, good, start, count, py, px, p, f, central, tol_scale, tol_min, tol_max,
-             gap_min, gap_px, graze_min, nbins, min_points):
-    """Rules 2-3 and the extents of every box from its selected points p (agent frame, float32, NaN =
-    no depth): res (n, 8) = centre xyz, distance, size, extent xyz (NaN unless valid), the number of
-    points kept, a status per good box (0 ok, 1 no_depth, 2 too_few_points) and the per-point keep
-    mask."""
-    n = len(x1)
+def _gap_run(counts, nbins):
+    """The empty bins closest to the fullest one on either side (-1 / nbins: none)."""
+    mode = np.argmax(counts)
+    left, right = -1, nbins
+    for b in range(mode - 1, -1, -1):
+        if counts[b] == 0:
+            left = b
+            break
+    for b in range(mode + 1, nbins):
+        if counts[b] == 0:
+            right = b
+            break
+    return left, right
+
+
+@_njit
+def _measure(z, views, x1, y1, x2, y2, good, start, count, py, px, pz, rays, cam, R, fx, fy, central, tol_scale,
+             tol_min, tol_max, gap_min, gap_px, graze_min, nbins, min_points):
+    """Back-projection of the selected pixels (y, x, depth = py, px, pz), rules 2-3 and the extents of
+    every box. Points (agent frame, float32): numpy backend (``cam`` empty), depth x the cached ray
+    ``rays``; open3d backend, from ``cam``, open3d's camera-frame points of the pz image (see
+    :func:`_open3d_camera_points`), rotated by the view's world-from-camera ``R``. Returns res
+    (n, 8) = centre xyz, distance, size, extent xyz (NaN unless valid), the number of points kept,
+    a status per good box (0 ok, 1 no_depth, 2 too_few_points) and the per-point keep mask."""
+    h, w = z.shape[1], z.shape[2]
+    n, m = len(x1), len(py)
+    from_cam = len(cam) > 0
     res = np.full((n, 8), np.nan)
     n_pts = np.zeros(n, np.int64)
     status = np.zeros(n, np.int64)
-    keep = np.zeros(len(p), np.bool_)
-    r = np.empty(len(p), np.float32)
-    bins = np.empty((len(p), 3), np.int16)
-    counts = np.empty((3, nbins), np.int64)
-    lo, gap = np.empty(3), np.empty(3)
-    left, right = np.empty(3, np.int64), np.empty(3, np.int64)
+    p = np.empty((m, 3), np.float32)
+    keep = np.zeros(m, np.bool_)
+    r = np.empty(m, np.float32)
+    bins = np.empty((m, 3), np.int16)
+    k = 0  # open3d point of the next valid pixel
+    cnt0 = np.empty(nbins, np.int64)
+    cnt1 = np.empty(nbins, np.int64)
+    cnt2 = np.empty(nbins, np.int64)
     for i in range(n):
         if not good[i]:
             continue
         s, e = start[i], start[i] + count[i]
-        bw, bh = x2[i] - x1[i], y2[i] - y1[i]
+        bx1, by1 = x1[i], y1[i]
+        bw, bh = x2[i] - bx1, y2[i] - by1
         mx, my = np.int64(bw * (1 - central) / 2), np.int64(bh * (1 - central) / 2)
-        # 2. depth gate around the seed range (mean range of the central window, else of all points)
+        cx0, cx1, cy0, cy1 = bx1 + mx, bx1 + bw - mx, by1 + my, by1 + bh - my
         n_a = n_c = 0
         s_a = s_c = 0.0
+        # 2. depth gate around the seed range (mean range of the central window, else of all points)
+        v = views[i]
+        row, col = s // w, s % w  # pixel j's place in the (rows, w) image given to open3d
         for j in range(s, e):
-            if not np.isfinite(p[j, 0]):
+            zz = pz[j]
+            if not (np.isfinite(zz) and zz > 0):
+                p[j, 0] = p[j, 1] = p[j, 2] = np.nan
+            elif from_cam:
+                # open3d put the pixel at (row, col) instead of its own (y, x): its x is off by
+                # (x - col) z / fx, its y by (y - row) z / fy
+                zc = cam[k, 2]
+                xc = cam[k, 0] + (px[j] - col) * zc / fx
+                yc = cam[k, 1] + (py[j] - row) * zc / fy
+                for a in range(3):
+                    p[j, a] = (R[v, a, 0] * xc + R[v, a, 1] * yc) + R[v, a, 2] * zc
+                k += 1
+            else:
+                q = (v * h + py[j]) * w + px[j]
+                p[j, 0], p[j, 1], p[j, 2] = zz * rays[q, 0], zz * rays[q, 1], zz * rays[q, 2]
+            col += 1
+            if col == w:
+                row, col = row + 1, 0
+            p0, p1, p2 = p[j, 0], p[j, 1], p[j, 2]
+            if not np.isfinite(p0):
                 continue
-            r[j] = np.sqrt((p[j, 0] * p[j, 0] + p[j, 1] * p[j, 1]) + p[j, 2] * p[j, 2])
+            rr = np.sqrt((p0 * p0 + p1 * p1) + p2 * p2)
+            r[j] = rr
             n_a += 1
-            s_a += r[j]
-            qx, qy = px[j] - x1[i], py[j] - y1[i]
-            if mx <= qx < bw - mx and my <= qy < bh - my:
+            s_a += rr
+            if cx0 <= px[j] < cx1 and cy0 <= py[j] < cy1:
                 n_c += 1
-                s_c += r[j]
+                s_c += rr
         if n_a == 0:  # no depth at all (not just none left after the flood) is "no_depth"
             status[i] = 2 if _any_depth(z, views[i], y1[i], y2[i], x1[i], x2[i]) else 1
             continue
         seed = s_c / n_c if n_c > 0 else s_a / n_a
-        tol = min(max(tol_scale * max(bw, bh) * seed / f, tol_min), tol_max)
+        tol = min(max(tol_scale * max(bw, bh) * seed / fy, tol_min), tol_max)
         n_g = 0
         s_z = 0.0
-        lo[:] = np.inf
+        lo0 = lo1 = lo2 = np.float32(np.inf)
         for j in range(s, e):
-            if np.isfinite(p[j, 0]) and abs(r[j] - seed) < tol:
-                keep[j] = True
+            p0 = p[j, 0]
+            gated = np.isfinite(p0) and abs(r[j] - seed) < tol
+            keep[j] = gated
+            if gated:
+                p1, p2 = p[j, 1], p[j, 2]
                 n_g += 1
-                s_z += p[j, 2]
-                for a in range(3):
-                    lo[a] = min(lo[a], p[j, a])
+                s_z += p2
+                lo0 = min(lo0, p0)
+                lo1 = min(lo1, p1)
+                lo2 = min(lo2, p2)
         # 3. gap test per axis on the gated points: bins of the gap size from each axis' minimum; the
         # run of occupied bins around the fullest one stays. The gap grows for faces seen at grazing
         # angles.
         sin_a = abs(s_z / max(n_g, 1)) / seed
         sin_a = 0.0 if np.isnan(sin_a) else min(max(sin_a, 0.0), 1.0)
-        step = gap_px * seed / f
-        gap[0] = gap[1] = max(gap_min, step / max(sin_a, graze_min))
-        gap[2] = max(gap_min, step / max(np.sqrt(1 - sin_a * sin_a), graze_min))
-        counts[:] = 0
+        step = gap_px * seed / fy
+        gh = max(gap_min, step / max(sin_a, graze_min))
+        gv = max(gap_min, step / max(np.sqrt(1 - sin_a * sin_a), graze_min))
+        l0, l1, l2 = np.float64(lo0), np.float64(lo1), np.float64(lo2)
+        cnt0[:] = 0
+        cnt1[:] = 0
+        cnt2[:] = 0
+        top = nbins - 1
         for j in range(s, e):
             if keep[j]:
-                for a in range(3):
-                    b = min(np.int64((np.float64(p[j, a]) - lo[a]) / gap[a]), nbins - 1)
-                    bins[j, a] = b
-                    counts[a, b] += 1
-        for a in range(3):
-            mode = np.argmax(counts[a])
-            left[a], right[a] = -1, nbins
-            for b in range(mode - 1, -1, -1):
-                if counts[a, b] == 0:
-                    left[a] = b
-                    break
-            for b in range(mode + 1, nbins):
-                if counts[a, b] == 0:
-                    right[a] = b
-                    break
+                b0 = min(np.int64((np.float64(p[j, 0]) - l0) / gh), top)
+                b1 = min(np.int64((np.float64(p[j, 1]) - l1) / gh), top)
+                b2 = min(np.int64((np.float64(p[j, 2]) - l2) / gv), top)
+                bins[j, 0], bins[j, 1], bins[j, 2] = b0, b1, b2
+                cnt0[b0] += 1
+                cnt1[b1] += 1
+                cnt2[b2] += 1
+        a0, z0 = _gap_run(cnt0, nbins)
+        a1, z1 = _gap_run(cnt1, nbins)
+        a2, z2 = _gap_run(cnt2, nbins)
         # extents: the full min..max of what is left
-        lo0 = lo1 = lo2 = np.inf
-        hi0 = hi1 = hi2 = -np.inf
-        k = 0
+        mn0 = mn1 = mn2 = np.float32(np.inf)
+        mx0 = mx1 = mx2 = np.float32(-np.inf)
+        kept = 0
         for j in range(s, e):
             if not keep[j]:
                 continue
-            if not (left[0] < bins[j, 0] < right[0] and left[1] < bins[j, 1] < right[1]
-                    and left[2] < bins[j, 2] < right[2]):
+            b0, b1, b2 = bins[j, 0], bins[j, 1], bins[j, 2]
+            if not (a0 < b0 < z0 and a1 < b1 < z1 and a2 < b2 < z2):
                 keep[j] = False
                 continue
-            k += 1
-            lo0, hi0 = min(lo0, p[j, 0]), max(hi0, p[j, 0])
-            lo1, hi1 = min(lo1, p[j, 1]), max(hi1, p[j, 1])
-            lo2, hi2 = min(lo2, p[j, 2]), max(hi2, p[j, 2])
-        n_pts[i] = k
-        if k < min_points:
+            kept += 1
+            q0, q1, q2 = p[j, 0], p[j, 1], p[j, 2]
+            mn0, mx0 = min(mn0, q0), max(mx0, q0)
+            mn1, mx1 = min(mn1, q1), max(mx1, q1)
+            mn2, mx2 = min(mn2, q2), max(mx2, q2)
+        n_pts[i] = kept
+        if kept < min_points:
             status[i] = 2
             continue
-        c0, c1, c2 = (lo0 + hi0) / 2, (lo1 + hi1) / 2, (lo2 + hi2) / 2
-        e0, e1, e2 = max(hi0 - lo0, 1e-3), max(hi1 - lo1, 1e-3), max(hi2 - lo2, 1e-3)
+        lo0_, lo1_, lo2_ = np.float64(mn0), np.float64(mn1), np.float64(mn2)
+        hi0_, hi1_, hi2_ = np.float64(mx0), np.float64(mx1), np.float64(mx2)
+        c0, c1, c2 = (lo0_ + hi0_) / 2, (lo1_ + hi1_) / 2, (lo2_ + hi2_) / 2
+        e0, e1, e2 = max(hi0_ - lo0_, 1e-3), max(hi1_ - lo1_, 1e-3), max(hi2_ - lo2_, 1e-3)
         res[i, 0], res[i, 1], res[i, 2] = c0, c1, c2
         res[i, 3] = np.sqrt((c0 * c0 + c1 * c1) + c2 * c2)
         res[i, 4] = (e0 * e1) * e2
@@ -504,65 +548,62 @@ def _measure(z, views, x1, y1, x2, y2, good, start, count, py, px, p, f, central
     return res, n_pts, status, keep
 
 
-_RAYS: dict = {}
+_CACHE: dict = {}
 
 
-def _rotate(R: np.ndarray, p: np.ndarray) -> np.ndarray:
-    """Row-wise R[i] @ p[i] for (n, 3, 3) R and (n, 3) p (nine multiply-adds: einsum and batched
-    matmul are several times slower for 3x3 blocks)."""
-    return np.stack([R[:, k, 0] * p[:, 0] + R[:, k, 1] * p[:, 1] + R[:, k, 2] * p[:, 2] for k in range(3)], 1)
+def _cached(kind: str, key, make):
+    """Memo of the last value of each kind: the 36 views of every viewpoint share one geometry,
+    and keeping one entry bounds the memory."""
+    hit = _CACHE.get(kind)
+    if hit is None or hit[0] != key:
+        hit = _CACHE[kind] = (key, make())
+    return hit[1]
+
+
+def _rotations(headings, elevations) -> np.ndarray:
+    """(V, 3, 3) world-from-camera rotations of the views."""
+    key = (tuple(np.round(headings, 9)), tuple(np.round(elevations, 9)))
+    return _cached("R", key, lambda: camera.camera_rotation(np.asarray(headings, float),
+                                                             np.asarray(elevations, float)).reshape(-1, 3, 3))
 
 
 def _agent_rays(h: int, w: int, K: np.ndarray, headings, elevations) -> np.ndarray:
     """(V*H*W, 3) float32 agent-frame directions through the pixel centres of V views, scaled so
-    that depth * direction is the point (camera z = 1); cached per geometry (the 36 views of
-    every viewpoint share it)."""
+    that depth * direction is the point (camera z = 1)."""
     key = (h, w, tuple(np.round(K.ravel(), 9)), tuple(np.round(headings, 9)), tuple(np.round(elevations, 9)))
-    if key not in _RAYS:
-        rays = camera.pixel_rays(w, h, K).reshape(-1, 3)
-        R = camera.camera_rotation(np.asarray(headings, float), np.asarray(elevations, float)).reshape(-1, 3, 3)
-        _RAYS.clear()  # one geometry at a time is the normal case; keep memory bounded
-        _RAYS[key] = np.concatenate([rays @ r.T for r in R]).astype(np.float32)
-    return _RAYS[key]
+    rays = camera.pixel_rays(w, h, K).reshape(-1, 3) if _CACHE.get("rays", (None,))[0] != key else None
+    return _cached("rays", key, lambda: np.concatenate([rays @ r.T for r in _rotations(headings, elevations)])
+                   .astype(np.float32))
 
-def _pixel_points(depth: np.ndarray, flat: np.ndarray, K: np.ndarray, headings, elevations) -> np.ndarray:
-    """open3d backend: agent-frame points (n, 3) float32 of the pixels ``flat`` (indices into the
-    (V, H, W) stack), NaN where depth is missing. Only these pixels are back-projected, with ONE
-    ``create_from_depth_image`` call on the image rows that hold them, stacked, with every other
-    pixel's depth set to 0 (``project_valid_depth_only`` then returns the wanted pixels in
-    row-major order)."""
+
+@_njit
+def _open3d_image(pz, w):
+    """The selected pixels' depths laid row-major into a (rows, w) image, 0 where invalid or padding."""
+    img = np.zeros(max((len(pz) + w - 1) // w, 1) * w, np.float32)
+    for j in range(len(pz)):
+        if np.isfinite(pz[j]) and pz[j] > 0:
+            img[j] = pz[j]
+    return img.reshape(-1, w)
+
+
+def _open3d_camera_points(pz: np.ndarray, K: np.ndarray, w: int) -> np.ndarray:
+    """open3d back-projection of the selected pixels: ONE ``create_from_depth_image`` call on their
+    depths ``pz`` laid row-major into an image of the views' width (zero padded). open3d returns
+    the valid ones (z > 0, finite) in row-major order, camera frame (OpenCV axes), float64;
+    :func:`_measure` corrects each pixel's place in that image to its own and rotates."""
     from pipeline.o3d import import_open3d
 
     o3d = import_open3d()
-    V, h, w = depth.shape
-    z = depth.reshape(-1)
-    zf = z[flat]
-    ok = np.isfinite(zf) & (zf > 0)
-    out = np.full((len(flat), 3), np.nan, np.float32)
-    # a pixel of stacked row i that is row v of its view comes out with y too large by (i - v) z / f,
-    # corrected exactly afterwards
-    fo = flat[ok]
-    grow = fo // w                                    # global row (view * h + row) of each pixel
-    rowmask = np.zeros(V * h, bool)
-    rowmask[grow] = True
-    rows = np.flatnonzero(rowmask)
-    stacked = np.cumsum(rowmask) - 1                  # stacked row index of each global row
-    d0 = np.zeros((len(rows), w), np.float32)
-    d0[stacked[grow], fo % w] = zf[ok]
-    intr = o3d.camera.PinholeCameraIntrinsic(w, len(rows), K[0, 0], K[1, 1], K[0, 2] - 0.5, K[1, 2] - 0.5)
+    img = _open3d_image(pz, w)
+    intr = o3d.camera.PinholeCameraIntrinsic(w, img.shape[0], K[0, 0], K[1, 1], K[0, 2] - 0.5, K[1, 2] - 0.5)
     pcd = o3d.geometry.PointCloud.create_from_depth_image(
-        o3d.geometry.Image(d0), intr, depth_scale=1.0, depth_trunc=1e9, stride=1, project_valid_depth_only=True)
+        o3d.geometry.Image(img), intr, depth_scale=1.0, depth_trunc=float(np.finfo(np.float32).max), stride=1,
+        project_valid_depth_only=True)
     cam = np.asarray(pcd.points)
-    want = d0.reshape(-1) > 0
-    if len(cam) != int(want.sum()):
-        raise RuntimeError(f"open3d returned {len(cam)} points for {int(want.sum())} valid pixels")
-    order = np.cumsum(want) - 1  # row-major rank of each wanted pixel in open3d's output
-    p = cam[order[stacked[grow] * w + fo % w]]
-    view = fo // (h * w)
-    p[:, 1] -= (stacked[grow] - grow % h) * p[:, 2] / K[1, 1]
-    R = camera.camera_rotation(np.asarray(headings, float), np.asarray(elevations, float)).reshape(-1, 3, 3)
-    out[ok] = _rotate(R[view], p)
-    return out
+    n_valid = int(np.count_nonzero(img > 0))
+    if cam.shape != (n_valid, 3):
+        raise RuntimeError(f"open3d returned {cam.shape} points for {n_valid} valid pixels")
+    return np.ascontiguousarray(cam, np.float64)
 
 
 def lift_viewpoint(depth: np.ndarray, boxes: np.ndarray, views: np.ndarray, K: np.ndarray,
@@ -602,17 +643,17 @@ def lift_viewpoint(depth: np.ndarray, boxes: np.ndarray, views: np.ndarray, K: n
     y2 = np.clip(np.ceil(boxes[:, 3]), 0, h).astype(np.int64)
     good = (x2 > x1) & (y2 > y1)
     fx, fy, cx, cy = float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])
-    py, px, start, count, undo = _select_pixels(
+    py, px, pz, start, count, undo = _select_pixels(
         depth, views, x1, y1, x2, y2, good, fx, fy, cx, cy, np.float32(CREASE), RING, np.float32(PLANE_EPS),
         PLANE_SUPPORT, PLANE_K, PLANES, KEEP_MIN)
+    R = _rotations(headings, elevations)
     if backend == "numpy":
-        p = _ray_points(depth, views, start, count, py, px, _agent_rays(h, w, K, headings, elevations))
+        rays, cam = _agent_rays(h, w, K, headings, elevations), np.zeros((0, 3))
     else:
-        box = np.repeat(np.arange(n), count)
-        p = _pixel_points(depth, (views[box] * h + py) * w + px, K, headings, elevations)
+        rays, cam = np.zeros((0, 3), np.float32), _open3d_camera_points(pz, K, w)
     res, n_pts, status, keep = _measure(
-        depth, views, x1, y1, x2, y2, good, start, count, py, px, p, fy, CENTRAL, TOL_SCALE, TOL_MIN, TOL_MAX,
-        GAP_MIN, GAP_PX, GRAZE_MIN, _GAP_BINS, min_points)
+        depth, views, x1, y1, x2, y2, good, start, count, py, px, pz, rays, cam, R, fx, fy, CENTRAL, TOL_SCALE,
+        TOL_MIN, TOL_MAX, GAP_MIN, GAP_PX, GRAZE_MIN, _GAP_BINS, min_points)
     reason = np.array(["ok", "no_depth", "too_few_points"], dtype=object)[status]
     reason[~good] = "bad_box"
     cols = {"cx": (boxes[:, 0] + boxes[:, 2]) / 2 / w, "cy": (boxes[:, 1] + boxes[:, 3]) / 2 / h}
