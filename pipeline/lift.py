@@ -1,9 +1,10 @@
 """LiftBoxes: detected 2-D boxes + depth -> 3-D position, distance, extent and size.
 
-**Back-projection.** Per view, the depth image is back-projected with its pinhole intrinsics
-(VFOV 60 at the view's resolution) into a pixel-aligned point cloud with open3d
-(``PointCloud.create_from_depth_image``; a numpy back-projection gives identical points and
-is the fallback/benchmark twin). Points are rotated into the **agent's egocentric frame** at
+**Back-projection.** The pixels a box is measured from are back-projected with the view's
+pinhole intrinsics (VFOV 60 at the view's resolution) by open3d
+(``PointCloud.create_from_depth_image``, one call per viewpoint); a numpy back-projection
+(depth x cached ray directions) gives the same points to float32 rounding and is the
+benchmark twin (``backend``). Points are rotated into the **agent's egocentric frame** at
 the viewpoint: x right, y forward, z up, levelled, with y along the panorama's heading 0,
 origin at the camera. That frame is shared by the 36 views of a viewpoint (they have one
 optical centre), so boxes of different views are comparable; on Matterport data it is
@@ -26,8 +27,8 @@ volume. Rules, in order:
    Convex creases (the edges of a solid seen from outside) do not block, so the flood
    crosses a neighbouring cabinet's front-to-top edge, but it never crosses an object's
    silhouette (an occlusion edge seen from behind) or its contact line with the wall,
-   floor or support (a concave crease). Evaluated per box row / column with a searchsorted
-   on the sorted blocking pixels, no connected components.
+   floor or support (a concave crease). Evaluated per box row / column (the first blocking
+   pixel from either end), no connected components.
 1b. *Ring planes.* The flood only follows straight lines, so a wall beyond a room corner or
    a neighbour's face behind its own edges stays; pixels lying on a plane that also shows in
    the box's ring (local planes of 1/z, clustered, at least ``PLANE_SUPPORT`` of the ring)
@@ -68,6 +69,11 @@ a statistic of ground truth *of the train split only*) get their box extended do
 floor. This is the only completion: the unseen depth of objects seen face-on (a wardrobe
 whose top is above the camera) is not invented, and ``size_measured`` keeps the fused size
 without it so both can be reported.
+
+**Speed.** The rules run as numba kernels over each box's own pixels (about 15x the vectorised
+numpy version they replaced, with bit-identical results; ``tests/lift_reference.py`` keeps that
+version as the tests' oracle, ``bench/bench_lift.py`` times both). The compiled code is cached
+next to this file: the first process after a change of this file compiles for ~10-20 s.
 """
 from __future__ import annotations
 
@@ -139,14 +145,6 @@ def to_agent_frame(pts_cam: np.ndarray, heading, elevation) -> np.ndarray:
     # batched matmul (einsum without optimisation is ~10x slower here)
     return np.matmul(pts_cam.reshape(V, -1, 3), R.transpose(0, 2, 1)).reshape(pts_cam.shape)
 
-def blocking_pixels(depth: np.ndarray) -> np.ndarray:
-    """(V, H, W) z-depth -> bool: pixels the background flood cannot pass (see the module doc):
-    invalid depth, or a concave crease / far side of a depth edge along the row or the column.
-    (The lifting kernels evaluate the same rule per box; this is the whole-image view of it.)"""
-    z = np.ascontiguousarray(depth, np.float32)
-    return _blocking_map(z.reshape((-1,) + z.shape[-2:]), np.float32(CREASE)).reshape(z.shape)
-
-
 def _njit(fn):
     """``numba.njit`` with the compiled code cached on disk (this package's __pycache__, else numba's
     user cache dir), so only the first process of a checkout pays the compile (see
@@ -202,6 +200,14 @@ def _blocking_map(z, crease):
     for v in range(V):
         out[v] = _blocking_region(z, v, 0, h - 1, 0, w - 1, crease)[0]
     return out
+
+
+def blocking_pixels(depth: np.ndarray) -> np.ndarray:
+    """(V, H, W) z-depth -> bool: pixels the background flood cannot pass (see the module doc):
+    invalid depth, or a concave crease / far side of a depth edge along the row or the column.
+    (The lifting kernels evaluate the same rule per box; this is the whole-image view of it.)"""
+    z = np.ascontiguousarray(depth, np.float32)
+    return _blocking_map(z.reshape((-1,) + z.shape[-2:]), np.float32(CREASE)).reshape(z.shape)
 
 
 @_njit
@@ -352,8 +358,8 @@ def _select_pixels(z, views, x1, y1, x2, y2, good, fx, fy, cx, cy, crease, ring,
                         break
             U[x - bx1], D[x - bx1] = a, b
         if planes_on:
-            planes = _ring_planes(h, w, blk, r0, c0, inv, R0, C0, bx1, by1, bx2, by2, ring, fx, fy, cx, cy, crease, support,
-                                  plane_k)
+            planes = _ring_planes(h, w, blk, r0, c0, inv, R0, C0, bx1, by1, bx2, by2, ring, fx, fy, cx, cy, crease,
+                                  support, plane_k)
         else:
             planes = np.empty((0, 3), np.float32)
         # 1b. drop candidates on a ring plane

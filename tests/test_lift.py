@@ -234,3 +234,136 @@ def test_lifting_errors_reports_all_and_untruncated_boxes():
     assert q["untruncated"]["n"] == 1 and q["untruncated"]["median_rel_size_error"] == pytest.approx(0.0)
     assert q["measured_only"]["median_rel_size_error"] == pytest.approx(0.5)
     assert "definition" in q
+
+
+# ----------------------------------------------------------------------------- same results as the numpy version
+
+FLOAT_TOL = dict(rtol=1e-5, atol=1e-6)  # open3d: coordinates within float32 rounding (1e-6 m at a few metres)
+
+
+def _assert_same(new: "pd.DataFrame", old: "pd.DataFrame", exact: bool):
+    assert list(new.columns) == list(old.columns)
+    assert new.dtypes.tolist() == old.dtypes.tolist()
+    for c in old.columns:
+        a, b = new[c].to_numpy(), old[c].to_numpy()
+        if a.dtype.kind == "f" and not exact:
+            np.testing.assert_allclose(a, b, err_msg=c, **FLOAT_TOL)
+        else:
+            np.testing.assert_array_equal(a, b, err_msg=c)
+
+
+def _compare_viewpoint(depth, boxes, views, K, heads, elevs, classes, floor=(), min_points=20):
+    """lift_viewpoint (+ return_pixels) and fuse_viewpoint against the frozen numpy implementation,
+    both backends; returns the number of valid boxes."""
+    import pandas as pd
+    import lift_reference
+
+    for backend in ("numpy", "open3d"):
+        args = (depth, boxes, views, K, heads, elevs)
+        new, new_pix = lift.lift_viewpoint(*args, min_points=min_points, backend=backend, return_pixels=True)
+        old, old_pix = lift_reference.lift_viewpoint(*args, min_points=min_points, backend=backend, return_pixels=True)
+        _assert_same(new, old, exact=backend == "numpy")
+        pd.testing.assert_frame_equal(new_pix, old_pix)
+        meta = pd.DataFrame({"view": views, "class_id": classes, "class_name": [f"c{c}" for c in classes]})
+        _assert_same(lift.fuse_viewpoint(pd.concat([meta, new], axis=1), 1.5, floor),
+                     lift_reference.fuse_viewpoint(pd.concat([meta, old], axis=1), 1.5, floor),
+                     exact=backend == "numpy")
+    return int(new.valid.sum())
+
+
+def _synthetic_viewpoint():
+    """The scenes above as the views of one viewpoint, with their instance boxes, loose and shifted
+    copies of them, boxes cut by the border, degenerate ones and a patch of missing depth."""
+    scenes = [
+        _raycast([((-0.45, 3.0, -1.5), (0.45, 3.6, -0.6))], wall_y=3.6),
+        _raycast([((-1.0, 2.8, -1.5), (1.0, 3.4, -0.6)), ((-0.1, 3.0, -0.6), (0.1, 3.2, -0.35)),
+                  ((-0.3, 3.25, -0.6), (0.3, 3.4, -0.1))], wall_y=3.4),
+        _raycast([((1.8, 3.0, -1.5), (3.0, 3.4, -0.75))], heading=0.0, wall_y=6.0),
+        _raycast([((1.8, 3.0, -1.5), (3.0, 3.4, -0.75))], heading=np.deg2rad(30.0), wall_y=6.0),
+        _raycast([((-0.5, 3.0, -1.5), (0.0, 3.5, -0.6)), ((0.0, 3.0, -1.5), (0.5, 3.5, -0.6))]),
+        _raycast([((-0.5, 3.0, -1.5), (0.5, 3.3, -1.25)), ((-0.5, 3.3, -1.5), (0.5, 3.6, -1.0))]),
+        _raycast([((-0.05, 1.95, -1.5), (0.05, 2.05, 0.5))], wall_y=2.6),
+    ]
+    depth = np.stack([s[0] for s in scenes])
+    depth[0, 10:30, 20:60] = np.nan  # missing depth: a hole, and a box lying in it
+    depth[1, 0:8, :] = 0.0
+    K = scenes[0][3]
+    rng = np.random.default_rng(3)
+    boxes, views = [], []
+    for v, (_, _, b, _) in enumerate(scenes):
+        for box in b.values():
+            for pad in ([0, 0, 0, 0], [-6, -3, 6, 3], [-2, 0, 2, 0]):
+                boxes.append(box + pad)
+                views.append(v)
+        for _ in range(6):  # anywhere, also over the border
+            x, y = rng.uniform(-20, 170), rng.uniform(-20, 130)
+            boxes.append([x, y, x + rng.uniform(1, 60), y + rng.uniform(1, 50)])
+            views.append(v)
+    boxes += [[22, 12, 50, 28], [40, 40, 40, 60], [10, 10, 11, 11], [155, 100, 175, 140]]
+    views += [0, 2, 3, 4]
+    heads = np.deg2rad([0.0, 0.0, 0.0, 30.0, 0.0, 0.0, 0.0])
+    return depth, np.array(boxes, float), np.array(views), K, heads, np.zeros(len(scenes))
+
+
+def test_kernels_match_the_numpy_version_on_synthetic_scenes():
+    depth, boxes, views, K, heads, elevs = _synthetic_viewpoint()
+    classes = np.arange(len(boxes)) % 3
+    n_valid = _compare_viewpoint(depth, boxes, views, K, heads, elevs, classes, floor=["c1"])
+    assert n_valid > len(boxes) // 2
+    _compare_viewpoint(depth, boxes, views, K, heads, elevs, classes, min_points=1)
+
+
+def test_blocking_pixels_match_the_numpy_version():
+    import lift_reference
+
+    depth = _synthetic_viewpoint()[0]
+    np.testing.assert_array_equal(lift.blocking_pixels(depth), lift_reference.blocking_pixels(depth))
+    np.testing.assert_array_equal(lift.blocking_pixels(depth[2]), lift_reference.blocking_pixels(depth[2]))
+
+
+def test_kernels_match_the_numpy_version_on_rendered_viewpoints():
+    # a generated house, every viewpoint's 36 views at 160x120: instance boxes and jittered copies
+    from pipeline.world import generate
+    from pipeline.world.render import HouseRenderer, gt_boxes_table
+
+    cfg = generate.WorldConfig()
+    house = generate.generate_house(generate.house_rng(cfg, "seen", 0, 1), "liftEquivalence", cfg)
+    renderer = HouseRenderer(house)
+    K = camera.intrinsics(160, 120)
+    heads, elevs = camera.view_angles()
+    rng = np.random.default_rng(0)
+    n_boxes = 0
+    for vp in house.viewpoints[:6]:
+        v = renderer.render_viewpoint(vp)
+        gt = gt_boxes_table(v["instance"], min_pixels=5)
+        boxes = gt[["x1", "y1", "x2", "y2"]].to_numpy(float)
+        boxes = np.concatenate([boxes, boxes + rng.normal(0, 2.0, boxes.shape)])
+        views = np.concatenate([gt.view.to_numpy()] * 2)
+        classes = np.concatenate([gt.object_id.to_numpy() % 7] * 2)
+        _compare_viewpoint(v["depth"], boxes, views, K, heads, elevs, classes, floor=["c1", "c2"])
+        n_boxes += len(boxes)
+    assert n_boxes > 500
+
+
+@pytest.mark.slow
+def test_kernels_work_where_no_cache_can_be_written():
+    # a read-only install with no writable cache dir: numba finds no cache locator, the kernels are
+    # compiled in memory (simulated by allowing only a locator that never applies)
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    repo = Path(__file__).resolve().parents[1]
+    code = ("import numpy as np, test_lift\nfrom pipeline import lift\n"
+            "assert type(lift._measure._cache).__name__ == 'NullCache', lift._measure._cache\n"
+            "d, K, b = test_lift._render_box_scene()\n"
+            "r = lift.lift_view(d, b, K, 0.0, 0.0, backend='numpy').iloc[0]\n"
+            "print(repr(float(r['size'])), int(r.n_points))\n")
+    env = {**os.environ, "NUMBA_CACHE_LOCATOR_CLASSES": "ZipCacheLocator",
+           "PYTHONPATH": os.pathsep.join([str(repo), str(repo / "tests")])}
+    p = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr[-3000:]
+    depth, K, boxes = _render_box_scene()
+    r = lift.lift_view(depth, boxes, K, 0.0, 0.0, backend="numpy").iloc[0]
+    assert p.stdout.split() == [repr(float(r["size"])), str(int(r.n_points))]
