@@ -284,7 +284,7 @@ class PrecomputeBoxesScan(Stage):
                 f.create_dataset(f"{self.scan}_{vp}", data=np.asarray(feats, np.float32))
                 # ground-truth boxes from the instance buffer: only to *measure* detection
                 g = detection.gt_objects_table(v["instance"], coo, min_pixels=20, scan=self.scan)
-                gts.append(g.assign(scan=self.scan, viewpoint=vp))
+                gts.append(g.assign(scan=self.scan, viewpoint=vp, class_name=np.asarray(gt_names, object)[g["class_id"]]))
                 self.progress(n + 1, len(vps), f"{self.scan} viewpoints")
         out.write_parquet("detections.parquet", pd.concat(dets, ignore_index=True))
         out.write_parquet("ground_truth_boxes.parquet", pd.concat(gts, ignore_index=True))
@@ -359,7 +359,12 @@ class PrecomputeBoxes(ShardedStage):
                     for k in s:
                         f.create_dataset(k, data=s[k][()])
         unseen = _unseen_scans()
-        q = detection.evaluate_detections(dets[dets.scan.isin(unseen)], gts[gts.scan.isin(unseen)], iou=0.5,
+        # compare by class name: a user checkpoint may number its classes differently from the
+        # world; a name the world does not use gets an id no ground truth has
+        world_id = dict(zip(gts["class_name"], gts["class_id"]))
+        other = int(gts["class_id"].max()) + 1 if len(gts) else 1
+        ev = dets.assign(class_id=dets["class_name"].map(world_id).fillna(other).astype(np.int64))
+        q = detection.evaluate_detections(ev[ev.scan.isin(unseen)], gts[gts.scan.isin(unseen)], iou=0.5,
                                           keys=["scan", "viewpoint", "view"])
         out.write_parquet("per_class.parquet", q["per_class"])
         stats = [json.loads(t.path("stats.json").read_text()) for t in shards]

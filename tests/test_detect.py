@@ -102,6 +102,8 @@ def test_vocab_files_and_compact_vocab(house):
 def test_samples_from_renders_match_instance_boxes(h5, samples, cls_map, vocab):
     views = read_views(h5, f"{1:032x}")
     assert len(samples) == 72  # 2 viewpoints x 36 views, empty views kept
+    pool = samples[0][0].base  # the images are rows of one preallocated uint8 array
+    assert pool is not None and pool.shape == (72, H, W, 3) and all(s[0].base is pool for s in samples)
     gt = gt_boxes_table(views["instance"], min_pixels=10)
     for v in range(36):
         rgb, boxes, labels = samples[v]

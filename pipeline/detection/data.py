@@ -170,7 +170,9 @@ def samples_from_renders(h5_paths: Sequence[str | os.PathLike], class_of_object:
             fi, vp, _, _ = index[gi]
             views = (pick[which == gi] - starts[gi]).astype(int)
             p = Path(h5_paths[fi])
-            f = files.get(fi) or files.setdefault(fi, h5py.File(p, "r"))
+            if fi not in files:
+                files[fi] = h5py.File(p, "r")
+            f = files[fi]
             rgb = f[vp]["rgb"][()]
             inst = f[vp]["instance"][()][views]
             if rgb.dtype != np.uint8 or rgb.ndim != 4 or rgb.shape[-1] != 3:
