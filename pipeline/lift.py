@@ -429,10 +429,12 @@ def _measure(z, views, x1, y1, x2, y2, good, start, count, py, px, pz, rays, cam
     res = np.full((n, 8), np.nan)
     n_pts = np.zeros(n, np.int64)
     status = np.zeros(n, np.int64)
-    p = np.empty((m, 3), np.float32)
     keep = np.zeros(m, np.bool_)
-    r = np.empty(m, np.float32)
-    bins = np.empty((m, 3), np.int16)
+    # per-box work buffers (reused: they stay in cache), indexed j - s
+    size = max(count.max(), 1) if n else 1
+    p = np.empty((size, 3), np.float32)
+    r = np.empty(size, np.float32)
+    bins = np.empty((size, 3), np.int16)
     k = 0  # open3d point of the next valid pixel
     cnt0 = np.empty(nbins, np.int64)
     cnt1 = np.empty(nbins, np.int64)
@@ -453,7 +455,7 @@ def _measure(z, views, x1, y1, x2, y2, good, start, count, py, px, pz, rays, cam
         for j in range(s, e):
             zz = pz[j]
             if not (np.isfinite(zz) and zz > 0):
-                p[j, 0] = p[j, 1] = p[j, 2] = np.nan
+                p[j - s, 0] = p[j - s, 1] = p[j - s, 2] = np.nan
             elif from_cam:
                 # open3d put the pixel at (row, col) instead of its own (y, x): its x is off by
                 # (x - col) z / fx, its y by (y - row) z / fy
@@ -461,19 +463,19 @@ def _measure(z, views, x1, y1, x2, y2, good, start, count, py, px, pz, rays, cam
                 xc = cam[k, 0] + (px[j] - col) * zc / fx
                 yc = cam[k, 1] + (py[j] - row) * zc / fy
                 for a in range(3):
-                    p[j, a] = (R[v, a, 0] * xc + R[v, a, 1] * yc) + R[v, a, 2] * zc
+                    p[j - s, a] = (R[v, a, 0] * xc + R[v, a, 1] * yc) + R[v, a, 2] * zc
                 k += 1
             else:
                 q = (v * h + py[j]) * w + px[j]
-                p[j, 0], p[j, 1], p[j, 2] = zz * rays[q, 0], zz * rays[q, 1], zz * rays[q, 2]
+                p[j - s, 0], p[j - s, 1], p[j - s, 2] = zz * rays[q, 0], zz * rays[q, 1], zz * rays[q, 2]
             col += 1
             if col == w:
                 row, col = row + 1, 0
-            p0, p1, p2 = p[j, 0], p[j, 1], p[j, 2]
+            p0, p1, p2 = p[j - s, 0], p[j - s, 1], p[j - s, 2]
             if not np.isfinite(p0):
                 continue
             rr = np.sqrt((p0 * p0 + p1 * p1) + p2 * p2)
-            r[j] = rr
+            r[j - s] = rr
             n_a += 1
             s_a += rr
             if cx0 <= px[j] < cx1 and cy0 <= py[j] < cy1:
@@ -488,11 +490,11 @@ def _measure(z, views, x1, y1, x2, y2, good, start, count, py, px, pz, rays, cam
         s_z = 0.0
         lo0 = lo1 = lo2 = np.float32(np.inf)
         for j in range(s, e):
-            p0 = p[j, 0]
-            gated = np.isfinite(p0) and abs(r[j] - seed) < tol
+            p0 = p[j - s, 0]
+            gated = np.isfinite(p0) and abs(r[j - s] - seed) < tol
             keep[j] = gated
             if gated:
-                p1, p2 = p[j, 1], p[j, 2]
+                p1, p2 = p[j - s, 1], p[j - s, 2]
                 n_g += 1
                 s_z += p2
                 lo0 = min(lo0, p0)
@@ -513,10 +515,10 @@ def _measure(z, views, x1, y1, x2, y2, good, start, count, py, px, pz, rays, cam
         top = nbins - 1
         for j in range(s, e):
             if keep[j]:
-                b0 = min(np.int64((np.float64(p[j, 0]) - l0) / gh), top)
-                b1 = min(np.int64((np.float64(p[j, 1]) - l1) / gh), top)
-                b2 = min(np.int64((np.float64(p[j, 2]) - l2) / gv), top)
-                bins[j, 0], bins[j, 1], bins[j, 2] = b0, b1, b2
+                b0 = min(np.int64((np.float64(p[j - s, 0]) - l0) / gh), top)
+                b1 = min(np.int64((np.float64(p[j - s, 1]) - l1) / gh), top)
+                b2 = min(np.int64((np.float64(p[j - s, 2]) - l2) / gv), top)
+                bins[j - s, 0], bins[j - s, 1], bins[j - s, 2] = b0, b1, b2
                 cnt0[b0] += 1
                 cnt1[b1] += 1
                 cnt2[b2] += 1
@@ -530,12 +532,12 @@ def _measure(z, views, x1, y1, x2, y2, good, start, count, py, px, pz, rays, cam
         for j in range(s, e):
             if not keep[j]:
                 continue
-            b0, b1, b2 = bins[j, 0], bins[j, 1], bins[j, 2]
+            b0, b1, b2 = bins[j - s, 0], bins[j - s, 1], bins[j - s, 2]
             if not (a0 < b0 < z0 and a1 < b1 < z1 and a2 < b2 < z2):
                 keep[j] = False
                 continue
             kept += 1
-            q0, q1, q2 = p[j, 0], p[j, 1], p[j, 2]
+            q0, q1, q2 = p[j - s, 0], p[j - s, 1], p[j - s, 2]
             mn0, mx0 = min(mn0, q0), max(mx0, q0)
             mn1, mx1 = min(mn1, q1), max(mx1, q1)
             mn2, mx2 = min(mn2, q2), max(mx2, q2)
