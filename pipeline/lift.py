@@ -793,19 +793,25 @@ def _associate(lo: np.ndarray, hi: np.ndarray, cls: np.ndarray, view: np.ndarray
     3-D overlap, never putting two boxes of one view in a group."""
     cls_code = np.unique(np.asarray(cls), return_inverse=True)[1].astype(np.int64).reshape(-1)
     view_code = np.unique(np.asarray(view), return_inverse=True)[1].astype(np.int64).reshape(-1)
-    return _associate_kernel(np.ascontiguousarray(lo, np.float64), np.ascontiguousarray(hi, np.float64),
-                             cls_code, view_code, margin, min_overlap)
+    pi, pj, ov = _overlap_pairs(np.ascontiguousarray(lo, np.float64), np.ascontiguousarray(hi, np.float64),
+                                cls_code, view_code, margin, min_overlap)
+    order = np.argsort(-ov, kind="stable")  # decreasing overlap; ties in pair order
+    roots = _merge_groups(pi[order], pj[order], view_code)
+    return np.unique(roots, return_inverse=True)[1]
 
 
 @_njit
-def _associate_kernel(lo, hi, cls, view, margin, min_overlap):
+def _overlap_pairs(lo, hi, cls, view, margin, min_overlap):
+    """Same-class pairs i < j of different views (row-major) whose margin-grown boxes overlap by
+    at least ``min_overlap`` of the smaller one, with that overlap."""
     n = len(lo)
     a, b = lo - margin, hi + margin
     vol = np.empty(n)
     for k in range(n):
         vol[k] = ((b[k, 0] - a[k, 0]) * (b[k, 1] - a[k, 1])) * (b[k, 2] - a[k, 2])
-    # candidate pairs i < j (row-major), overlap = intersection / smaller volume
-    pi, pj, pov = [], [], []
+    m = n * (n - 1) // 2
+    pi, pj, pov = np.empty(m, np.int64), np.empty(m, np.int64), np.empty(m)
+    c = 0
     for i in range(n):
         for j in range(i + 1, n):
             if cls[i] != cls[j] or view[i] == view[j]:
@@ -815,31 +821,44 @@ def _associate_kernel(lo, hi, cls, view, margin, min_overlap):
                 inter *= max(min(b[i, d], b[j, d]) - max(a[i, d], a[j, d]), 0.0)
             ov = inter / min(vol[i], vol[j])
             if ov >= min_overlap:
-                pi.append(i)
-                pj.append(j)
-                pov.append(-ov)
+                pi[c], pj[c], pov[c] = i, j, ov
+                c += 1
+    return pi[:c], pj[:c], pov[:c]
+
+
+@_njit
+def _merge_groups(pi, pj, view):
+    """Union of the pairs in the given order, skipping a merge that would put two boxes of one view
+    in a group; the group root (smallest member) of every box."""
+    n = len(view)
     parent = np.arange(n)
     members = np.zeros((n, view.max() + 1 if n else 1), np.bool_)  # views in each group (at its root)
     for k in range(n):
         members[k, view[k]] = True
-    for k in np.argsort(np.array(pov), kind="mergesort"):  # decreasing overlap, stable
+    for k in range(len(pi)):
         ra, rb = pi[k], pj[k]
         while parent[ra] != ra:
             ra = parent[ra]
         while parent[rb] != rb:
             rb = parent[rb]
-        if ra == rb or np.any(members[ra] & members[rb]):
+        if ra == rb:
+            continue
+        clash = False
+        for u in range(members.shape[1]):
+            clash |= members[ra, u] & members[rb, u]
+        if clash:
             continue
         ra, rb = min(ra, rb), max(ra, rb)
         parent[rb] = ra
-        members[ra] |= members[rb]
+        for u in range(members.shape[1]):
+            members[ra, u] |= members[rb, u]
     roots = np.empty(n, np.int64)
     for k in range(n):
         r = k
         while parent[r] != r:
             r = parent[r]
         roots[k] = r
-    return np.searchsorted(np.unique(roots), roots)
+    return roots
 
 
 def fuse_viewpoint(obj: pd.DataFrame, camera_height: float = 1.5, floor_classes=(),
