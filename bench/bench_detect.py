@@ -113,7 +113,7 @@ def bench_speed(train_h5, cls_map, vocab, threads: int):
     renders = read_views(train_h5[0], vp)["rgb"]
     real = load_real_views(REAL, range(6)) if REAL.is_dir() else None
     samples = samples_from_renders(train_h5[:1], cls_map, min_pixels=20, max_views=200, seed=0, keep_empty=False)
-    print(f"\n== speed ({threads} threads, {len(vocab)} classes, random init; {load()}) ==")
+    print(f"\n== speed ({threads} torch thread{'s' if threads > 1 else ''}, {len(vocab)} classes, random init; {load()}) ==")
     print(f"{'arch @ model input height':<40} {'160x120 views/s wall (cpu)':>27} {'640x480 views/s':>16} "
           f"{'train it/s wall (cpu), bs 4':>28} {'images/s':>9} {'D':>5}")
     tiny_views_s = float("nan")
@@ -235,10 +235,11 @@ def main():
             bench_quality(h5s, vocab, cls_map, args)
         if speed:
             print("\n== PrecomputeBoxes estimate (detector inference only, tiny arch, batch 36) ==")
-            for name, views in (("default world (324 viewpoints)", 11664),
-                                ("4 train + 2 unseen + 1 test houses (~7 x 31 viewpoints)", 7 * 31 * 36)):
+            # the default world: 10 houses, 324 viewpoints; a smaller one at its 32.4 viewpoints a house
+            for name, views in (("default world (10 houses, 324 viewpoints)", 11664),
+                                ("4 train + 2 unseen + 1 test houses (~227 viewpoints)", round(7 * 32.4 * 36))):
                 for th, vs in speed.items():
-                    print(f"  {name}: {views} views / {vs:.1f} views/s ({th} thread) = {views / vs / 60:.1f} min on "
+                    print(f"  {name}: {views} views / {vs:.1f} views/s ({th} torch thread{'s' if th > 1 else ''}) = {views / vs / 60:.1f} min on "
                           f"one worker, {views / vs / 120:.1f} min with --workers 2 (two scans at once)")
 
 
