@@ -46,7 +46,7 @@ from pipeline.world.vocab import CLASSES
 REPO = Path(__file__).resolve().parents[1]
 DATA = REPO.parent / "shared" / "data"
 REAL = DATA / "views" / "17DRP5sb8fy_10c252c90fa24ef3b698c6f54d984c5c"
-DEFAULT_THRESHOLD = 0.05  # overwritten from PrecomputeBoxes below when tasks import
+DEFAULT_THRESHOLD = 0.3  # PrecomputeBoxes.score_threshold, read from the config when tasks import
 
 # (arch, model input height): the embedded default, and torchvision's mobilenet at the
 # renders' native 120 px (its previous default).
