@@ -70,10 +70,12 @@ floor. This is the only completion: the unseen depth of objects seen face-on (a 
 whose top is above the camera) is not invented, and ``size_measured`` keeps the fused size
 without it so both can be reported.
 
-**Speed.** The rules run as numba kernels over each box's own pixels (about 15x the vectorised
-numpy version they replaced, with bit-identical results; ``tests/lift_reference.py`` keeps that
-version as the tests' oracle, ``bench/bench_lift.py`` times both). The compiled code is cached
-next to this file: the first process after a change of this file compiles for ~10-20 s.
+**Speed.** The rules run as numba kernels over each box's own pixels, about 8x the vectorised
+numpy version they replaced, with the same results (bit-identical with the numpy backend; the
+open3d one back-projects a differently packed image, equal to float32 rounding).
+``tests/lift_reference.py`` keeps that version as the tests' oracle and ``bench/bench_lift.py``
+times both. The compiled code is cached next to this file; the first process after a change of
+this file compiles it (~20 s on the shared 2-core machine; 0.5 s from the cache).
 """
 from __future__ import annotations
 
@@ -447,9 +449,9 @@ def _measure(z, views, x1, y1, x2, y2, good, start, count, py, px, pz, rays, cam
         bw, bh = x2[i] - bx1, y2[i] - by1
         mx, my = np.int64(bw * (1 - central) / 2), np.int64(bh * (1 - central) / 2)
         cx0, cx1, cy0, cy1 = bx1 + mx, bx1 + bw - mx, by1 + my, by1 + bh - my
+        # back-projection, and the seed range for rule 2: the mean range of the box's central window
         n_a = n_c = 0
         s_a = s_c = 0.0
-        # 2. depth gate around the seed range (mean range of the central window, else of all points)
         v = views[i]
         row, col = s // w, s % w  # pixel j's place in the (rows, w) image given to open3d
         for j in range(s, e):
@@ -484,6 +486,7 @@ def _measure(z, views, x1, y1, x2, y2, good, start, count, py, px, pz, rays, cam
         if n_a == 0:  # no depth at all (not just none left after the flood) is "no_depth"
             status[i] = 2 if _any_depth(z, views[i], y1[i], y2[i], x1[i], x2[i]) else 1
             continue
+        # 2. depth gate around the seed range (of all points where the central window has none)
         seed = s_c / n_c if n_c > 0 else s_a / n_a
         tol = min(max(tol_scale * max(bw, bh) * seed / fy, tol_min), tol_max)
         n_g = 0
