@@ -255,8 +255,7 @@ def evaluate(model: Speaker, ds: SpeakerDataset, cfg: TrainConfig) -> dict[str, 
     """Teacher-forced loss (LM, TAL) and greedy-decoding BLEU-4 / CIDEr-D on one val set."""
     with eval_mode(model):
         # Capped val sets take evenly spaced items, not the first N: R2R files are grouped by
-        # house, so a prefix covers a few houses only (R2R val_seen's first 120 paths gave a
-        # loss 30 % above the whole split's).
+        # house, so a prefix covers a few houses only.
         inst = _spread(len(ds), cfg.val_max_instructions)
         lm_sum = tal_sum = 0.0
         tokens = 0
