@@ -158,3 +158,24 @@ def r4r_summary(paths_df: pd.DataFrame, instructions_df: pd.DataFrame) -> dict:
         "avg_path_length_steps": float(paths_df["path"].map(len).mean()) if len(paths_df) else float("nan"),
         "avg_shortest_path_length_steps": float(paths_df["shortest_path"].map(len).mean()) if len(paths_df) else float("nan"),
     }
+
+
+def sample_paths(paths_df: pd.DataFrame, instructions_df: pd.DataFrame, max_paths: int,
+                 seed: int = 0) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """At most ``max_paths`` R4R paths (``0`` = all), chosen uniformly without replacement
+    with ``seed``, kept in their original order with all their instructions.
+
+    Why: on small worlds every pair of nearby paths joins, so R4R has 10-50x the paths of
+    its R2R split and scoring it (METEOR: ~9 references per path) would dominate a CPU run.
+    The published R4R numbers use every path; a sample is a labelled, reproducible estimate
+    (the ``counts.json`` of DeriveR4R keeps the full counts next to the sampled ones).
+    """
+    if max_paths < 0:
+        raise ValueError(f"max_paths must be >= 0 (0 = all), got {max_paths}")
+    if max_paths == 0 or len(paths_df) <= max_paths:
+        return paths_df, instructions_df
+    rng = np.random.default_rng(seed)
+    keep = np.sort(rng.choice(len(paths_df), size=max_paths, replace=False))
+    p = paths_df.iloc[keep].reset_index(drop=True)
+    i = instructions_df[instructions_df["path_id"].isin(set(p["path_id"].tolist()))].reset_index(drop=True)
+    return p, i

@@ -58,6 +58,10 @@ class DeriveR4R(Stage):
     splits = luigi.ListParameter(default=["val_seen", "val_unseen"],
                                  description="R2R splits to derive R4R from (train is large: 233k instructions)")
     distance_threshold = luigi.FloatParameter(default=3.0, description="max shortest-path metres from A's end to B's start")
+    max_paths = luigi.IntParameter(
+        default=600, description="R4R paths kept per split, a seeded uniform sample (0 = all, as published R4R "
+                                 "numbers; the real-data profile uses 0)")
+    seed = luigi.IntParameter(default=0, description="seed of the max_paths sample")
 
     def requires(self):
         return {"import": ImportDataset()}
@@ -70,10 +74,13 @@ class DeriveR4R(Stage):
         P, I, counts = [], [], {}
         for n, split in enumerate(self.splits):
             p, i = r4r.derive_r4r(paths, ins, g, split, distance_threshold=self.distance_threshold)
+            full = r4r.r4r_summary(p, i)
+            p, i = r4r.sample_paths(p, i, self.max_paths, seed=self.seed + n)
             p, i = p.assign(split=f"r4r_{split}"), i.assign(split=f"r4r_{split}")
             P.append(p)
             I.append(i)
-            counts[f"r4r_{split}"] = r4r.r4r_summary(p, i)
+            counts[f"r4r_{split}"] = {**r4r.r4r_summary(p, i), "max_paths": int(self.max_paths),
+                                      "all_paths": full["total_paths"], "all_instructions": full["total_instructions"]}
             self.progress(n + 1, len(self.splits), "splits")
         out.write_parquet("paths.parquet", pd.concat(P, ignore_index=True), schema=r4r.ARROW_SCHEMAS.get("paths"))
         out.write_parquet("instructions.parquet", pd.concat(I, ignore_index=True),

@@ -214,3 +214,20 @@ def test_other_splits_close_to_published(split, paths, instructions):
     assert abs(len(P) - paths) / paths < 0.002
     assert abs(len(I) - instructions) / instructions < 0.002
     assert I.groupby("path_id").size().sum() == len(I)
+
+
+def test_sample_paths_is_seeded_ordered_and_keeps_all_instructions(r4r_val_seen):
+    from pipeline.r4r import sample_paths
+
+    P, I = r4r_val_seen
+    p1, i1 = sample_paths(P, I, 40, seed=3)
+    p2, i2 = sample_paths(P, I, 40, seed=3)
+    assert len(p1) == 40 and p1.equals(p2) and i1.equals(i2)
+    assert p1["path_id"].is_monotonic_increasing  # original order kept
+    assert set(i1["path_id"]) == set(p1["path_id"])
+    assert len(i1) == int(I["path_id"].isin(set(p1["path_id"])).sum())  # every instruction of a kept path
+    assert not sample_paths(P, I, 40, seed=4)[0]["path_id"].equals(p1["path_id"])
+    full_p, full_i = sample_paths(P, I, 0)
+    assert full_p is P and full_i is I
+    with pytest.raises(ValueError, match="max_paths"):
+        sample_paths(P, I, -1)

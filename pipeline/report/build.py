@@ -649,6 +649,16 @@ def _inputs_overview(doc: Document, inputs: ReportInputs):
     doc.table(Table(["Input", "Status", "Source, or why missing"], rows, caption="Inputs of this report"))
 
 
+def _r4r_sample_note(inputs: ReportInputs) -> str:
+    """" (sampled: ...)" when DeriveR4R kept a sample of the paths (its ``max_paths``), else ""."""
+    counts = _load(inputs, "r4r_counts").value
+    if not isinstance(counts, Mapping):
+        return ""
+    parts = [f"{k}: {v['total_paths']} of {v['all_paths']} paths" for k, v in sorted(counts.items())
+             if isinstance(v, Mapping) and v.get("all_paths") is not None and v.get("total_paths", 0) < v["all_paths"]]
+    return f" (a seeded uniform sample of the R4R paths, DeriveR4R max_paths; {'; '.join(parts)})" if parts else ""
+
+
 def _r4r_from_scores(inputs: ReportInputs) -> tuple[_Input, tuple[str, ...]]:
     """R4R rows: ``r4r_scores`` with the ``splits`` names, else ``scores`` rows of splits "r4r_<split>"."""
     r4r = _load(inputs, "r4r_scores")
@@ -679,8 +689,8 @@ def build_document(inputs: ReportInputs) -> Document:
     _section_scores(doc, inputs, 1, _load(inputs, "scores"), inputs.splits,
                     f"Table 1 layout: {inputs.dataset} {s1} / {s2}", [s1, s2])
     r4r, splits = _r4r_from_scores(inputs)
-    _section_scores(doc, inputs, 2, r4r, splits, f"Table 2 layout: R4R from {inputs.dataset} {s1} / {s2}",
-                    [f"R4R {s1}", f"R4R {s2}"])
+    _section_scores(doc, inputs, 2, r4r, splits, f"Table 2 layout: R4R from {inputs.dataset} {s1} / {s2}"
+                    + _r4r_sample_note(inputs), [f"R4R {s1}", f"R4R {s2}"])
     _section_ablation(doc, inputs)
     _section_referral(doc, inputs)
     counter = [0]
