@@ -66,9 +66,17 @@ table) apart.
 lower part of furniture is often hidden behind what stands in front of it (the steps below,
 a table). Classes that stand on the floor in the training houses (:func:`floor_standing_classes`,
 a statistic of ground truth *of the train split only*) get their box extended down to the
-floor. This is the only completion: the unseen depth of objects seen face-on (a wardrobe
-whose top is above the camera) is not invented, and ``size_measured`` keeps the fused size
-without it so both can be reported.
+floor.
+
+**Amodal depth** (optional, ``depth_prior``). Depth only shows the surface facing the camera:
+a picture or a window is coplanar with its wall, a wardrobe seen face-on shows its doors, so
+the extent along the viewing direction is ~0 and the volume with it. Measured on val_unseen
+with detector boxes, that thin axis was the whole size error: face extents within 1-5 %,
+thickness at 0.21-0.72x of the truth (closet, picture, window, refrigerator). Where the
+fused box's thinner horizontal extent is below its class's median thickness in the *train*
+houses (:func:`class_depth_prior`), it is extended to that thickness on the far side (the
+hidden back), the way 3-D detectors use class size priors. ``size_measured`` keeps the fused
+size without either completion so both can be reported.
 
 **Speed.** The rules run as numba kernels over each box's own pixels, about 8x the vectorised
 numpy version they replaced, with the same results (bit-identical with the numpy backend; the
@@ -99,7 +107,8 @@ _GAP_BINS = 256    # histogram bins per box and axis for the gap test
 OUT_COLUMNS = ["cx", "cy", "pos_x", "pos_y", "pos_z", "distance", "size", "extent_x", "extent_y", "extent_z",
                "n_points", "valid", "reason", "truncated", "whole_box"]
 # added by fuse_viewpoint (see there)
-FUSED_COLUMNS = ["size_view", "distance_view", "size_measured", "distance_measured", "object_group", "amodal_floor"]
+FUSED_COLUMNS = ["size_view", "distance_view", "size_measured", "distance_measured", "object_group", "amodal_floor",
+                 "amodal_depth"]
 _POS, _EXT = ["pos_x", "pos_y", "pos_z"], ["extent_x", "extent_y", "extent_z"]
 
 
@@ -790,6 +799,34 @@ def floor_standing_classes(gt_objects: pd.DataFrame, viewpoints: pd.DataFrame, s
     return sorted(frac[frac >= min_fraction].index)
 
 
+def class_depth_prior(gt_objects: pd.DataFrame, scans=None) -> dict[str, float]:
+    """Class name -> median horizontal thickness (the smaller of the two horizontal extents, m) of
+    its ground-truth boxes in ``scans`` (pass the *training* scans: a learned prior, like
+    :func:`floor_standing_classes`)."""
+    g = gt_objects if scans is None else gt_objects[gt_objects["scan"].isin(set(scans))]
+    if g.empty:
+        return {}
+    thick = np.minimum(g["ex"].to_numpy(float), g["ey"].to_numpy(float))
+    med = pd.Series(thick, index=g["class_name"].to_numpy()).groupby(level=0).median()
+    return {str(k): float(v) for k, v in med.items()}
+
+
+def _complete_depth(g_lo: np.ndarray, g_hi: np.ndarray, prior: np.ndarray) -> np.ndarray:
+    """Amodal depth completion of fused object boxes (in place): where the thinner horizontal
+    extent is below the class prior ``prior`` (NaN = none), extend that axis to the prior on the
+    side away from the camera (the hidden back). Returns which groups were extended."""
+    ext = g_hi[:, :2] - g_lo[:, :2]
+    axis = np.argmin(ext, 1)
+    short = ext[np.arange(len(ext)), axis] < prior  # False where prior is NaN
+    for a in (0, 1):
+        k = short & (axis == a)
+        lo_k, hi_k, p_k = g_lo[k, a], g_hi[k, a], prior[k]
+        far_pos = (lo_k + hi_k) >= 0  # centre on the + side of the camera: the hidden back is further +
+        g_hi[k, a] = np.where(far_pos, lo_k + p_k, hi_k)
+        g_lo[k, a] = np.where(far_pos, lo_k, hi_k - p_k)
+    return short
+
+
 def _associate(lo: np.ndarray, hi: np.ndarray, cls: np.ndarray, view: np.ndarray, margin: float,
                min_overlap: float) -> np.ndarray:
     """Group labels (0..G-1): greedy merging of same-class boxes of different views by decreasing
@@ -865,7 +902,8 @@ def _merge_groups(pi, pj, view):
 
 
 def fuse_viewpoint(obj: pd.DataFrame, camera_height: float = 1.5, floor_classes=(),
-                   margin: float = FUSE_MARGIN, min_overlap: float = FUSE_OVERLAP) -> pd.DataFrame:
+                   margin: float = FUSE_MARGIN, min_overlap: float = FUSE_OVERLAP,
+                   depth_prior: dict | None = None) -> pd.DataFrame:
     """Fuse the detections of one viewpoint that are the same physical object seen in
     neighbouring views, with optional amodal floor completion (see the module doc).
 
@@ -873,7 +911,9 @@ def fuse_viewpoint(obj: pd.DataFrame, camera_height: float = 1.5, floor_classes=
     ``floor_classes``). Every valid member of a group gets the union box: ``pos_*``, ``extent_*``,
     ``distance``, ``size`` are replaced by the fused (and completed) values; ``size_view`` /
     ``distance_view`` keep the single-view values, ``size_measured`` / ``distance_measured`` the
-    fused values without completion, ``amodal_floor`` marks boxes extended down to the floor, and
+    fused values without completion, ``amodal_floor`` marks boxes extended down to the floor,
+    ``amodal_depth`` boxes whose hidden depth was completed from ``depth_prior``
+    (:func:`class_depth_prior`; needs ``class_name``), and
     ``object_group`` numbers the fused objects within the viewpoint. Invalid rows are
     left alone (group -1).
     """
@@ -883,15 +923,16 @@ def fuse_viewpoint(obj: pd.DataFrame, camera_height: float = 1.5, floor_classes=
     pos = np.stack([obj[c].to_numpy(float) for c in _POS], 1)
     ext = np.stack([obj[c].to_numpy(float) for c in _EXT], 1)
     cols = {"size_view": size, "distance_view": dist, "size_measured": size.copy(), "distance_measured": dist.copy(),
-            "object_group": np.full(len(obj), -1, np.int64), "amodal_floor": np.zeros(len(obj), bool)}
+            "object_group": np.full(len(obj), -1, np.int64), "amodal_floor": np.zeros(len(obj), bool),
+            "amodal_depth": np.zeros(len(obj), bool)}
     v = np.flatnonzero(valid)
     size, dist = size.copy(), dist.copy()
     if len(v):
         lo, hi = pos[v] - ext[v] / 2, pos[v] + ext[v] / 2
         lo_c = lo.copy()
+        if (len(floor_classes) or depth_prior) and "class_name" not in obj:
+            raise ValueError("fuse_viewpoint: floor_classes / depth_prior need a class_name column")
         if len(floor_classes):
-            if "class_name" not in obj:
-                raise ValueError("fuse_viewpoint: floor_classes needs a class_name column")
             names = obj["class_name"].to_numpy(object)[v]
             floor_set = set(floor_classes)
             on_floor = np.fromiter((c in floor_set for c in names), bool, len(names))
@@ -910,6 +951,11 @@ def fuse_viewpoint(obj: pd.DataFrame, camera_height: float = 1.5, floor_classes=
             g_hi = np.full((group.max() + 1, 3), -np.inf)
             np.minimum.at(g_lo, group[use], low[use])
             np.maximum.at(g_hi, group[use], hi[use])
+            if name == "completed" and depth_prior:
+                gname = np.empty(len(g_lo), object)
+                gname[group] = obj["class_name"].to_numpy(object)[v]
+                prior = np.array([depth_prior.get(c, np.nan) for c in gname], float)
+                cols["amodal_depth"][v] = _complete_depth(g_lo, g_hi, prior)[group]
             fused[name] = ((g_lo + g_hi)[group] / 2, (g_hi - g_lo)[group])
         fc, fe = fused["completed"]
         pos[v], ext[v] = fc, fe

@@ -122,10 +122,15 @@ def stage_source(cls: type) -> str:
     mod = sys.modules[cls.__module__]
     src = Path(inspect.getfile(mod)).read_text()
     keep = []
+    skip = set(getattr(cls, "source_exclude", ()))
     for node in ast.parse(src).body:
         if isinstance(node, ast.ClassDef):
             other = getattr(mod, node.name, None)
             if isinstance(other, type) and issubclass(other, luigi.Task) and other not in cls.__mro__:
+                continue
+        if skip and isinstance(node, (ast.Assign, ast.AnnAssign)):
+            targets = node.targets if isinstance(node, ast.Assign) else [node.target]
+            if any(isinstance(t, ast.Name) and t.id in skip for t in targets):
                 continue
         keep.append(ast.get_source_segment(src, node) or "")
     _STAGE_SRC[cls] = "\n".join(keep)
@@ -202,6 +207,10 @@ class Stage(luigi.Task):
     stage: ClassVar[str] = ""
     code: ClassVar[tuple[ModuleType, ...]] = ()
     shard_key: ClassVar[str | None] = None  # name of the parameter that names a shard (sharded stages)
+    # Module-level tables left out of the stage's source fingerprint because a parameter picks
+    # one entry of them (e.g. the speaker VARIANTS): the stage puts the entry it uses in
+    # fingerprint_extra() instead, so adding a variant does not rerun the others.
+    source_exclude: ClassVar[tuple[str, ...]] = ()
 
     rerun = luigi.BoolParameter(default=False, significant=False, positional=False,
                                 description="force this stage (and so its downstream) to run again")
@@ -249,9 +258,16 @@ class Stage(luigi.Task):
                 "inputs": {k: t.fingerprint() for k, t in sorted(_flatten_requires(self.requires()).items())},
                 "external": external_signature(self.external_inputs()),
             }
+            extra = self.fingerprint_extra()
+            if extra:  # only when present: stages without extras keep their fingerprints
+                doc["extra"] = _jsonable(extra)
             fp = hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()
             self.__dict__["_fp"] = fp
         return fp
+
+    def fingerprint_extra(self) -> dict:
+        """What the stage reads from its ``source_exclude`` tables (part of the fingerprint)."""
+        return {}
 
     def external_inputs(self) -> list[Path]:
         """Files/directories outside the artifact tree that this stage reads (real datasets,

@@ -385,6 +385,7 @@ class LiftBoxesScan(Stage):
     min_points = luigi.IntParameter(default=20)
     backend = luigi.Parameter(default="open3d")
     fuse_views = luigi.BoolParameter(default=True)
+    amodal_depth = luigi.BoolParameter(default=True)
 
     def requires(self):
         from tasks.world import BuildWorld
@@ -405,6 +406,9 @@ class LiftBoxesScan(Stage):
         # amodal floor completion: classes standing on the floor in the TRAIN houses' ground truth
         gt_objects = pd.read_parquet(d["world"] / "ground_truth" / "objects.parquet")
         floor = lift.floor_standing_classes(gt_objects, vps, _train_scans_from_config()) if self.fuse_views else []
+        # amodal depth: class thickness of the TRAIN houses for faces seen head-on (see pipeline/lift.py)
+        depth_prior = (lift.class_depth_prior(gt_objects, _train_scans_from_config())
+                       if self.fuse_views and self.amodal_depth else None)
         frames = []
         groups = list(dets.groupby("viewpoint", sort=True))
         for n, (vp, dv) in enumerate(groups):
@@ -420,11 +424,13 @@ class LiftBoxesScan(Stage):
             for view in np.unique(views):  # ground-truth matching (measurement only), per view
                 sel = np.flatnonzero(views == view)
                 g = gv[gv.view == view]
-                match[sel] = lift.match_to_ground_truth(boxes[sel], list(dv["class_id"].to_numpy()[sel]), g,
-                                                        dict(zip(g.object_id, g.class_id)))
+                # by class *name*: a user detector's class ids need not be the world's ids
+                match[sel] = lift.match_to_ground_truth(boxes[sel], list(dv["class_name"].to_numpy()[sel]), g,
+                                                        dict(zip(g.object_id, g.class_name)))
             per_view = [pd.concat([dv.reset_index(drop=True), res], axis=1).assign(gt_object_id=match)]
             frame = pd.concat(per_view, ignore_index=True)
-            frames.append(lift.fuse_viewpoint(frame, float(height.get(vp, 1.5)), floor) if self.fuse_views else frame)
+            frames.append(lift.fuse_viewpoint(frame, float(height.get(vp, 1.5)), floor, depth_prior=depth_prior)
+                          if self.fuse_views else frame)
             self.progress(n + 1, len(groups), f"{self.scan} viewpoints")
         cols = ["scan", "viewpoint", "view", "det", "class_id", "class_name", "score", "roi_row"] + lift.OUT_COLUMNS + \
             ["gt_object_id"] + (lift.FUSED_COLUMNS if self.fuse_views else [])
@@ -443,6 +449,8 @@ class LiftBoxes(ShardedStage):
     backend = luigi.ChoiceParameter(choices=["open3d", "numpy"], default="open3d",
                                     description="back-projection: open3d point cloud or its numpy twin")
     fuse_views = luigi.BoolParameter(default=True, description="join the same object seen in neighbouring views")
+    amodal_depth = luigi.BoolParameter(default=True, description="complete the hidden depth of fused objects seen "
+                                                                  "face-on from a train-house class thickness prior")
 
     def upstream(self):
         from tasks.world import BuildWorld
@@ -453,7 +461,7 @@ class LiftBoxes(ShardedStage):
         from tasks.world import world_scans
 
         return [LiftBoxesScan(scan=s, min_points=self.min_points, backend=self.backend,
-                              fuse_views=self.fuse_views) for s in world_scans()]
+                              fuse_views=self.fuse_views, amodal_depth=self.amodal_depth) for s in world_scans()]
 
     def merge(self, out, shards):
         d = self.input_dirs()
@@ -468,4 +476,6 @@ class LiftBoxes(ShardedStage):
         q["boxes"] = len(obj)
         if self.fuse_views:
             q["floor_classes"] = lift.floor_standing_classes(gt, vps, _train_scans_from_config())
+            if self.amodal_depth:
+                q["depth_prior_m"] = lift.class_depth_prior(gt, _train_scans_from_config())
         out.write_json("quality.json", q)

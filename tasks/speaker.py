@@ -53,6 +53,10 @@ VARIANTS: dict[str, dict] = {
     "sas_no_structural": {"arch": "sas", "use_pm": True, "use_structural": False},
     "sas_no_semantic": {"arch": "sas", "use_pm": True, "use_semantic": False},
     "sas_no_room": {"arch": "sas", "use_pm": True, "use_room": False},
+    # objective ablations of SAS (the paper's table has no row without ULS)
+    "sas_no_uls": {"arch": "sas", "use_pm": True, "use_tal": True, "use_uls": False},
+    # the SAS encoder with the baselines' objective and data: isolates the architecture
+    "sas_lm_only": {"arch": "sas", "use_pm": False, "use_tal": False, "use_uls": False},
 }
 ABLATION = {"#1": "abl1_sf", "#2": "abl2_tf", "#3": "abl3_pm", "#4": "abl4_tal", "#5": "sas"}
 
@@ -167,6 +171,7 @@ class TrainSpeaker(Stage):
     """Train one speaker variant (teacher forcing by default; student forcing for ablation #1)."""
 
     stage = "train"
+    source_exclude = ("VARIANTS", "ABLATION")  # this variant's entry is in fingerprint_extra
     code = (model_config, model_data, model_speaker, model_losses, model_train, model_vocab, model_artifacts)
     variant = luigi.ChoiceParameter(choices=list(VARIANTS), default="sas")
     profile = luigi.ChoiceParameter(choices=["cpu", "paper"], default="cpu")
@@ -179,6 +184,9 @@ class TrainSpeaker(Stage):
 
     def overrides(self) -> dict:
         return VARIANTS[self.variant]
+
+    def fingerprint_extra(self) -> dict:
+        return {"variant_overrides": self.overrides()}
 
     def requires(self):
         return speaker_requires(with_pm=self.overrides().get("use_pm", False))
@@ -235,6 +243,7 @@ class Generate(Stage):
     """Decode one instruction per path of every evaluation split with a trained speaker."""
 
     stage = "generate"
+    source_exclude = ("VARIANTS", "ABLATION")  # the variant's overrides reach it via TrainSpeaker's fingerprint
     code = (model_decode, model_data, model_artifacts, model_speaker)
     variant = luigi.Parameter(default="sas", description="a TrainSpeaker variant, or 'arl_cnn' / 'arl_gru'")
     decoding = luigi.ChoiceParameter(choices=["greedy", "beam"], default="greedy")

@@ -162,3 +162,24 @@ def test_killed_stage_leaves_no_complete_artifact(toy):
     (toy / "KILL").unlink()
     luigi_run(toy, "ToyAll")
     assert (ds / "c" / "_stage.json").exists() and not list(ds.glob(".tmp-*"))
+
+
+def test_speaker_variant_table_is_fingerprinted_per_entry(monkeypatch):
+    """Adding a variant to VARIANTS must not retrain the others; editing one's entry must."""
+    from luigi.task_register import Register
+
+    from tasks import speaker
+    from tasks.base import stage_source
+
+    src = stage_source(speaker.TrainSpeaker)
+    assert "sas_lm_only" not in src and "VARIANTS[self.variant]" in src  # the table is out, its use is in
+
+    def fp(variant):
+        Register.clear_instance_cache()
+        return speaker.TrainSpeaker(variant=variant).fingerprint()
+
+    before = fp("sas"), fp("speaker_follower")
+    monkeypatch.setitem(speaker.VARIANTS, "sas", {**speaker.VARIANTS["sas"], "use_uls": False})
+    after = fp("sas"), fp("speaker_follower")
+    assert after[0] != before[0] and after[1] == before[1]
+    Register.clear_instance_cache()

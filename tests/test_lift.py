@@ -1,5 +1,6 @@
 """LiftBoxes on synthetic scenes with known answers."""
 import numpy as np
+import pandas as pd
 import pytest
 
 from pipeline import camera, lift
@@ -242,6 +243,9 @@ FLOAT_TOL = dict(rtol=1e-5, atol=1e-6)  # open3d: coordinates within float32 rou
 
 
 def _assert_same(new: "pd.DataFrame", old: "pd.DataFrame", exact: bool):
+    if "amodal_depth" in new and "amodal_depth" not in old:  # added after the oracle was frozen
+        assert not new["amodal_depth"].any()  # and off unless a depth_prior is given
+        new = new.drop(columns="amodal_depth")
     assert list(new.columns) == list(old.columns)
     assert new.dtypes.tolist() == old.dtypes.tolist()
     for c in old.columns:
@@ -367,3 +371,27 @@ def test_kernels_work_where_no_cache_can_be_written():
     depth, K, boxes = _render_box_scene()
     r = lift.lift_view(depth, boxes, K, 0.0, 0.0, backend="numpy").iloc[0]
     assert p.stdout.split() == [repr(float(r["size"])), str(int(r.n_points))]
+
+
+def test_depth_completion_adds_the_hidden_back_of_a_face_on_object():
+    # a wardrobe 2 m ahead (+y) seen face-on: only its front face has points, 1 cm "deep"
+    obj = pd.DataFrame({"view": [0, 1], "class_id": [4, 9], "class_name": ["closet", "lamp"], "valid": True,
+                        "pos_x": [0.0, -1.0], "pos_y": [2.005, -1.5], "pos_z": [-0.5, 0.0],
+                        "extent_x": [1.2, 0.4], "extent_y": [0.01, 0.4], "extent_z": [2.0, 0.5]})
+    obj = obj.assign(distance=np.linalg.norm(obj[["pos_x", "pos_y", "pos_z"]].to_numpy(), axis=1),
+                     size=obj.extent_x * obj.extent_y * obj.extent_z)
+    gt = pd.DataFrame({"scan": "a", "class_name": ["closet", "closet", "closet", "lamp"],
+                       "ex": [1.0, 0.6, 1.4, 0.3], "ey": [0.5, 1.2, 0.6, 0.3]})
+    prior = lift.class_depth_prior(gt, ["a"])
+    assert prior == {"closet": pytest.approx(0.6), "lamp": pytest.approx(0.3)}
+    assert lift.class_depth_prior(gt, ["b"]) == {}
+    done = lift.fuse_viewpoint(obj, depth_prior=prior)
+    assert done.amodal_depth.tolist() == [True, False]  # the lamp is thicker than its prior
+    assert done.extent_y[0] == pytest.approx(0.6) and done.extent_x[0] == pytest.approx(1.2)
+    assert done.pos_y[0] - done.extent_y[0] / 2 == pytest.approx(2.0)  # front face stays, back goes away
+    assert done.size_measured[0] == pytest.approx(obj["size"][0])
+    assert done["size"][0] == pytest.approx(1.2 * 0.6 * 2.0)
+    behind = lift.fuse_viewpoint(obj.assign(pos_y=[-2.005, -1.5]), depth_prior=prior)
+    assert behind.pos_y[0] + behind.extent_y[0] / 2 == pytest.approx(-2.0)  # camera on the other side
+    with pytest.raises(ValueError, match="class_name"):
+        lift.fuse_viewpoint(obj.drop(columns="class_name"), depth_prior=prior)
