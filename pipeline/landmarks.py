@@ -32,21 +32,34 @@ def _mentions(tokens: list[str], names: dict[tuple[str, ...], str]) -> list[str]
     return out
 
 
+def reference_mentions(references: pd.DataFrame, classes: list[str]) -> dict:
+    """path_id -> classes its human references name (what :func:`landmark_scores` recalls
+    against); compute once per split and pass as ``ref_named`` when scoring several models."""
+    names = {tuple(c.split()): c for c in classes}
+    out: dict = {}
+    for pid, t in zip(references.path_id, references.text):
+        out.setdefault(pid, set()).update(_mentions(r2r_tokenize(t), names))
+    return out
+
+
 def landmark_scores(texts: pd.DataFrame, paths: pd.DataFrame, visible: dict[tuple[str, str], set[str]],
-                    classes: list[str], references: pd.DataFrame | None = None) -> dict:
+                    classes: list[str], references: pd.DataFrame | None = None, ref_named: dict | None = None) -> dict:
     """texts: (path_id, text) one per path; paths: (path_id, scan, path); visible: (scan, vp) -> classes;
-    references: (path_id, text) human instructions (for recall)."""
+    references: (path_id, text) human instructions (for recall), or ``ref_named`` from
+    :func:`reference_mentions`."""
     names = {tuple(c.split()): c for c in classes}
     vis_path = {pid: set().union(*[visible.get((scan, v), set()) for v in path])
                 for pid, scan, path in zip(paths.path_id, paths.scan, paths.path)}
     n_ment = n_ok = 0
     rec_num = rec_den = 0
-    ref_named: dict = {}
-    if references is not None:
-        for pid, t in zip(references.path_id, references.text):
-            ref_named.setdefault(pid, set()).update(_mentions(r2r_tokenize(t), names))
+    if ref_named is None:
+        ref_named = reference_mentions(references, classes) if references is not None else {}
+    seen: dict = {}  # greedy speakers repeat texts: find the mentions of each once
     for pid, t in zip(texts.path_id, texts.text):
-        m = _mentions(r2r_tokenize(str(t)), names)
+        t = str(t)
+        m = seen.get(t)
+        if m is None:
+            m = seen[t] = _mentions(r2r_tokenize(t), names)
         vis = vis_path.get(pid, set())
         n_ment += len(m)
         n_ok += sum(x in vis for x in m)

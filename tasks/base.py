@@ -287,13 +287,27 @@ class Stage(luigi.Task):
         }
 
     # ------------------------------------------------------------ completeness
-    def _forced(self) -> bool:
+    def _forced(self, _seen: set | None = None) -> bool:
         """True while a --rerun asked for this stage or anything upstream has not happened yet."""
+        # Memoised: the DAG shares ancestors (ImportDataset is reached along hundreds of paths),
+        # so an unmemoised walk is exponential in its depth. A stage with no --rerun anywhere
+        # upstream can never become forced; a walk visits each stage once.
+        if self.__dict__.get("_never_forced"):
+            return False
+        seen = set() if _seen is None else _seen
+        if self.task_id in seen:
+            return False  # fully walked earlier in this call, found nothing
+        seen.add(self.task_id)
         if self.rerun:
             m = read_marker(self.stage_dir())
             if m is None or m.get("created", 0) < _PROCESS_START:
                 return True
-        return any(t._forced() for t in _flatten_requires(self.requires()).values())
+        reqs = list(_flatten_requires(self.requires()).values())
+        if any(t._forced(seen) for t in reqs):
+            return True
+        if not self.rerun and all(t.__dict__.get("_never_forced") for t in reqs):
+            self.__dict__["_never_forced"] = True
+        return False
 
     def complete(self) -> bool:
         # Recursive: a stage whose (transitive) input is stale is stale too, so asking `All`

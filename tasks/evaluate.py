@@ -90,8 +90,12 @@ class Score(Stage):
         model = nlp.load_nlp(self.spacy_model)
         human = json.loads((d["actions"] / "referral_summary.json").read_text())["human"]
         rows = [{"model": "human", "split": s, **v} for s, v in human.items() if s in set(gens.split)]
+        # each distinct text parsed once (greedy speakers repeat themselves; floors are constant)
+        texts = pd.Series(gens["text"].unique())
+        counts = referral.referral_counts(pd.DataFrame({"instr_id": texts.index.astype(str), "text": texts}), model)
+        counts = counts.assign(text=texts.to_numpy()).set_index("text")
         for (m, s), g in gens.groupby(["model", "split"]):
-            c = referral.referral_counts(g.assign(instr_id=g.path_id.astype(str))[["instr_id", "text"]], model)
+            c = counts.loc[g["text"].to_numpy()].reset_index(drop=True).assign(instr_id=g["path_id"].astype(str).to_numpy())
             rows.append({"model": m, "split": s, **referral.referral_summary(c)})
         out.write_parquet("referral.parquet", pd.DataFrame(rows))
         if "boxes" in d:
@@ -118,10 +122,12 @@ class Score(Stage):
         vis = landmarks.visible_classes(gt, names)
         paths = pd.concat([pd.read_parquet(d["import"] / "paths.parquet"),
                            pd.read_parquet(d["r4r"] / "paths.parquet")], ignore_index=True)
-        rows = []
+        rows, classes, named = [], sorted(names.values()), {}
         for (m, s), g in gens.groupby(["model", "split"]):
             p = paths[paths.split == s]
-            res = landmarks.landmark_scores(g, p, vis, sorted(names.values()), refs[refs.split == s])
+            if s not in named:  # the references' mentions are the same for every model
+                named[s] = landmarks.reference_mentions(refs[refs.split == s], classes)
+            res = landmarks.landmark_scores(g, p, vis, classes, ref_named=named[s])
             for k in ("landmark_precision", "landmark_recall", "mentions_per_instruction"):
                 rows.append({"model": m, "split": s, "metric": k, "value": res[k], "n": res["n"],
                              "note": "objects visible along the path: ground-truth instance buffers (embedded world)"})

@@ -287,3 +287,27 @@ def test_real_split_tables_and_self_reference(val_unseen):
     ids = list(refs)
     shifted = {pid: refs[ids[(i + 1) % len(ids)]][0] for i, pid in enumerate(ids)}
     assert score_corpus(shifted, refs, metrics=["BLEU-4"])["BLEU-4"].value < 0.2
+
+
+def test_fast_rouge_equals_pycocoevalcap_on_real_r2r(val_unseen):
+    """pipeline.scoring.rouge: pycocoevalcap's ROUGE-L, value for value, on 783 real paths."""
+    from pycocoevalcap.rouge.rouge import Rouge
+
+    from pipeline.nlp import r2r_tokenize
+    from pipeline.scoring.rouge import rouge_l
+
+    tok = lambda t: " ".join(r2r_tokenize(t))  # noqa: E731
+    gts = {p["path_id"]: [tok(t) for t in p["instructions"][1:]] for p in val_unseen}
+    # hypotheses: another path's instruction (partial overlaps), and a few edge cases
+    ids = list(gts)
+    res = {pid: [tok(val_unseen[(i + 7) % len(ids)]["instructions"][0])] for i, pid in enumerate(ids)}
+    res[ids[0]] = [""]                       # empty hypothesis: one empty token in pycocoevalcap
+    res[ids[1]] = ["zzz qqq"]                # nothing in common: 0
+    res[ids[2]] = [gts[ids[2]][0]]           # a reference itself: 1
+    mean, per = rouge_l(gts, res)
+    ref_mean, ref_per = Rouge().compute_score(gts, res)
+    assert per.tolist() == ref_per.tolist()  # bit-identical
+    assert mean == ref_mean
+    assert per[1] == 0.0 and per[2] == pytest.approx(1.0)
+    with pytest.raises(ValueError, match="same ids"):
+        rouge_l(gts, {ids[0]: res[ids[0]]})

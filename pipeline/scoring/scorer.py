@@ -159,12 +159,19 @@ class Scorer:
     ``spice_cache_dir``: SPICE parse cache (default: user cache folder); ``spice_cache=False``
     disables it. ``resources_dir``: a pycocoevalcap package folder to take the jars from
     (default: the installed one; only read). ``allow_missing``: see the module docstring.
+    ``rouge``: 'fast' (pycocoevalcap's ROUGE-L with a compiled LCS, equal values; default) or
+    'pycocoevalcap' (its own pure-Python ``Rouge``).
     """
 
     def __init__(self, metrics: Iterable[str] = METRICS, *, tokenizer: str = "r2r",
                  corenlp_dir=None, spice_cache: bool = True, spice_cache_dir=None,
                  meteor_memory: str = "2G", spice_memory: str = "8G",
-                 resources_dir=None, allow_missing: bool = False):
+                 resources_dir=None, allow_missing: bool = False, rouge: str = "fast"):
+        if tokenizer not in TOKENIZERS:
+            raise ValueError(f"tokenizer must be one of {TOKENIZERS}, got {tokenizer!r}")
+        if rouge not in ("fast", "pycocoevalcap"):
+            raise ValueError(f"rouge must be 'fast' (exact, compiled LCS) or 'pycocoevalcap', got {rouge!r}")
+        self.rouge = rouge
         if tokenizer not in TOKENIZERS:
             raise ValueError(f"tokenizer must be one of {TOKENIZERS}, got {tokenizer!r}")
         self.metrics = _expand_metrics(metrics)
@@ -258,19 +265,38 @@ class Scorer:
             seconds[name] = time.perf_counter() - t0
             return result
 
+        # METEOR runs in its Java process: start it first and compute the Python metrics while
+        # it works (two cores busy instead of one; the thread only waits on the pipe).
+        meteor: dict = {}
+        worker = None
+        if "METEOR" in self.metrics:
+            def run_meteor():
+                try:
+                    meteor["value"] = timed("METEOR", lambda: self._meteor.corpus_score(tok_h, tok_r))
+                except BaseException as exc:  # re-raised in the calling thread
+                    meteor["error"] = exc
+            worker = threading.Thread(target=run_meteor, name="meteor", daemon=True)
+            worker.start()
         if any(m in self.metrics for m in BLEU):
             from pycocoevalcap.bleu.bleu import Bleu
             bleu, _ = timed("BLEU", lambda: Bleu(4).compute_score(gts, res, verbose=0))
             for name, v in zip(BLEU, bleu):
                 values[name] = (float(v), "")
         if "ROUGE-L" in self.metrics:
-            from pycocoevalcap.rouge.rouge import Rouge
-            values["ROUGE-L"] = (float(timed("ROUGE-L", lambda: Rouge().compute_score(gts, res))[0]), "")
+            if self.rouge == "fast":  # pycocoevalcap's arithmetic, compiled LCS (pipeline/scoring/rouge.py)
+                from .rouge import rouge_l as rouge_fn
+            else:
+                from pycocoevalcap.rouge.rouge import Rouge
+                rouge_fn = Rouge().compute_score
+            values["ROUGE-L"] = (float(timed("ROUGE-L", lambda: rouge_fn(gts, res))[0]), "")
         if "CIDEr" in self.metrics:
             from pycocoevalcap.cider.cider import Cider
             values["CIDEr"] = (float(timed("CIDEr", lambda: Cider().compute_score(gts, res))[0]), "")
-        if "METEOR" in self.metrics:
-            values["METEOR"] = (timed("METEOR", lambda: self._meteor.corpus_score(tok_h, tok_r)), "")
+        if worker is not None:
+            worker.join()
+            if "error" in meteor:
+                raise meteor["error"]
+            values["METEOR"] = (meteor["value"], "")
         if "SPICE" in self.metrics:
             found, missing = locate_corenlp(self._spice_dirs)
             if missing:
