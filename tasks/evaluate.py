@@ -16,6 +16,7 @@ import numpy as np
 import pandas as pd
 
 from pipeline import augment, landmarks, nlp, referral, scoring
+from pipeline.scoring import diversity
 from pipeline.scoring import tables as score_tables
 from tasks.base import Stage, dataset
 from tasks.speaker import VARIANTS, Generate, SpeakerData, TrainSpeaker, speaker_requires
@@ -46,7 +47,7 @@ def score_generations(gens: pd.DataFrame, refs: pd.DataFrame, scorer, progress=N
 
 class Score(Stage):
     stage = "score"
-    code = (scoring, referral, landmarks)
+    code = (scoring, referral, landmarks)  # (pipeline.scoring is a package: diversity.py included)
     models = luigi.ListParameter(default=DEFAULT_MODELS, description="Generate variants to score")
     # default spelled here, not at module level: module-level code is part of every sibling stage's fingerprint
     floors = luigi.ListParameter(default=["floor_constant", "floor_retrieval"],
@@ -98,6 +99,7 @@ class Score(Stage):
             c = counts.loc[g["text"].to_numpy()].reset_index(drop=True).assign(instr_id=g["path_id"].astype(str).to_numpy())
             rows.append({"model": m, "split": s, **referral.referral_summary(c)})
         out.write_parquet("referral.parquet", pd.DataFrame(rows))
+        scores = pd.concat([scores, self._diversity(gens, refs)], ignore_index=True)
         if "boxes" in d:
             scores = pd.concat([scores, self._landmarks(d, gens, refs)], ignore_index=True)
         out.write_parquet("scores.parquet", scores)
@@ -112,6 +114,23 @@ class Score(Stage):
         if unknown:
             raise ValueError(f"[Score] floors: {unknown} not in {p} (models there: {sorted(g.model.unique())})")
         return g[g.model.isin(list(self.floors))]
+
+    @staticmethod
+    def _diversity(gens, refs) -> pd.DataFrame:
+        """Length / distinct-n rows per model and split, and for the humans (first reference per path)."""
+        rows = []
+        for (m, s), g in gens.groupby(["model", "split"]):
+            for k, v in diversity.diversity(g["text"]).items():
+                rows.append({"model": m, "split": s, "metric": k, "value": v, "n": len(g),
+                             "note": "R2R tokens, one generation per path"})
+        for s in sorted(gens["split"].unique()):
+            r = refs[refs["split"] == s]
+            first = r.assign(_k=r["instr_id"].astype(str).str.rsplit("_", n=1).str[-1].astype(int)) \
+                .sort_values(["path_id", "_k"]).drop_duplicates("path_id")
+            for k, v in diversity.diversity(first["text"]).items():
+                rows.append({"model": "human", "split": s, "metric": k, "value": v, "n": len(first),
+                             "note": "R2R tokens, the first human reference of every path"})
+        return pd.DataFrame(rows)
 
     def _landmarks(self, d, gens, refs) -> pd.DataFrame:
         from tasks.perception import _world_classes

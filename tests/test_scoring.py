@@ -311,3 +311,12 @@ def test_fast_rouge_equals_pycocoevalcap_on_real_r2r(val_unseen):
     assert per[1] == 0.0 and per[2] == pytest.approx(1.0)
     with pytest.raises(ValueError, match="same ids"):
         rouge_l(gts, {ids[0]: res[ids[0]]})
+
+
+def test_diversity_hand_counted():
+    from pipeline.scoring.diversity import diversity
+
+    d = diversity(["Turn left, turn left.", "Turn left, turn left.", "Stop."])
+    # tokens: [turn left turn left] x2, [stop] -> 9 tokens, 3 distinct words; bigrams: 3+3+0, distinct
+    # (turn left) (left turn) -> 2 of 6; texts: 2 distinct of 3
+    assert d == {"mean_length": 3.0, "distinct-1": 3 / 9, "distinct-2": 2 / 6, "unique_instructions": 2 / 3}

@@ -276,7 +276,8 @@ def _section_scores(doc: Document, inputs: ReportInputs, table: int, inp: _Input
         doc.missing(f"{title}: this run's rows", inp.reason)
     else:
         sc = scores_table(inp.value, inp.source)
-        sc = sc[sc["split"].isin(list(splits))]
+        # only the table's metrics: diversity rows also exist for the humans, who have no scores
+        sc = sc[sc["split"].isin(list(splits)) & sc["metric"].isin(list(metrics))]
         if sc.empty:
             present = sorted(scores_table(inp.value, inp.source)["split"].unique())
             doc.missing(f"{title}: this run's rows", f"{inp.source} has no rows for splits {list(splits)} "
@@ -402,6 +403,33 @@ def _section_referral(doc: Document, inputs: ReportInputs):
                                                       for s in ("total", "per instr.")]
     doc.table(Table(header, rows, caption=title, source=f"this run: {inp.source}", notes=[
         "'human' rows count the reference instructions; means are per counted instruction."] + notes.lines()))
+
+
+DIVERSITY_FIELDS = (("mean_length", "Mean length"), ("distinct-1", "Distinct-1"), ("distinct-2", "Distinct-2"),
+                    ("unique_instructions", "Unique instr."))
+
+
+def _section_diversity(doc: Document, inputs: ReportInputs):
+    """Length and distinct-n per model and split: the scores table's diversity rows (Score)."""
+    title = "Length and diversity of the generations"
+    doc.h(1, title)
+    inp = _load(inputs, "scores")
+    df = inp.value if isinstance(inp.value, pd.DataFrame) else None
+    keys = [k for k, _ in DIVERSITY_FIELDS]
+    if df is None or "metric" not in df or not df["metric"].isin(keys).any():
+        doc.missing(title, inp.reason or f"{inp.source} has no {', '.join(keys)} rows (Score writes them)")
+        return
+    notes = Notes()
+    d = df[df["metric"].isin(keys)]
+    rows = []
+    for (split, model), g in d.groupby(["split", "model"], sort=True):
+        v = dict(zip(g["metric"], g["value"]))
+        rows.append([inputs.model_labels.get(str(model), str(model)), str(split)]
+                    + [fmt(v[k], notes) if k in v else notes.cell("—", f"no {k} row in {inp.source}") for k in keys])
+    doc.table(Table(["Speaker", "Split"] + [n for _, n in DIVERSITY_FIELDS], rows, caption=title,
+                    source=f"this run: {inp.source}", notes=[
+                        "R2R tokens, one instruction per path; distinct-n = distinct n-grams / all n-grams of "
+                        "the split; 'human' = the first reference of every path."] + notes.lines()))
 
 
 # ---------------------------------------------------------------------------- figures
@@ -693,6 +721,7 @@ def build_document(inputs: ReportInputs) -> Document:
                     + _r4r_sample_note(inputs), [f"R4R {s1}", f"R4R {s2}"])
     _section_ablation(doc, inputs)
     _section_referral(doc, inputs)
+    _section_diversity(doc, inputs)
     counter = [0]
     doc.h(1, "Training")
     _section_curves(doc, inputs, "train_logs", "Speaker learning curves", counter)
