@@ -526,15 +526,36 @@ def artifact_rows(path: Path) -> int | None:
     return None
 
 
+def _subdirs(p: Path) -> list[Path]:
+    """Visible sub-directories of ``p``, sorted; [] when ``p`` vanished meanwhile."""
+    try:
+        with os.scandir(p) as it:
+            return sorted(Path(e.path) for e in it if not e.name.startswith(".") and e.is_dir())
+    except (FileNotFoundError, NotADirectoryError):
+        return []
+
+
+def _stage_markers(ds_dir: Path) -> list[Path]:
+    """Markers of committed stages (``<stage>/MARKER``, then ``<stage>_shards/<shard>/MARKER``).
+
+    Not ``Path.glob``: other workers commit transactions (rename ``.tmp-*`` directories) while
+    we look, and glob raises FileNotFoundError on a directory that vanished under it (seen in a
+    ``--workers 2`` run). Hidden directories (``.tmp-*``, ``.work``) are never stages."""
+    top, nested = [], []
+    for d in _subdirs(ds_dir):
+        if (d / MARKER).is_file():
+            top.append(d / MARKER)
+        nested += [s / MARKER for s in _subdirs(d) if (s / MARKER).is_file()]
+    return top + sorted(nested)
+
+
 def update_manifest(ds_dir: Path) -> pd.DataFrame:
     """Rebuild <dataset>/manifest.parquet from every stage marker (under a file lock)."""
     ds_dir.mkdir(parents=True, exist_ok=True)
     with open(ds_dir / ".manifest.lock", "w") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
         rows = []
-        for marker in sorted(ds_dir.glob(f"*/{MARKER}")) + sorted(ds_dir.glob(f"*/*/{MARKER}")):
-            if any(part.startswith(".tmp-") for part in marker.parts):
-                continue
+        for marker in _stage_markers(ds_dir):
             m = read_marker(marker.parent)
             if m is None:
                 continue
