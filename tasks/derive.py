@@ -26,6 +26,8 @@ class MixPaths(Stage):
     max_step = luigi.FloatParameter(default=3.0, description="max metres between consecutive inner nodes")
     max_turn_deg = luigi.FloatParameter(default=150.0, description="sharpest turn allowed at a unit junction")
     id_offset = luigi.IntParameter(default=1_000_000, description="mixed path ids start here (distinct from R2R ids)")
+    text_join = luigi.ChoiceParameter(choices=list(path_mixing.TEXT_JOINS), default="r2r",
+                                      description="micro-instructions -> text: r2r (commas, final period) or space")
 
     def requires(self):
         from tasks.language import AlignSubInstructions
@@ -42,7 +44,7 @@ class MixPaths(Stage):
         P, I, stats = path_mixing.mix_paths(
             paths, ins, vps, edges, self.n_pairs, self.seed, split="pm", id_offset=self.id_offset,
             min_length=self.min_length, max_length=self.max_length, max_step=self.max_step,
-            max_turn_deg=self.max_turn_deg, progress=self.progress_fraction)
+            max_turn_deg=self.max_turn_deg, progress=self.progress_fraction, text_join=self.text_join)
         out.write_parquet("paths.parquet", P, schema=path_mixing.ARROW_SCHEMAS.get("paths"))
         out.write_parquet("instructions.parquet", I, schema=path_mixing.ARROW_SCHEMAS.get("instructions"))
         path_mixing.write_r2r_json(P, I, out.path("R2R_pm.json"))

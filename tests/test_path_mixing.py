@@ -8,6 +8,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
+from pipeline import path_mixing
 from pipeline.connectivity import edge_geometry
 from pipeline.errors import InputError
 from pipeline.path_mixing import (ARROW_SCHEMAS, build_micro_instructions, mix_paths, mix_stats, spacy_pos_filter,
@@ -86,7 +87,7 @@ def check_pairs(paths_df, instr_df, src_paths, vp, edges, min_length=5.0, max_le
         assert cv[0][0] == 1 and cv[-1][1] == len(nodes)
         assert all(b[0] == a[1] for a, b in zip(cv[:-1], cv[1:]))
         assert len(ins.sub_instructions) == len(cv) == len(p.source_path_ids) == len(ins.source_instr_ids)
-        assert ins.text == " ".join(ins.sub_instructions)
+        assert ins.text == path_mixing.join_micro(list(ins.sub_instructions))  # default "r2r"
         for j, (span, spid, sspans) in enumerate(zip(cv, p.source_path_ids, ins.source_spans)):
             if j > 0:  # junction turn between units
                 h_in, h_out = hops[span[0] - 2][1], hops[span[0] - 1][1]
@@ -378,3 +379,10 @@ def test_real_val_seen_pairs_obey_every_rule(val_seen):
     assert len(mp) == 1500
     assert check_pairs(mp, mi, p, vp, edges) == 1500
     assert mp["scan"].nunique() > 10
+
+
+def test_join_micro_writes_r2r_style_text():
+    parts = ["walk out of the bedroom", "turn left ", "stop at the sink."]
+    assert path_mixing.join_micro(parts) == "Walk out of the bedroom, turn left, stop at the sink."
+    assert path_mixing.join_micro(parts, "space") == "walk out of the bedroom turn left  stop at the sink."
+    assert path_mixing.join_micro([]) == ""
