@@ -6,7 +6,7 @@
 Renders one generated house at 160x120, takes the instance-buffer boxes of every view (up
 to 6 per view, like the detector's top-K, with the objects' real classes) and times lifting
 them one viewpoint at a time, as LiftBoxes runs it: ``lift_viewpoint`` alone, then with
-``fuse_viewpoint`` (association across views + amodal floor completion). Prints, per backend,
+``fuse_viewpoint`` (association across views + amodal floor and depth completion). Prints, per backend,
 boxes/s from the best wall time and from the best process CPU time of ``--reps`` passes (the
 development machine's 2 cores are shared: the CPU figure is the steadier one), with the load
 average.
@@ -40,6 +40,9 @@ def _render_jobs(n_viewpoints: int):
     cls_id = {c: i + 1 for i, c in enumerate(sorted(set(names.values())))}
     # the bench house's own floor-standing classes (timing only; the stage learns them on train houses)
     floor = sorted({o.class_name for o in house.objects if o.box.lo[2] < 0.03})
+    # and its class thickness prior (amodal depth; the stage learns it on train houses too)
+    thick = pd.Series({o.object_id: min(o.box.hi[0] - o.box.lo[0], o.box.hi[1] - o.box.lo[1]) for o in house.objects})
+    prior = thick.groupby(pd.Series({o.object_id: o.class_name for o in house.objects})).median().to_dict()
     r = HouseRenderer(house)
     jobs = []
     for vp in house.viewpoints[:n_viewpoints]:  # one job per viewpoint, as LiftBoxes runs it
@@ -49,10 +52,10 @@ def _render_jobs(n_viewpoints: int):
         meta = pd.DataFrame({"view": gt.view.to_numpy(), "class_id": [cls_id[names[o]] for o in gt.object_id],
                              "class_name": [names[o] for o in gt.object_id]})
         jobs.append((v["depth"], gt[["x1", "y1", "x2", "y2"]].to_numpy(float), meta, CAMERA_HEIGHT))
-    return jobs, floor, camera.intrinsics(160, 120), camera.view_angles()
+    return jobs, (floor, prior), camera.intrinsics(160, 120), camera.view_angles()
 
 
-def _time(impl, jobs, floor, K, angles, backend: str, fuse: bool, reps: int):
+def _time(impl, jobs, priors, K, angles, backend: str, fuse: bool, reps: int):
     """Best wall and best CPU seconds of ``reps`` passes over all viewpoints, and the valid fraction."""
     heads, elevs = angles
     best_wall = best_cpu = np.inf
@@ -63,8 +66,9 @@ def _time(impl, jobs, floor, K, angles, backend: str, fuse: bool, reps: int):
         for depth, boxes, meta, height in jobs:
             df = impl.lift_viewpoint(depth, boxes, meta.view.to_numpy(), K, heads, elevs, camera_height=height,
                                      backend=backend)
-            if fuse:
-                df = impl.fuse_viewpoint(pd.concat([meta, df], axis=1), height, floor)
+            if fuse:  # with the amodal depth completion where the implementation has it
+                kw = {"depth_prior": priors[1]} if hasattr(impl, "class_depth_prior") else {}
+                df = impl.fuse_viewpoint(pd.concat([meta, df], axis=1), height, priors[0], **kw)
             valid.append(df.valid.to_numpy())
         best_wall = min(best_wall, time.perf_counter() - t0)
         best_cpu = min(best_cpu, time.process_time() - c0)
@@ -90,7 +94,7 @@ def main():
     from pipeline.o3d import import_open3d
 
     import_open3d()  # not part of the warm-up
-    jobs, floor, K, angles = _render_jobs(args.viewpoints)
+    jobs, priors, K, angles = _render_jobs(args.viewpoints)  # priors: (floor classes, depth prior)
     backends = ["open3d", "numpy"] if args.backend == "both" else [args.backend]
 
     t0 = time.perf_counter()
@@ -101,7 +105,7 @@ def main():
         t0 = time.perf_counter()
         depth, boxes, meta, height = jobs[0]
         lift.fuse_viewpoint(pd.concat([meta, lift.lift_viewpoint(depth, boxes, meta.view.to_numpy(), K, *angles,
-                                                                  backend=b)], axis=1), height, floor)
+                                                                  backend=b)], axis=1), height, priors[0])
         first[b] = time.perf_counter() - t0
     print(f"JIT warm-up ({'cold: compiled into an empty cache' if args.cold else 'numba cache as found'}): "
           f"import {t_import:.2f} s, first viewpoint " + ", ".join(f"{b} {t:.2f} s" for b, t in first.items()) +
@@ -117,7 +121,7 @@ def main():
     for name, impl in impls:
         for b in backends:
             for fuse in (False, True):
-                wall, cpu, valid = _time(impl, jobs, floor, K, angles, b, fuse, args.reps)
+                wall, cpu, valid = _time(impl, jobs, priors, K, angles, b, fuse, args.reps)
                 print(f"{name:>15} backend={b:<6} fuse={str(fuse):<5}: {n_boxes} boxes in {len(jobs)} viewpoints, "
                       f"best wall {wall:.3f} s -> {n_boxes / wall:,.0f} boxes/s, best CPU {cpu:.3f} s -> "
                       f"{n_boxes / cpu:,.0f} boxes/s (valid {valid:.1%}; load average {os.getloadavg()[0]:.1f})")
