@@ -74,6 +74,8 @@ class SpeakerConfig:
     qkv: int = 64                     # query/key/value size of the scaled-dot attentions
     # --- SAS switches ---
     affinity: str = "fixed"           # view-patch affinity f_p: "fixed" (grid adjacency) | "learnt"
+    affinity_self: float = -1.0       # fixed f_p: weight of a view itself (rest spread over its 8 neighbours);
+                                      # < 0: uniform over the 3x3 neighbourhood (1/9 each)
     object_pool: str = "mean"         # pooling of a view's objects into E_so: "mean" | "max"
     use_structural: bool = True       # E_so (objects) in f_cs
     use_semantic: bool = True         # E_sm (per-view obj-rel-obj triple) in f_cs
@@ -94,6 +96,8 @@ class SpeakerConfig:
             raise ValueError(f"SpeakerConfig.affinity: expected 'fixed' or 'learnt', got {self.affinity!r}")
         if self.object_pool not in ("mean", "max"):
             raise ValueError(f"SpeakerConfig.object_pool: expected 'mean' or 'max', got {self.object_pool!r}")
+        if self.affinity_self > 1.0:
+            raise ValueError(f"SpeakerConfig.affinity_self: expected <= 1 (< 0 = uniform), got {self.affinity_self}")
         if self.enc_hidden % 2:
             raise ValueError(f"SpeakerConfig.enc_hidden: expected an even size (two directions), got {self.enc_hidden}")
         if not 0 <= self.angle_dim <= self.view_dim or not 0 <= self.obj_geo_dim <= self.obj_dim:

@@ -202,7 +202,13 @@ class PanoramicRoomObjectAttention(nn.Module):
         self.gate = nn.Linear(H + E, H)
         adj = view_adjacency(cfg.n_views)
         if cfg.affinity == "fixed":
-            self.register_buffer("affinity_fixed", adj / adj.sum(1, keepdim=True), persistent=False)
+            if cfg.affinity_self < 0:
+                fixed = adj / adj.sum(1, keepdim=True)
+            else:  # a view keeps affinity_self of its own feature, its neighbours share the rest
+                eye = torch.eye(cfg.n_views)
+                nb = adj - eye
+                fixed = cfg.affinity_self * eye + (1 - cfg.affinity_self) * nb / nb.sum(1, keepdim=True).clamp(min=1)
+            self.register_buffer("affinity_fixed", fixed, persistent=False)
             self.affinity_logits = None
         else:
             self.affinity_logits = nn.Parameter(torch.where(adj > 0, 0.0, -4.0))
