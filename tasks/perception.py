@@ -157,7 +157,8 @@ class TrainDetector(Stage):
     iterations = luigi.IntParameter(default=2000, description="training iterations (the run is deterministic when "
                                                              "it stops here, before time_budget_s)")
     time_budget_s = luigi.FloatParameter(default=240.0, description="stop training after this many seconds (a "
-                                                                    "cap for slow or shared CPUs)")
+                                                                    "cap for slow or shared CPUs; 0 = no cap, "
+                                                                    "deterministic)")
     batch_size = luigi.IntParameter(default=4)
     optimizer = luigi.ChoiceParameter(choices=["adamw", "sgd"], default="adamw")
     lr = luigi.FloatParameter(default=1e-3)
@@ -192,7 +193,7 @@ class TrainDetector(Stage):
         samples = detection.samples_from_renders(h5s, coo, min_pixels=self.min_pixels,
                                                  max_views=self.max_views, seed=self.seed)
         cfg = detection.TrainConfig(arch=self.arch, min_size=self.min_size, max_size=self.max_size,
-                                    iterations=self.iterations, time_budget_s=self.time_budget_s,
+                                    iterations=self.iterations, time_budget_s=self.time_budget_s or None,
                                     batch_size=self.batch_size, optimizer=self.optimizer, lr=self.lr,
                                     num_threads=self.threads)
         stats = detection.train_detector(samples, names, cfg, out.path("detector.pt"),
