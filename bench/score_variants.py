@@ -1,0 +1,65 @@
+"""Train, decode and score several speaker variants on one artifact tree (the README's
+embedded-world ablation table).
+
+    .venv/bin/python bench/score_variants.py speaker_follower sas abl4_tal sas_no_uls
+    LUIGI_CONFIG_PATH=my.cfg .venv/bin/python bench/score_variants.py sas --no-train
+
+Each name is a ``tasks.speaker.VARIANTS`` key (or ``arl_cnn`` / ``arl_gru``); missing
+``TrainSpeaker`` / ``Generate`` stages are built first with ``--workers 2`` (skip with
+``--no-train``: score what is there). Scores val_seen / val_unseen with the code the Score
+stage runs (``tasks.evaluate.score_generations``, landmarks, diversity) but without R4R,
+SPICE, referral analysis or writing ``score/``: a quick look, not an artifact. Prints one
+row per split and model, x100 (length in R2R tokens, ``distinct`` = distinct instructions).
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("variants", nargs="+")
+    ap.add_argument("--no-train", action="store_true", help="score existing generations only")
+    ap.add_argument("--splits", nargs="+", default=["val_seen", "val_unseen"])
+    args = ap.parse_args()
+
+    import luigi
+    import pandas as pd
+
+    from pipeline import scoring
+    from tasks.base import dataset
+    from tasks.evaluate import Score, _references, score_generations
+    from tasks.speaker import Generate
+
+    if not args.no_train:
+        ok = luigi.build([Generate(variant=v) for v in args.variants], local_scheduler=True, workers=2,
+                         log_level="WARNING")
+        if not ok:
+            sys.exit("building the variants failed (see the luigi log above)")
+    root = dataset().dataset_dir()
+    d = {k: root / k for k in ("import", "r4r", "world", "boxes")}
+    refs = _references(d)
+    gens = pd.concat([pd.read_parquet(root / f"generate_{v}" / "generations.parquet") for v in args.variants],
+                     ignore_index=True)
+    gens = gens[gens.split.isin(args.splits)]
+    with scoring.Scorer(metrics=["BLEU", "METEOR", "ROUGE-L", "CIDEr"]) as sc:
+        rows = [score_generations(gens, refs, sc), Score._diversity(gens, refs)]
+    if d["boxes"].exists():  # the embedded world: landmark grounding
+        rows.append(Score._landmarks(None, d, gens, refs))
+    s = pd.concat(rows, ignore_index=True)
+    t = s.pivot_table(index=["split", "model"], columns="metric", values="value")
+    cols = [c for c in ("BLEU-4", "METEOR", "ROUGE-L", "CIDEr", "landmark_precision", "landmark_recall") if c in t]
+    out = (t[cols] * 100).round(1)
+    out["length"] = t["mean_length"].round(1)
+    out["distinct"] = gens.groupby(["split", "model"]).text.nunique()
+    out = out.drop(index="human", level="model", errors="ignore")
+    out["distinct"] = out["distinct"].astype("Int64")
+    print(out.to_string())
+
+
+if __name__ == "__main__":
+    main()
