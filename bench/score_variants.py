@@ -49,7 +49,7 @@ def main():
     with scoring.Scorer(metrics=["BLEU", "METEOR", "ROUGE-L", "CIDEr"]) as sc:
         rows = [score_generations(gens, refs, sc), Score._diversity(gens, refs)]
     if d["boxes"].exists():  # the embedded world: landmark grounding
-        rows.append(Score._landmarks(None, d, gens, refs))
+        rows.append(Score._landmarks(d, gens, refs))
     s = pd.concat(rows, ignore_index=True)
     t = s.pivot_table(index=["split", "model"], columns="metric", values="value")
     cols = [c for c in ("BLEU-4", "METEOR", "ROUGE-L", "CIDEr", "landmark_precision", "landmark_recall") if c in t]

@@ -298,6 +298,30 @@ def _ring_planes(h, w, blk, r0, c0, inv, R0, C0, x1, y1, x2, y2, ring, fx, fy, c
     return out[:npl]
 
 
+
+@_njit
+def _flood_limits(line, off, lo, hi, start, end, size):
+    """One image row or column of the flood (rule 1): ``line`` holds its blocking flags at
+    index ``coordinate - off``; the box spans [lo, hi), its ring starts at ``start`` / ``end``.
+    Returns (a, b): the first blocking coordinate met scanning from ``start`` towards ``hi``
+    (``hi - 1`` when none: the whole line was reached; ``lo - 1`` when the ring is outside the
+    image, so no flood from that side) and likewise from ``end`` towards ``lo`` (``lo`` when
+    none; ``hi`` when outside). Pixels in (a, b) were not reached."""
+    a, b = lo - 1, hi
+    if start >= 0:
+        a = hi - 1
+        for k in range(start, hi):
+            if line[k - off]:
+                a = k
+                break
+    if end < size:
+        b = lo
+        for k in range(end, lo - 1, -1):
+            if line[k - off]:
+                b = k
+                break
+    return a, b
+
 @_njit
 def _select_pixels(z, views, x1, y1, x2, y2, good, fx, fy, cx, cy, crease, ring, plane_eps, support, plane_k,
                    planes_on, keep_min):
@@ -337,37 +361,11 @@ def _select_pixels(z, views, x1, y1, x2, y2, good, fx, fy, cx, cy, crease, ring,
         L = np.empty(nh, np.int64)
         R = np.empty(nh, np.int64)
         for y in range(by1, by2):
-            a, b = bx1 - 1, bx2
-            if xs >= 0:
-                a = bx2 - 1
-                for x in range(xs, bx2):
-                    if blk[y - r0, x - c0]:
-                        a = x
-                        break
-            if xe < w:
-                b = bx1
-                for x in range(xe, bx1 - 1, -1):
-                    if blk[y - r0, x - c0]:
-                        b = x
-                        break
-            L[y - by1], R[y - by1] = a, b
+            L[y - by1], R[y - by1] = _flood_limits(blk[y - r0], c0, bx1, bx2, xs, xe, w)
         U = np.empty(nw, np.int64)
         D = np.empty(nw, np.int64)
         for x in range(bx1, bx2):
-            a, b = by1 - 1, by2
-            if ys >= 0:
-                a = by2 - 1
-                for y in range(ys, by2):
-                    if blk[y - r0, x - c0]:
-                        a = y
-                        break
-            if ye < h:
-                b = by1
-                for y in range(ye, by1 - 1, -1):
-                    if blk[y - r0, x - c0]:
-                        b = y
-                        break
-            U[x - bx1], D[x - bx1] = a, b
+            U[x - bx1], D[x - bx1] = _flood_limits(blk[:, x - c0], r0, by1, by2, ys, ye, h)
         if planes_on:
             planes = _ring_planes(h, w, blk, r0, c0, inv, R0, C0, bx1, by1, bx2, by2, ring, fx, fy, cx, cy, crease,
                                   support, plane_k)

@@ -16,6 +16,7 @@ import numpy as np
 import pandas as pd
 
 from pipeline import augment, landmarks, nlp, referral, scoring
+from pipeline import floors as floors_lib  # (Score has a `floors` parameter)
 from pipeline.scoring import diversity
 from pipeline.scoring import tables as score_tables
 from tasks.base import Stage, dataset
@@ -47,7 +48,7 @@ def score_generations(gens: pd.DataFrame, refs: pd.DataFrame, scorer, progress=N
 
 class Score(Stage):
     stage = "score"
-    code = (scoring, referral, landmarks)  # (pipeline.scoring is a package: diversity.py included)
+    code = (scoring, referral, landmarks, floors_lib)  # (pipeline.scoring is a package: diversity.py included)
     models = luigi.ListParameter(default=DEFAULT_MODELS, description="Generate variants to score")
     # default spelled here, not at module level: module-level code is part of every sibling stage's fingerprint
     floors = luigi.ListParameter(default=["floor_constant", "floor_retrieval"],
@@ -123,16 +124,17 @@ class Score(Stage):
             for k, v in diversity.diversity(g["text"]).items():
                 rows.append({"model": m, "split": s, "metric": k, "value": v, "n": len(g),
                              "note": "R2R tokens, one generation per path"})
-        for s in sorted(gens["split"].unique()):
-            r = refs[refs["split"] == s]
-            first = r.assign(_k=r["instr_id"].astype(str).str.rsplit("_", n=1).str[-1].astype(int)) \
-                .sort_values(["path_id", "_k"]).drop_duplicates("path_id")
+        splits = sorted(gens["split"].unique())
+        firsts = floors_lib.first_instructions(refs[refs["split"].isin(splits)], source="references")
+        for s in splits:
+            first = firsts[firsts["split"] == s]
             for k, v in diversity.diversity(first["text"]).items():
                 rows.append({"model": "human", "split": s, "metric": k, "value": v, "n": len(first),
                              "note": "R2R tokens, the first human reference of every path"})
         return pd.DataFrame(rows)
 
-    def _landmarks(self, d, gens, refs) -> pd.DataFrame:
+    @staticmethod
+    def _landmarks(d, gens, refs) -> pd.DataFrame:
         from tasks.perception import _world_classes
 
         names = dict(enumerate(["__background__"] + _world_classes(d["world"])))

@@ -172,8 +172,6 @@ class Scorer:
         if rouge not in ("fast", "pycocoevalcap"):
             raise ValueError(f"rouge must be 'fast' (exact, compiled LCS) or 'pycocoevalcap', got {rouge!r}")
         self.rouge = rouge
-        if tokenizer not in TOKENIZERS:
-            raise ValueError(f"tokenizer must be one of {TOKENIZERS}, got {tokenizer!r}")
         self.metrics = _expand_metrics(metrics)
         self.tokenizer = tokenizer
         self.allow_missing = allow_missing
