@@ -76,6 +76,12 @@ class SpeakerConfig:
     affinity: str = "fixed"           # view-patch affinity f_p: "fixed" (grid adjacency) | "learnt"
     affinity_self: float = -1.0       # fixed f_p: weight of a view itself (rest spread over its 8 neighbours);
                                       # < 0: uniform over the 3x3 neighbourhood (1/9 each)
+    pano_query: str = "state"         # query of the view attention: "state" = Q(h^a_t) (the paper);
+                                      # "state_action" = Q([h^a_t ; a_t]) adds the step's own action embedding
+    tag_synthetic: bool = True        # a learnt start-state tag on synthetic (path-mixing) items, never used
+                                      # when generating: tagged augmentation (Caswell et al. 2019), see speaker.py
+    pano_norm: bool = True            # LayerNorm on the panoramic context c before the tanh gate g_t
+                                      # (False: the paper's formula as printed; see speaker.py)
     object_pool: str = "mean"         # pooling of a view's objects into E_so: "mean" | "max"
     use_structural: bool = True       # E_so (objects) in f_cs
     use_semantic: bool = True         # E_sm (per-view obj-rel-obj triple) in f_cs
@@ -94,6 +100,8 @@ class SpeakerConfig:
             raise ValueError(f"SpeakerConfig.arch: expected one of {ARCHS}, got {self.arch!r}")
         if self.affinity not in ("fixed", "learnt"):
             raise ValueError(f"SpeakerConfig.affinity: expected 'fixed' or 'learnt', got {self.affinity!r}")
+        if self.pano_query not in ("state", "state_action"):
+            raise ValueError(f"SpeakerConfig.pano_query: expected 'state' or 'state_action', got {self.pano_query!r}")
         if self.object_pool not in ("mean", "max"):
             raise ValueError(f"SpeakerConfig.object_pool: expected 'mean' or 'max', got {self.object_pool!r}")
         if self.affinity_self > 1.0:
@@ -135,7 +143,13 @@ class SpeakerConfig:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "SpeakerConfig":
-        return _from_dict(cls, d)
+        # configs stored before a field existed meant the behaviour of that time
+        return _from_dict(cls, {**_SPEAKER_LEGACY, **d})
+
+
+# SpeakerConfig fields added after checkpoints were written, with the value that reproduces
+# those checkpoints' models (their state dicts have no parameters for the new behaviour).
+_SPEAKER_LEGACY = {"pano_norm": False, "pano_query": "state", "tag_synthetic": False}
 
 
 # TrainConfig fields that may differ between a checkpoint and the run resuming it: they do
@@ -167,6 +181,11 @@ class TrainConfig:
     uls_len: int = 32                 # greedy continuation length
     uls_prefix_max: int = 40          # ground-truth prefix length ~ U[1, min(this, shortest instr)]
     uls_every: int = 1                # apply ULS every k-th iteration (2 ~ the reference code's rate 0.5)
+    uls_start: int = 0                # first iteration with ULS: > 0 fine-tunes an LM-trained model with
+                                      # it, as Welleck et al. 2020 apply sequence-level UL (see losses.py)
+    # --- data mix ---
+    pm_share: float = -1.0            # share of each batch drawn from the path-mixing items (split "pm");
+                                      # < 0: PM items are part of one pool, sampled like the rest
     forcing: str = "teacher"          # "teacher" | "student"
     student_mode: str = "sample"      # student forcing: "sample" | "argmax" previous token
     # --- validation / checkpoints / logs ---
@@ -187,6 +206,10 @@ class TrainConfig:
             raise ValueError(f"TrainConfig.forcing: expected 'teacher' or 'student', got {self.forcing!r}")
         if self.student_mode not in ("sample", "argmax"):
             raise ValueError(f"TrainConfig.student_mode: expected 'sample' or 'argmax', got {self.student_mode!r}")
+        if self.pm_share > 1.0:
+            raise ValueError(f"TrainConfig.pm_share: expected <= 1 (< 0 = one pool), got {self.pm_share}")
+        if self.uls_start < 0:
+            raise ValueError(f"TrainConfig.uls_start: expected >= 0, got {self.uls_start}")
         if self.iterations < 0 or self.batch_size < 1:
             raise ValueError("TrainConfig: iterations must be >= 0 and batch_size >= 1")
 

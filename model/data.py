@@ -52,6 +52,10 @@ FEATURE_KEYS = ("views", "objects", "object_mask", "view_sem", "view_sem_mask", 
 DIM_KEYS = ("n_views", "view", "max_objects", "object", "sem")
 
 
+# splits whose instructions are machine-made (path mixing): tagged for the speaker (SpeakerConfig.tag_synthetic)
+SYNTHETIC_SPLITS = frozenset({"pm"})
+
+
 def feature_shapes(dims: Mapping[str, int]) -> dict[str, tuple[int, ...]]:
     V, K = dims["n_views"], dims["max_objects"]
     return {"views": (V, dims["view"]), "objects": (V, K, dims["object"]), "object_mask": (V, K),
@@ -290,7 +294,8 @@ class SpeakerDataset(torch.utils.data.Dataset):
         steps = [self._features(scan, vp) for vp in self._vps[p]]
         item = {k: np.stack([s[k] for s in steps]) for k in FEATURE_KEYS}
         item.update(actions=self._actions[p], tokens=self._tokens[i], tal_span=self._spans[i],
-                    instr_id=self.items["instr_id"].iat[i], path_id=self.items["path_id"].iat[i])
+                    instr_id=self.items["instr_id"].iat[i], path_id=self.items["path_id"].iat[i],
+                    synthetic=self.items["split"].iat[i] in SYNTHETIC_SPLITS)
         return item
 
 
@@ -300,7 +305,8 @@ def collate(items: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     Keys: ``actions`` (B,T,4), ``step_mask`` (B,T) bool, the feature keys (B,T,...),
     ``tokens_in`` (B,L) [<BOS> w_1..w_n], ``targets`` (B,L) [w_1..w_n <EOS>] with <PAD> = 0
     beyond, ``tal`` (B,L,T) float gold token->step alignment, ``tal_mask`` (B,L) bool
-    (tokens with an alignment), ``n_steps`` (B,), ``instr_id``, ``path_id`` (lists).
+    (tokens with an alignment), ``n_steps`` (B,), ``instr_id``, ``path_id`` (lists),
+    ``synthetic`` (B,) bool (machine-made training text, e.g. path mixing: the speaker's tag).
     """
     B = len(items)
     T = max(len(it["actions"]) for it in items)
@@ -326,7 +332,8 @@ def collate(items: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     out.update(tokens_in=torch.from_numpy(tok_in), targets=torch.from_numpy(tgt),
                tal=torch.from_numpy(tal.astype(np.float32)), tal_mask=torch.from_numpy(span[..., 0] >= 0),
                n_steps=torch.from_numpy(n_steps), instr_id=[it["instr_id"] for it in items],
-               path_id=[it["path_id"] for it in items])
+               path_id=[it["path_id"] for it in items],
+               synthetic=torch.tensor([bool(it.get("synthetic", False)) for it in items]))
     return out
 
 

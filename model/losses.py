@@ -153,7 +153,8 @@ def speaker_loss(model: Speaker, batch: dict, cfg: TrainConfig, rng: np.random.G
     enc = model.encode(batch)
     tokens_in, targets = batch["tokens_in"], batch["targets"]
     n_words = (targets != PAD).sum(1) - 1                     # words per item (the <EOS> target excluded)
-    do_uls = cfg.use_uls and cfg.lambda_uls > 0 and iteration % max(cfg.uls_every, 1) == 0
+    do_uls = (cfg.use_uls and cfg.lambda_uls > 0 and iteration >= cfg.uls_start
+              and iteration % max(cfg.uls_every, 1) == 0)
     k = None
     if do_uls:
         hi = int(min(cfg.uls_prefix_max, int(n_words.min())))

@@ -28,6 +28,15 @@ Reading of the paper where it is loose:
   of the raw encodings [f_o, cx, cy, s_o, d_o]; views without objects give zeros.
 * The room encoding is one vector per step: ``W_r e_room`` is the same for all 36 views,
   so it shifts every key equally (no effect on alpha) and enters through the values.
+* ``g_t = tanh(W [LN(c_t) ; h^a_t])``: a LayerNorm on the context (``pano_norm``, default
+  on) is our addition. Without it the gate saturated within the CPU budget (|pre-activation|
+  6.5 on average, 94-100 % of units beyond 3, measured on the embedded world after 1,200
+  iterations): c_t is dominated by the part of the attended views that is the same for
+  every step, tanh turns it into a constant, and g_t then varied across paths by 0.000-0.003
+  (std), so nothing of the views, objects or rooms reached the decoder. With the norm g_t
+  varies (std 0.53) and the view attention sharpens (mean max weight 0.92 vs 0.50).
+  ``pano_norm=False`` is the formula as printed; checkpoints from before the switch load
+  with it off.
 * f_p: ``affinity="fixed"`` is the row-normalised 8-neighbourhood (+ self) of the 3x12
   view grid, headings wrapping around; ``"learnt"`` is a softmax over learnt 36x36 logits
   initialised to that neighbourhood.
@@ -197,9 +206,10 @@ class PanoramicRoomObjectAttention(nn.Module):
         self.w_sem = nn.Linear(cfg.sem_dim, H, bias=False) if cfg.use_semantic else None
         self.w_obj = nn.Linear(cfg.obj_dim, H, bias=False) if cfg.use_structural else None
         self.w_room = nn.Linear(cfg.sem_dim, H, bias=False) if cfg.use_room else None
-        self.query = nn.Linear(E, Q)
+        self.query = nn.Linear(E + (cfg.action_emb if cfg.pano_query == "state_action" else 0), Q)
         self.key = nn.Linear(H, Q)
         self.gate = nn.Linear(H + E, H)
+        self.norm = nn.LayerNorm(H) if cfg.pano_norm else nn.Identity()
         adj = view_adjacency(cfg.n_views)
         if cfg.affinity == "fixed":
             if cfg.affinity_self < 0:
@@ -232,10 +242,18 @@ class PanoramicRoomObjectAttention(nn.Module):
             parts.append((pooled, self.w_obj, channel_dropout_mask(pooled, cfg.feat_dropout, cfg.obj_geo_dim, tr)))
         return parts
 
-    def forward(self, h_a: torch.Tensor, b: dict) -> tuple[torch.Tensor, torch.Tensor]:
-        """h^a (B,T,E) -> gated panoramic feature g (B,T,H) and view attention alpha (B,T,V)."""
+    def _query(self, h_a: torch.Tensor, a: torch.Tensor | None) -> torch.Tensor:
+        if self.cfg.pano_query == "state_action":
+            if a is None:
+                raise ValueError("pano_query='state_action' needs the action embedding a (B,T,action_emb)")
+            h_a = torch.cat([h_a, a], -1)
+        return self.query(h_a)
+
+    def forward(self, h_a: torch.Tensor, b: dict, a: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """h^a (B,T,E) [and action embedding a (B,T,A)] -> gated panoramic feature g (B,T,H)
+        and view attention alpha (B,T,V)."""
         parts = self.inputs(b)
-        q = self.query(h_a)                                    # (B,T,Q)
+        q = self._query(h_a, a)                                # (B,T,Q)
         u = q @ self.key.weight                                # K^T q, (B,T,H)
         # q . K(W (m*x) + b) = (m * W^T K^T q) . x + const(view): the const drops out of the softmax.
         scores = 0
@@ -250,21 +268,21 @@ class PanoramicRoomObjectAttention(nn.Module):
             c = c + w((z if m is None else z * m).squeeze(-2))
         if self.w_room is not None:
             c = c + self.w_room(b["room_sem"] * b["room_sem_mask"].unsqueeze(-1).to(c.dtype))
-        g = torch.tanh(self.gate(torch.cat([c, h_a], -1)))
+        g = torch.tanh(self.gate(torch.cat([self.norm(c), h_a], -1)))
         return g, alpha
 
-    def forward_direct(self, h_a: torch.Tensor, b: dict) -> torch.Tensor:
+    def forward_direct(self, h_a: torch.Tensor, b: dict, a: torch.Tensor | None = None) -> torch.Tensor:
         """The unfolded formula (f_cs materialised for every view); reference for tests."""
         parts = self.inputs(b)
         f_cs = sum(w(x if m is None else x * m) for x, w, m in parts)
         if self.w_room is not None:
             f_cs = f_cs + self.w_room(b["room_sem"] * b["room_sem_mask"].unsqueeze(-1).to(f_cs.dtype)).unsqueeze(-2)
-        q = self.query(h_a).unsqueeze(-2)                      # (B,T,1,Q)
+        q = self._query(h_a, a).unsqueeze(-2)                  # (B,T,1,Q)
         k = self.key(f_cs)                                     # (B,T,V,Q)
         alpha = torch.softmax((q * k).sum(-1) / math.sqrt(q.shape[-1]), -1)
         values = torch.einsum("ij,btjd->btid", self.affinity(), f_cs)
         c = (alpha.unsqueeze(-1) * values).sum(-2)
-        return torch.tanh(self.gate(torch.cat([c, h_a], -1)))
+        return torch.tanh(self.gate(torch.cat([self.norm(c), h_a], -1)))
 
 
 class SASEncoder(nn.Module):
@@ -287,8 +305,9 @@ class SASEncoder(nn.Module):
 
     def forward(self, b: dict) -> Encoded:
         mask, n = b["step_mask"], b["n_steps"]
-        h_a, _ = run_lstm(self.bilstm_a, self.action(b["actions"]), n)
-        g, _ = self.pano(h_a, b)
+        a = self.action(b["actions"])
+        h_a, _ = run_lstm(self.bilstm_a, a, n)
+        g, _ = self.pano(h_a, b, a)
         h_v, _ = run_lstm(self.lstm_v, self.drop(g), n)
         s = self.q_a(h_a) @ self.k_v(h_v).transpose(1, 2) / math.sqrt(self.q_a.out_features)
         alpha_w = torch.softmax(s.masked_fill(~mask.unsqueeze(1), NEG_INF), -1)   # (B,T,T)
@@ -296,6 +315,19 @@ class SASEncoder(nn.Module):
         h_t = torch.tanh(self.fuse(torch.cat([c_w, h_v], -1)))
         h_va, (hn, cn) = run_lstm(self.bilstm_va, self.drop(h_t), n)
         return Encoded(h_va, mask, self.init(final_state(hn, True), final_state(cn, True)))
+
+    @torch.no_grad()
+    def diagnostics(self, b: dict) -> dict[str, float]:
+        """Is the panoramic branch alive? ``pano_g_std``: std of the gated feature g_t across
+        the batch's steps (averaged over units; ~0 means the views, objects and rooms do not
+        reach the decoder, see ``pano_norm``); ``pano_attn_max``: mean largest view weight
+        (1/36 = uniform attention)."""
+        a = self.action(b["actions"])
+        h_a, _ = run_lstm(self.bilstm_a, a, b["n_steps"])
+        g, alpha = self.pano(h_a, b, a)
+        sm = b["step_mask"]
+        return {"pano_g_std": float(g[sm].std(0).mean()) if int(sm.sum()) > 1 else float("nan"),
+                "pano_attn_max": float(alpha.max(-1).values[sm].mean())}
 
 
 # ---------------------------------------------------------------------------- baselines
@@ -425,12 +457,23 @@ class Speaker(nn.Module):
             self.encoder = EnvDropEncoder(cfg)
             attn_dim = cfg.hidden
         self.decoder = InstructionDecoder(cfg, self.encoder.out_dim, attn_dim)
+        # Tagged augmentation: path-mixing texts are joined micro-instructions, longer and
+        # flatter than human ones (the embedded world: SAS wrote 42-46 words per instruction
+        # with them vs 36-39 without, humans 38). A learnt vector added to the decoder's start
+        # state of synthetic items lets the model learn grounding from them without taking on
+        # their style; generation never sets it (Caswell et al. 2019, "Tagged back-translation").
+        self.synthetic_tag = nn.Parameter(torch.zeros(cfg.hidden)) if cfg.tag_synthetic else None
 
     def num_parameters(self, trainable: bool = True) -> int:
         return sum(p.numel() for p in self.parameters() if p.requires_grad or not trainable)
 
     def encode(self, b: dict) -> Encoded:
-        return self.decoder.memory(self.encoder(b))
+        enc = self.decoder.memory(self.encoder(b))
+        syn = b.get("synthetic")
+        if self.synthetic_tag is not None and syn is not None and bool(syn.any()):
+            h, c = enc.state
+            enc.state = (h + syn.to(h.dtype)[None, :, None] * self.synthetic_tag, c)
+        return enc
 
     def decode(self, tokens: torch.Tensor, enc: Encoded, state=None):
         """Teacher-forced: tokens (B,L) -> logits (B,L,V), attention (B,L,T), state."""

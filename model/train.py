@@ -114,20 +114,22 @@ def quick_cider(hyps: Sequence[Sequence[str]], refs: Sequence[Sequence[Sequence[
 
 # ---------------------------------------------------------------------------- data order
 class EpochSampler:
-    """Batches of indices from a fresh permutation per epoch (rng = [seed, epoch]); the
-    state (epoch, cursor) is all a checkpoint needs to replay the same order."""
+    """Batches of indices from a fresh permutation per epoch (rng = [seed, epoch], or
+    [seed, stream, epoch] for a second stream); the state (epoch, cursor) is all a
+    checkpoint needs to replay the same order."""
 
-    def __init__(self, n: int, seed: int):
+    def __init__(self, n: int, seed: int, stream: int | None = None):
         if n <= 0:
             raise ValueError("EpochSampler: empty training set")
-        self.n, self.seed, self.epoch, self.cursor = n, seed, 0, 0
+        self.n, self.seed, self.stream, self.epoch, self.cursor = n, seed, stream, 0, 0
         self._perm = self._make()
 
     def _make(self) -> np.ndarray:
-        return np.random.default_rng([self.seed, self.epoch]).permutation(self.n)
+        key = [self.seed, self.epoch] if self.stream is None else [self.seed, self.stream, self.epoch]
+        return np.random.default_rng(key).permutation(self.n)
 
     def next(self, k: int) -> np.ndarray:
-        out = []
+        out = [np.zeros(0, np.int64)]
         while k > 0:
             take = min(k, self.n - self.cursor)
             out.append(self._perm[self.cursor:self.cursor + take])
@@ -144,6 +146,53 @@ class EpochSampler:
     def load_state_dict(self, d: dict) -> None:
         self.epoch, self.cursor = int(d["epoch"]), int(d["cursor"])
         self._perm = self._make()
+
+
+class MixedSampler:
+    """Batches with a fixed share of items from an auxiliary pool (the path-mixing pairs).
+
+    Augmentation in the field is mixed in at a rate, not by pool size: a pool larger than
+    the human data (the paper's 162k PM pairs against R2R's 14k) would otherwise make most
+    batches synthetic. Each pool is cycled by its own :class:`EpochSampler`; the number of
+    auxiliary items per batch is ``share * batch`` with the fraction carried over to the
+    next batch, so the long-run share is exact and the order is a function of the seed.
+    """
+
+    def __init__(self, main_idx: np.ndarray, aux_idx: np.ndarray, share: float, seed: int):
+        if not 0.0 <= share <= 1.0:
+            raise ValueError(f"MixedSampler: share must be in [0, 1], got {share}")
+        self.main_idx, self.aux_idx = np.asarray(main_idx, np.int64), np.asarray(aux_idx, np.int64)
+        self.n, self.share, self.carry = len(self.main_idx) + len(self.aux_idx), float(share), 0.0
+        self.main = EpochSampler(len(self.main_idx), seed)
+        self.aux = EpochSampler(len(self.aux_idx), seed, stream=1)
+
+    def next(self, k: int) -> np.ndarray:
+        self.carry += self.share * k
+        n_aux = min(int(self.carry + 1e-9), k)
+        self.carry -= n_aux
+        return np.concatenate([self.main_idx[self.main.next(k - n_aux)], self.aux_idx[self.aux.next(n_aux)]])
+
+    def state_dict(self) -> dict:
+        return {"n": self.n, "share": self.share, "carry": self.carry,
+                "main": self.main.state_dict(), "aux": self.aux.state_dict()}
+
+    def load_state_dict(self, d: dict) -> None:
+        self.carry = float(d["carry"])
+        self.main.load_state_dict(d["main"])
+        self.aux.load_state_dict(d["aux"])
+
+
+def make_sampler(train_ds: SpeakerDataset, cfg: TrainConfig, aux_split: str = "pm"):
+    """The training order: one pool (``pm_share < 0`` or no ``aux_split`` items), else a
+    :class:`MixedSampler` with ``pm_share`` of each batch from the ``aux_split`` items."""
+    split = train_ds.items["split"].to_numpy() if hasattr(train_ds, "items") else None
+    if cfg.pm_share < 0 or split is None or not (split == aux_split).any():
+        return EpochSampler(len(train_ds), cfg.seed)
+    aux = split == aux_split
+    if aux.all():
+        raise InputError(f"training set {train_ds.name!r}", None, "split",
+                         f"items besides the {aux_split!r} ones (pm_share mixes them into the rest)", aux_split)
+    return MixedSampler(np.flatnonzero(~aux), np.flatnonzero(aux), cfg.pm_share, cfg.seed)
 
 
 def lr_lambda(cfg: TrainConfig) -> Callable[[int], float]:
@@ -275,8 +324,11 @@ def evaluate(model: Speaker, ds: SpeakerDataset, cfg: TrainConfig) -> dict[str, 
             ids, _ = greedy_decode(model, collate(items), cfg.decode_max_len)
             hyps += [ds.vocab.decode(x) for x in ids]
             refs += [refs_by_path[it["path_id"]] for it in items]
-    return {"loss": lm_sum / max(tokens, 1), "tal": tal_sum / max(tokens, 1),
-            "bleu4": quick_bleu4(hyps, refs), "cider": quick_cider(hyps, refs)}
+        out = {"loss": lm_sum / max(tokens, 1), "tal": tal_sum / max(tokens, 1),
+               "bleu4": quick_bleu4(hyps, refs), "cider": quick_cider(hyps, refs)}
+        if hasattr(model.encoder, "diagnostics"):  # SAS: log whether the panoramic branch is used
+            out.update(model.encoder.diagnostics(collate([ds[int(i)] for i in idx[:cfg.val_batch_size]])))
+    return out
 
 
 def _val_sets(val_ds) -> dict[str, SpeakerDataset]:
@@ -342,12 +394,12 @@ def plot_learning_curve(log: pd.DataFrame, path: Path, title: str = "") -> None:
     if drawn:
         a.legend()
     drawn = False
-    for col in [c for c in log.columns if c.endswith(("_bleu4", "_cider"))]:
+    for col in [c for c in log.columns if c.endswith(("_bleu4", "_cider", "_pano_g_std"))]:
         d = log[["iteration", col]].dropna()
         if len(d):
-            b.plot(d["iteration"], d[col], marker="o", label=col)
+            b.plot(d["iteration"], d[col], ":x" if col.endswith("_pano_g_std") else "-o", label=col)
             drawn = True
-    b.set_xlabel("iteration"), b.set_ylabel("validation BLEU-4 / CIDEr (quick)"), b.grid(alpha=0.3)
+    b.set_xlabel("iteration"), b.set_ylabel("validation BLEU-4 / CIDEr (quick); SAS g_t std"), b.grid(alpha=0.3)
     if drawn:
         b.legend()
     fig.suptitle(title)
@@ -403,7 +455,7 @@ def train_speaker(cfg: TrainConfig, model_cfg: SpeakerConfig, train_ds: SpeakerD
     except (RuntimeError, TypeError):  # fused kernel unavailable for this build/device
         opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, betas=tuple(cfg.betas), weight_decay=cfg.weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_lambda(cfg))
-    sampler = EpochSampler(len(train_ds), cfg.seed)
+    sampler = make_sampler(train_ds, cfg)
     train_rng = np.random.default_rng([cfg.seed, 1])
     log: list[dict] = []
     best = {"value": None, "iteration": None}

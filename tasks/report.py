@@ -106,6 +106,7 @@ class Report(Stage):
             path_mixing=path_mixing, r4r_counts=_json(d["r4r"] / "counts.json"), alignment=alignment,
             augmentation=_json(d["augment"] / "summary.json"),
             ablation=(d["ablation"] / "ablation.parquet") if "ablation" in d else None,
+            bootstrap=(d["score"] / "bootstrap.parquet") if (d["score"] / "bootstrap.parquet").exists() else None,
             examples=self._examples(d), viewpoints=d["import"] / "viewpoints.parquet",
             edges=d["import"] / "edges.parquet", rooms=rooms,
             model_labels={m: f"{m} — floor (not learnt)" for m in self.floor_models()},

@@ -64,8 +64,12 @@ ABLATION = {"#1": "abl1_sf", "#2": "abl2_tf", "#3": "abl3_pm", "#4": "abl4_tal",
 CPU_MODEL = dict(word_emb=64, hidden=128, enc_hidden=128, qkv=128, action_emb=16, enc_layers=1)
 # (uls_every=2: ULS on every other step, the published SAS code's rate of 0.5; it halves the
 # cost of the greedy continuations that ULS decodes)
-CPU_TRAIN = dict(iterations=1200, batch_size=16, val_every=400, ckpt_every=200, log_every=20,
-                 val_max_paths=120, val_max_instructions=240, uls_every=2)
+# lr 1e-3: both speakers are still improving at 1,200 iterations with the paper's 5e-4 (measured,
+# embedded world); 2e-3 with a cosine decay was worse for both. pm_share 0.15: path-mixing items
+# are a fixed 15 % of each batch rather than 500 / 1,580 = 32 % of one pool (chosen on val_seen
+# loss and BLEU; see README "Quality, measured").
+CPU_TRAIN = dict(iterations=1200, batch_size=16, lr=1e-3, val_every=400, ckpt_every=200, log_every=20,
+                 val_max_paths=120, val_max_instructions=240, uls_every=2, pm_share=0.15)
 
 _DIM_FIELDS = {"vocab_size", "n_views", "view_dim", "angle_dim", "obj_dim", "obj_geo_dim", "max_objects",
                "sem_dim", "action_dim", "pad_id", "unk_id", "bos_id", "eos_id"}

@@ -307,3 +307,23 @@ def test_diversity_section_from_score_rows(tmp_path):
     assert not any(r[0] == "human" for t in tables if t[0][0] == "Method" for r in t)
     md2, _ = build_report(ReportInputs(dataset="r2r", scores=scores_df()), tmp_path / "out2")
     assert "Length and diversity of the generations: missing." in md2.read_text()
+
+
+def test_bootstrap_section_gives_intervals_and_verdicts(tmp_path):
+    from pipeline.report import ReportInputs
+
+    rows = [("val_unseen", "speaker_follower", "sas", "BLEU-4", 0.30, 0.33, 0.03, 0.01, 0.05, 0.002, 80, 1000),
+            ("val_unseen", "speaker_follower", "sas", "CIDEr", 0.35, 0.34, -0.01, -0.08, 0.06, 0.61, 80, 1000)]
+    boot = pd.DataFrame(rows, columns=["split", "model_a", "model_b", "metric", "a", "b", "delta", "lo", "hi",
+                                       "p_not_better", "n", "n_boot"])
+    md, _ = build_report(ReportInputs(dataset="r2r", scores=scores_df(), bootstrap=boot), tmp_path / "out")
+    t = [t for t in md_tables(md.read_text()) if t[0][:3] == ["Split", "B vs A", "Metric"]]
+    assert len(t) == 1
+    body = t[0][2:]
+    assert body[0][3:8] == ["30.0", "33.0", "+3.0", "[+1.0, +5.0]", "0.002"] and body[0][-1] == "B better"
+    assert body[1][-1] == "not resolved"
+    md2, _ = build_report(ReportInputs(dataset="r2r", scores=scores_df()), tmp_path / "out2")
+    assert "paired bootstrap): missing." in md2.read_text()
+    with pytest.raises(InputError, match="delta"):
+        build_report(ReportInputs(dataset="r2r", scores=scores_df(), bootstrap=boot.drop(columns="delta")),
+                     tmp_path / "out3")

@@ -320,3 +320,31 @@ def test_diversity_hand_counted():
     # tokens: [turn left turn left] x2, [stop] -> 9 tokens, 3 distinct words; bigrams: 3+3+0, distinct
     # (turn left) (left turn) -> 2 of 6; texts: 2 distinct of 3
     assert d == {"mean_length": 3.0, "distinct-1": 3 / 9, "distinct-2": 2 / 6, "unique_instructions": 2 / 3}
+
+
+def test_paired_bootstrap_full_sample_equals_corpus_scores(val_unseen):
+    """bootstrap.py: the full-sample values are pycocoevalcap's corpus scores; identical systems
+    differ by exactly 0; a real instruction beats another path's instruction everywhere."""
+    from pipeline.scoring.bootstrap import bleu_from_statistics, bleu_statistics
+
+    sub = val_unseen[:60]
+    refs = {p["path_id"]: p["instructions"][1:] for p in sub}
+    own = {p["path_id"]: p["instructions"][0] for p in sub}
+    other = {p["path_id"]: sub[(i + 5) % len(sub)]["instructions"][0] for i, p in enumerate(sub)}
+    with Scorer(metrics=["BLEU-4", "METEOR", "ROUGE-L", "CIDEr"]) as sc:
+        cmp = sc.compare(other, own, refs, n_boot=200, seed=1).set_index("metric")
+        s_own, s_other = sc.score(own, refs), sc.score(other, refs)
+        same = sc.compare(own, own, refs, n_boot=50).set_index("metric")
+        with pytest.raises(InputError, match="every path"):
+            sc.compare(own, {k: v for k, v in list(own.items())[:10]}, refs)
+    for m in ("BLEU-4", "METEOR", "ROUGE-L", "CIDEr"):
+        assert cmp.loc[m, "b"] == pytest.approx(s_own[m].value, abs=1e-9), m
+        assert cmp.loc[m, "a"] == pytest.approx(s_other[m].value, abs=1e-9), m
+        assert cmp.loc[m, "delta"] > 0 and cmp.loc[m, "lo"] > 0 and cmp.loc[m, "p_not_better"] == 0.0, m
+        assert cmp.loc[m, "lo"] <= cmp.loc[m, "delta"] <= cmp.loc[m, "hi"], m
+        assert same.loc[m, "delta"] == same.loc[m, "lo"] == same.loc[m, "hi"] == 0.0, m
+        assert same.loc[m, "p_not_better"] == 1.0, m
+    # BLEU statistics by hand: 2 of 3 unigrams, 1 of 2 bigrams, closest reference length 4
+    st = bleu_statistics(["a b c"], [["a b x y", "q"]])
+    assert st[0].tolist() == [2, 1, 0, 0, 3, 2, 1, 0, 3, 4]
+    assert bleu_from_statistics(st.sum(0)) < 1e-3  # no 3-gram / 4-gram match

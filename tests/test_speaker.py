@@ -99,21 +99,57 @@ def test_view_affinity_grid():
 
 
 @pytest.mark.parametrize("variant", [dict(), dict(affinity="learnt"), dict(object_pool="max"),
-                                     dict(use_structural=False, use_semantic=False, use_room=False)])
+                                     dict(use_structural=False, use_semantic=False, use_room=False),
+                                     dict(pano_query="state_action", pano_norm=False)])
 def test_folded_panoramic_attention_equals_direct_formula(variant):
     cfg = tiny_cfg(**variant)
     m = Speaker(cfg)
     b = random_batch(cfg, 3, 4, 6, seed=1, ragged=True)
     pano = m.encoder.pano
     h_a = torch.randn(3, 4, cfg.enc_hidden)
+    a = torch.randn(3, 4, cfg.action_emb)
     for training in (False, True):
         m.train(training)
         torch.manual_seed(5)
-        g_fold, alpha = pano(h_a, b)
+        g_fold, alpha = pano(h_a, b, a)
         torch.manual_seed(5)  # same feature-dropout masks
-        g_direct = pano.forward_direct(h_a, b)
+        g_direct = pano.forward_direct(h_a, b, a)
         assert torch.allclose(g_fold, g_direct, atol=1e-5), (training, (g_fold - g_direct).abs().max())
         assert torch.allclose(alpha.sum(-1), torch.ones(3, 4))
+
+
+def test_pano_diagnostics_detect_a_dead_gate():
+    cfg = tiny_cfg(dropout=0.0, feat_dropout=0.0)
+    torch.manual_seed(0)
+    m = Speaker(cfg).eval()
+    b = random_batch(cfg, 4, 5, 6, seed=2, ragged=True)
+    alive = m.encoder.diagnostics(b)
+    assert alive["pano_g_std"] > 0.02 and 1 / cfg.n_views <= alive["pano_attn_max"] <= 1
+    with torch.no_grad():  # a saturated tanh gate: g_t is the same for every step and path
+        m.encoder.pano.gate.bias.fill_(50.0)
+    assert m.encoder.diagnostics(b)["pano_g_std"] < 1e-6
+
+
+def test_synthetic_tag_changes_only_tagged_start_states():
+    cfg = tiny_cfg(dropout=0.0, feat_dropout=0.0)
+    torch.manual_seed(0)
+    m = Speaker(cfg).eval()
+    b = random_batch(cfg, 3, 4, 6, seed=3)
+    plain = m.encode(b).state[0].clone()
+    with torch.no_grad():
+        m.synthetic_tag.fill_(0.5)
+    b["synthetic"] = torch.tensor([True, False, False])
+    tagged = m.encode(b).state[0]
+    assert torch.allclose(tagged[0, 0], plain[0, 0] + 0.5) and torch.equal(tagged[0, 1:], plain[0, 1:])
+    del b["synthetic"]  # generation never tags
+    assert torch.equal(m.encode(b).state[0], plain)
+    # the tag learns from tagged items only
+    b["synthetic"] = torch.tensor([True, False, False])
+    m.train()
+    logits, _ = m(b)
+    lm_loss(logits, b["targets"]).backward()
+    assert m.synthetic_tag.grad is not None and m.synthetic_tag.grad.abs().sum() > 0
+    assert Speaker(tiny_cfg(tag_synthetic=False)).synthetic_tag is None
 
 
 def test_switches_change_parameters():

@@ -7,8 +7,8 @@ import pytest
 import torch
 
 from model.config import SpeakerConfig, TrainConfig
-from model.data import ArrayFeatureProvider, SpeakerDataset
-from model.train import (EpochSampler, load_checkpoint, load_speaker, lr_lambda, quick_bleu4, quick_cider,
+from model.data import ArrayFeatureProvider, SpeakerDataset, collate
+from model.train import (EpochSampler, MixedSampler, load_checkpoint, load_speaker, lr_lambda, quick_bleu4, quick_cider,
                          train_speaker)
 from model.vocab import Vocab
 from pipeline.errors import InputError
@@ -82,6 +82,28 @@ def test_epoch_sampler_replays_from_state():
     np.testing.assert_array_equal(c.next(8), np.concatenate(first[1:]))
 
 
+def test_mixed_sampler_keeps_the_share_and_replays_from_state():
+    main, aux = np.arange(0, 30), np.arange(30, 40)
+    a = MixedSampler(main, aux, share=0.25, seed=5)
+    batches = [a.next(6) for _ in range(20)]        # 1.5 aux items per batch: carried over
+    n_aux = [int((b >= 30).sum()) for b in batches]
+    assert sum(n_aux) == 30 and set(n_aux) == {1, 2}
+    assert all(len(b) == 6 for b in batches)
+    flat = np.concatenate(batches)
+    # each pool cycles through a full permutation before repeating
+    assert sorted(flat[flat >= 30][:10].tolist()) == aux.tolist()
+    assert sorted(flat[flat < 30][:30].tolist()) == main.tolist()
+    b = MixedSampler(main, aux, share=0.25, seed=5)
+    for _ in range(7):
+        b.next(6)
+    c = MixedSampler(main, aux, share=0.25, seed=5)
+    c.load_state_dict(b.state_dict())
+    np.testing.assert_array_equal(np.concatenate([c.next(6) for _ in range(13)]), np.concatenate(batches[7:]))
+    assert (np.concatenate([MixedSampler(main, aux, 0.0, 1).next(8) for _ in range(3)]) < 30).all()
+    with pytest.raises(ValueError, match="share"):
+        MixedSampler(main, aux, share=1.5, seed=0)
+
+
 def test_lr_schedules():
     f = lr_lambda(TrainConfig(iterations=100, warmup=10, schedule="linear"))
     assert f(0) == pytest.approx(0.1) and f(9) == pytest.approx(1.0) and f(55) == pytest.approx(0.5)
@@ -109,6 +131,37 @@ def test_resume_is_bitwise_identical(data, tmp_path):
     # and training did something
     assert not torch.equal(a["decoder.out.weight"], train_speaker(
         tcfg(iterations=0), MODEL, data["train"], None, tmp_path / "zero").model.state_dict()["decoder.out.weight"])
+
+
+def test_resume_with_pm_share_and_uls_start_is_bitwise_identical(data, tmp_path):
+    """A training set with path-mixing items ("pm") mixed at a fixed share, ULS from iteration 8."""
+    paths, instr = data["paths"].copy(), data["instr"].copy()
+    val_paths = paths["path_id"].unique()[:4]
+    pm = paths["path_id"].unique()[4:9]
+    paths.loc[paths["path_id"].isin(pm), "split"] = "pm"
+    instr.loc[instr["path_id"].isin(pm), "split"] = "pm"
+    train = SpeakerDataset(paths, instr[~instr["path_id"].isin(val_paths)], data["edges"], data["viewpoints"],
+                           data["provider"], data["vocab"], max_len=40, name="train")
+    pm_items = np.flatnonzero(train.items["split"].to_numpy() == "pm")
+    assert len(pm_items) > 0 and train[int(pm_items[0])]["synthetic"]
+    assert collate([train[int(pm_items[0])], train[0]])["synthetic"].tolist() == [True, train[0]["synthetic"]]
+    cfg = tcfg(pm_share=0.25, uls_start=8)
+    full = train_speaker(cfg, MODEL, train, data["val"], tmp_path / "full")
+    log = full.train_log.set_index("iteration")
+    assert log.loc[:8, "uls_rep_rate"].isna().all() and log.loc[9:, "uls_rep_rate"].notna().any()
+    state = load_checkpoint(tmp_path / "full" / "last.pt")["data_order"]
+    assert state["share"] == 0.25 and state["n"] == len(train)
+
+    def kill_at_12(it, total, rec):
+        if it == 12:
+            raise Killed()
+
+    with pytest.raises(Killed):
+        train_speaker(cfg, MODEL, train, data["val"], tmp_path / "resumed", progress=kill_at_12)
+    res = train_speaker(cfg, MODEL, train, data["val"], tmp_path / "resumed")
+    assert res.resumed_from == 10
+    a, b = full.model.state_dict(), res.model.state_dict()
+    assert all(torch.equal(a[k], b[k]) for k in a)
 
 
 def test_outputs_logs_and_best_checkpoint(data, tmp_path):

@@ -53,6 +53,8 @@ DEFAULT_REASONS = {
     "alignment": "no alignment accuracy was given: it is measured against human FGR2R chunk_view annotation",
     "augmentation": "no augmentation-path statistics were given (ExportAugmentation writes them)",
     "ablation": "no ablation scores were given (the Ablation task trains and scores variants #1-#7)",
+    "bootstrap": "no paired-bootstrap table was given (the Score stage writes bootstrap.parquet unless "
+                 "[Score] bootstrap = 0)",
     "examples": "no example trajectories were given",
     "viewpoints": "no viewpoints table was given, so trajectories cannot be drawn",
     "edges": "no edges table was given, so trajectories cannot be drawn",
@@ -90,6 +92,7 @@ class ReportInputs:
     alignment: Any = None
     augmentation: Any = None
     ablation: Any = None
+    bootstrap: Any = None
     examples: Sequence[Mapping] | None = None
     viewpoints: Any = None
     edges: Any = None
@@ -432,6 +435,38 @@ def _section_diversity(doc: Document, inputs: ReportInputs):
                         "the split; 'human' = the first reference of every path."] + notes.lines()))
 
 
+BOOTSTRAP_NEED = ("split", "model_a", "model_b", "metric", "a", "b", "delta", "lo", "hi", "p_not_better")
+
+
+def _section_bootstrap(doc: Document, inputs: ReportInputs):
+    """Paired-bootstrap differences (Score's bootstrap.parquet): is B's lead over A real?"""
+    title = "Differences with confidence intervals (paired bootstrap)"
+    doc.h(1, title)
+    inp = _load(inputs, "bootstrap")
+    df = inp.value if isinstance(inp.value, pd.DataFrame) else None
+    if df is None:
+        doc.missing(title, inp.reason or "no bootstrap table ([Score] bootstrap = 0?)")
+        return
+    missing = [c for c in BOOTSTRAP_NEED if c not in df.columns]
+    if missing:
+        raise InputError(inp.source, None, missing[0], f"a bootstrap table with columns {list(BOOTSTRAP_NEED)}",
+                         list(df.columns))
+    notes, rows = Notes(), []
+    for _, r in df.iterrows():
+        lab = lambda m: inputs.model_labels.get(str(m), str(m))  # noqa: E731
+        verdict = "B better" if r["lo"] > 0 else ("A better" if r["hi"] < 0 else "not resolved")
+        rows.append([str(r["split"]), f"{lab(r['model_b'])} vs {lab(r['model_a'])}", str(r["metric"]),
+                     f"{100 * r['a']:.1f}", f"{100 * r['b']:.1f}", f"{100 * r['delta']:+.1f}",
+                     f"[{100 * r['lo']:+.1f}, {100 * r['hi']:+.1f}]", f"{r['p_not_better']:.3f}",
+                     fmt(r.get("n_boot"), notes), verdict])
+    doc.table(Table(["Split", "B vs A", "Metric", "A", "B", "B - A", "95 % interval", "P(B <= A)", "resamples",
+                     "verdict"], rows, caption=title, source=f"this run: {inp.source}", notes=[
+        "Paths resampled with replacement, the same resample for both models; each corpus metric recomputed "
+        "on every resample (METEOR by the Java scorer from its per-segment statistics). 'not resolved': the "
+        "interval contains 0, i.e. this many paths cannot tell the two models apart on that metric."]
+        + notes.lines()))
+
+
 # ---------------------------------------------------------------------------- figures
 
 def _figures(doc: Document, obj, source: str, caption: str, reference: Mapping | None = None,
@@ -722,6 +757,7 @@ def build_document(inputs: ReportInputs) -> Document:
     _section_ablation(doc, inputs)
     _section_referral(doc, inputs)
     _section_diversity(doc, inputs)
+    _section_bootstrap(doc, inputs)
     counter = [0]
     doc.h(1, "Training")
     _section_curves(doc, inputs, "train_logs", "Speaker learning curves", counter)

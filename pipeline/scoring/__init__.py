@@ -3,6 +3,7 @@
 Entry points: ``Scorer`` (context manager; one METEOR process per run), ``score_corpus``,
 and the table helpers. See ``scorer.py`` for the bad-input policy.
 """
+from . import bootstrap
 from ._java import ScoringError
 from .scorer import (BLEU, METRICS, SCORES_COLUMNS, MetricScore, Scorer, Scores,
                      score_corpus)
@@ -11,7 +12,7 @@ from .tables import hypotheses_from_generations, references_from_instructions, s
 from .tokenizers import TOKENIZERS, ptb_tokenize, r2r_join, tokenize_texts
 
 __all__ = [
-    "BLEU", "METRICS", "SCORES_COLUMNS", "TOKENIZERS", "CORENLP_JARS", "CORENLP_URL",
+    "bootstrap", "BLEU", "METRICS", "SCORES_COLUMNS", "TOKENIZERS", "CORENLP_JARS", "CORENLP_URL",
     "MetricScore", "Scorer", "Scores", "ScoringError", "score_corpus",
     "corenlp_search_dirs", "locate_corenlp",
     "hypotheses_from_generations", "references_from_instructions", "scores_frame",

@@ -44,6 +44,14 @@ def _stop(proc: subprocess.Popen, log) -> None:
             pass
 
 
+def _is_float(text: str) -> bool:
+    try:
+        float(text)
+        return True
+    except ValueError:
+        return False
+
+
 class MeteorProcess:
     """``java -jar meteor-1.5.jar - - -stdio -l en -norm``, run from ``workdir``.
 
@@ -93,6 +101,12 @@ class MeteorProcess:
             errors.append(exc)
 
     def corpus_score(self, hyps: Sequence[str], refs: Sequence[Sequence[str]]) -> float:
+        return self.eval_stats(self.segment_stats(hyps, refs))
+
+    def segment_stats(self, hyps: Sequence[str], refs: Sequence[Sequence[str]]) -> list[str]:
+        """METEOR's sufficient statistics, one line per hypothesis (its SCORE answers):
+        the corpus score of any multiset of segments is ``eval_stats`` of their lines, which
+        is what a paired bootstrap resamples (``bootstrap.py``)."""
         if len(hyps) != len(refs) or not hyps:
             raise ValueError("corpus_score needs as many reference lists as hypotheses (>= 1)")
         requests = "".join(
@@ -107,14 +121,36 @@ class MeteorProcess:
             writer = threading.Thread(target=self._write, args=(requests, errors), daemon=True)
             writer.start()
             try:
-                stats = [self._readline() for _ in hyps]
+                return [self._readline() for _ in hyps]
             finally:
                 writer.join()
-            self._write(("EVAL ||| " + " ||| ".join(stats) + "\n").encode("utf-8"), errors)
-            for _ in hyps:  # per-segment scores: not needed for the corpus figure
-                self._readline()
-            final = self._readline()
+
+    def eval_stats(self, stats: Sequence[str]) -> float:
+        """Corpus METEOR of the segments whose ``segment_stats`` lines are given."""
+        return self.eval_many([stats])[0]
+
+    def eval_many(self, groups: Sequence[Sequence[str]]) -> list[float]:
+        """``eval_stats`` of each group, the requests streamed in one go (a bootstrap sends
+        a thousand: one round trip each would wait on the pipe a thousand times)."""
+        if not groups or any(len(g) == 0 for g in groups):
+            raise ValueError("eval_many needs groups of at least one segment")
+        requests = "".join("EVAL ||| " + " ||| ".join(g) + "\n" for g in groups).encode("utf-8")
+        finals = []
+        with self._lock:
+            if not self.alive:
+                raise self._died("is not running")
+            errors: list = []
+            writer = threading.Thread(target=self._write, args=(requests, errors), daemon=True)
+            writer.start()
+            try:
+                for g in groups:
+                    for _ in g:  # per-segment scores: not needed for the corpus figure
+                        self._readline()
+                    finals.append(self._readline())
+            finally:
+                writer.join()
         try:
-            return float(final)
+            return [float(f) for f in finals]
         except ValueError:
-            raise ScoringError(f"METEOR answered {final!r} where a score was expected") from None
+            bad = next(f for f in finals if not _is_float(f))
+            raise ScoringError(f"METEOR answered {bad!r} where a score was expected") from None

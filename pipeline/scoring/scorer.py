@@ -252,6 +252,32 @@ class Scorer:
             out[m] = MetricScore(value, base + (f"; {extra}" if extra else ""))
         return Scores(out, len(ids), n_refs, self.tokenizer, seconds)
 
+    def compare(self, hyps_a, hyps_b, refs, *, n_boot: int = 1000, seed: int = 0, meteor_boot: int | None = None,
+                sources: tuple[str, str, str] = ("system A", "system B", "references")):
+        """Paired bootstrap of B - A (``bootstrap.paired_bootstrap``) on the paths both systems
+        generated for: BLEU-4, METEOR (when this Scorer runs it), ROUGE-L, CIDEr, tokenised
+        as in :meth:`score`. Raises InputError when A and B cover different paths."""
+        if self._workdir is None or not self._workdir.exists():
+            raise ScoringError("Scorer is closed")
+        from .bootstrap import paired_bootstrap
+
+        ids_a, texts_a, ref_lists, _ = _prepare(hyps_a, refs, sources[0], sources[2], self.allow_missing)
+        ids_b, texts_b, _, _ = _prepare(hyps_b, refs, sources[1], sources[2], self.allow_missing)
+        if ids_a != ids_b:
+            diff = sorted(set(ids_a) ^ set(ids_b), key=str)
+            raise InputError(sources[1], field="path_id", expected=f"the same paths as {sources[0]} "
+                             f"({len(ids_a)} paths)", got=f"{len(ids_b)} paths; differing: {diff[:5]}")
+        with self._lock:
+            flat = tokenize_texts(texts_a + texts_b + [t for rs in ref_lists for t in rs],
+                                  self.tokenizer, self._workdir, self.resources_dir)
+            n = len(ids_a)
+            tok_a, tok_b, pos, tok_r = flat[:n], flat[n:2 * n], 2 * n, []
+            for rs in ref_lists:
+                tok_r.append(flat[pos:pos + len(rs)])
+                pos += len(rs)
+            return paired_bootstrap(tok_a, tok_b, tok_r, meteor=self._meteor, n_boot=n_boot, seed=seed,
+                                    meteor_boot=meteor_boot)
+
     def _compute(self, ids, tok_h, tok_r, seconds) -> dict[str, tuple[float | None, str]]:
         gts = dict(zip(ids, tok_r))
         res = {pid: [h] for pid, h in zip(ids, tok_h)}
