@@ -171,7 +171,8 @@ class Encoded:
     """Encoder output the decoder attends to: ``ctx`` (B,T,C), ``mask`` (B,T) bool,
     initial decoder ``state`` ((1,B,H), (1,B,H)), attention ``keys``/``values`` (B,T,Q), and
     ``step`` = (keys folded with the query map (B,T,H), key bias (B,T), values folded with
-    the context half of the output combine (B,T,H)) for one-token steps."""
+    the context half of the output combine (B,T,H)) for one-token steps; ``tag`` (B, word_emb)
+    or None: the synthetic-data tag added to every input word (``Speaker.encode``)."""
 
     ctx: torch.Tensor
     mask: torch.Tensor
@@ -179,12 +180,13 @@ class Encoded:
     keys: torch.Tensor | None = None
     values: torch.Tensor | None = None
     step: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None
+    tag: torch.Tensor | None = None   # (B, word_emb) added to every input word embedding (synthetic items)
 
     def _map(self, f, state_f) -> "Encoded":
         g = lambda t: None if t is None else f(t)  # noqa: E731
         return Encoded(f(self.ctx), f(self.mask),
                        (state_f(self.state[0]), state_f(self.state[1])), g(self.keys), g(self.values),
-                       None if self.step is None else tuple(f(t) for t in self.step))
+                       None if self.step is None else tuple(f(t) for t in self.step), g(self.tag))
 
     def index_select(self, idx: torch.Tensor) -> "Encoded":
         return self._map(lambda t: t[idx], lambda t: t[:, idx])
@@ -404,7 +406,10 @@ class InstructionDecoder(nn.Module):
     def forward(self, tokens: torch.Tensor, enc: Encoded, state=None):
         """tokens (B,L) -> logits (B,L,vocab), attention A_D (B,L,T), final LSTM state."""
         enc = self.memory(enc)
-        h, state = self.lstm(self.drop(self.embedding(tokens)), enc.state if state is None else state)
+        x = self.embedding(tokens)
+        if enc.tag is not None:
+            x = x + enc.tag.unsqueeze(1)
+        h, state = self.lstm(self.drop(x), enc.state if state is None else state)
         s = (self.query(self.drop(h)) @ enc.keys.transpose(1, 2)) * self.scale
         attn = torch.softmax(s.masked_fill(~enc.mask.unsqueeze(1), NEG_INF), -1)
         ctx = attn @ enc.values
@@ -430,7 +435,8 @@ class InstructionDecoder(nn.Module):
         dominates a one-token call) and the folded memory of :meth:`step_memory`."""
         kq, kb, vc = self.step_memory(enc).step
         lstm = self.lstm
-        h, c = torch.lstm_cell(self.drop(self.embedding(tok)), (state[0][0], state[1][0]), lstm.weight_ih_l0,
+        x = self.embedding(tok) if enc.tag is None else self.embedding(tok) + enc.tag
+        h, c = torch.lstm_cell(self.drop(x), (state[0][0], state[1][0]), lstm.weight_ih_l0,
                                lstm.weight_hh_l0, lstm.bias_ih_l0, lstm.bias_hh_l0)
         s = torch.baddbmm(kb.unsqueeze(1), self.drop(h).unsqueeze(1), kq.transpose(1, 2)).squeeze(1)
         attn = torch.softmax(s, -1)                                                   # (B,T)
@@ -459,10 +465,12 @@ class Speaker(nn.Module):
         self.decoder = InstructionDecoder(cfg, self.encoder.out_dim, attn_dim)
         # Tagged augmentation: path-mixing texts are joined micro-instructions, longer and
         # flatter than human ones (the embedded world: SAS wrote 42-46 words per instruction
-        # with them vs 36-39 without, humans 38). A learnt vector added to the decoder's start
-        # state of synthetic items lets the model learn grounding from them without taking on
+        # with them vs 36-39 without, humans 38). A learnt vector on the decoder input of
+        # synthetic items lets the model learn grounding from them without taking on
         # their style; generation never sets it (Caswell et al. 2019, "Tagged back-translation").
-        self.synthetic_tag = nn.Parameter(torch.zeros(cfg.hidden)) if cfg.tag_synthetic else None
+        # It is added to every input word, not only the start state: a start-state tag fades
+        # along the LSTM (measured: 45.8 words per instruction with it, 42.5 without).
+        self.synthetic_tag = nn.Parameter(torch.zeros(cfg.word_emb)) if cfg.tag_synthetic else None
 
     def num_parameters(self, trainable: bool = True) -> int:
         return sum(p.numel() for p in self.parameters() if p.requires_grad or not trainable)
@@ -471,8 +479,7 @@ class Speaker(nn.Module):
         enc = self.decoder.memory(self.encoder(b))
         syn = b.get("synthetic")
         if self.synthetic_tag is not None and syn is not None and bool(syn.any()):
-            h, c = enc.state
-            enc.state = (h + syn.to(h.dtype)[None, :, None] * self.synthetic_tag, c)
+            enc.tag = syn.to(self.synthetic_tag.dtype).unsqueeze(-1) * self.synthetic_tag
         return enc
 
     def decode(self, tokens: torch.Tensor, enc: Encoded, state=None):

@@ -115,20 +115,20 @@ class Score(Stage):
 
     def _bootstrap(self, gens, refs, scorer) -> pd.DataFrame:
         """Paired bootstrap of each ``compare`` model against ``baseline`` on the val splits."""
-        missing = sorted({self.baseline, *self.compare} - set(gens["model"]))
-        if missing:
-            raise ValueError(f"[Score] baseline/compare name {missing}, which are not scored "
-                             f"(models: {sorted(gens['model'].unique())})")
+        # models this run does not score (e.g. Report(models=["sas"])) are left out, not an error
+        scored = set(gens["model"])
+        compare = [m for m in self.compare if m in scored and m != self.baseline] if self.baseline in scored else []
         frames = []
+        cols = list(scoring.bootstrap.BOOTSTRAP_COLUMNS)
+        if not compare:
+            return pd.DataFrame(columns=cols)
         splits = [s for s in ("val_seen", "val_unseen", "test") if (gens["split"] == s).any()]
-        total = len(splits) * len([m for m in self.compare if m != self.baseline])
+        total = len(splits) * len(compare)
         for split in splits:
             r = score_tables.references_from_instructions(refs, split, source="instructions.parquet")
             base = score_tables.hypotheses_from_generations(gens[gens.split == split], self.baseline, split,
                                                             source="generations.parquet")
-            for m in self.compare:
-                if m == self.baseline:
-                    continue
+            for m in compare:
                 h = score_tables.hypotheses_from_generations(gens[gens.split == split], m, split,
                                                              source="generations.parquet")
                 self.progress(len(frames) + 1, total, f"bootstrap {m} vs {self.baseline} on {split}")
@@ -136,7 +136,6 @@ class Score(Stage):
                                              sources=(f"generations[{self.baseline}/{split}]",
                                                       f"generations[{m}/{split}]", f"references[{split}]"))
                               .assign(split=split, model_a=self.baseline, model_b=m))
-        cols = list(scoring.bootstrap.BOOTSTRAP_COLUMNS)
         return pd.concat(frames, ignore_index=True)[cols] if frames else pd.DataFrame(columns=cols)
 
     def _floor_generations(self, d) -> pd.DataFrame:

@@ -130,19 +130,23 @@ def test_pano_diagnostics_detect_a_dead_gate():
     assert m.encoder.diagnostics(b)["pano_g_std"] < 1e-6
 
 
-def test_synthetic_tag_changes_only_tagged_start_states():
+def test_synthetic_tag_changes_only_tagged_items():
     cfg = tiny_cfg(dropout=0.0, feat_dropout=0.0)
     torch.manual_seed(0)
     m = Speaker(cfg).eval()
     b = random_batch(cfg, 3, 4, 6, seed=3)
-    plain = m.encode(b).state[0].clone()
+    plain, _ = m(b)
     with torch.no_grad():
         m.synthetic_tag.fill_(0.5)
     b["synthetic"] = torch.tensor([True, False, False])
-    tagged = m.encode(b).state[0]
-    assert torch.allclose(tagged[0, 0], plain[0, 0] + 0.5) and torch.equal(tagged[0, 1:], plain[0, 1:])
+    tagged, _ = m(b)
+    assert not torch.allclose(tagged[0], plain[0]) and torch.allclose(tagged[1:], plain[1:], atol=1e-6)
+    # step-wise decoding sees the same tag as teacher forcing
+    enc = m.encode(b)
+    logits, _, _ = m.step(b["tokens_in"][:, 0], enc, enc.state)
+    assert torch.allclose(logits, tagged[:, 0], atol=1e-5)
     del b["synthetic"]  # generation never tags
-    assert torch.equal(m.encode(b).state[0], plain)
+    assert torch.allclose(m(b)[0], plain)
     # the tag learns from tagged items only
     b["synthetic"] = torch.tensor([True, False, False])
     m.train()
