@@ -68,10 +68,11 @@ CPU_MODEL = dict(word_emb=64, hidden=128, enc_hidden=128, qkv=128, action_emb=16
 # embedded world); 2e-3 with a cosine decay was worse for both. pm_share 0.15: path-mixing items
 # are a fixed 15 % of each batch rather than 500 / 1,580 = 32 % of one pool (chosen on val_seen
 # loss and BLEU; see README "Quality, measured").
-# 2,000 iterations: SAS's panoramic branch only comes alive after ~800-1,200 (val pano_g_std
-# 0.004 at 400, 0.2-0.5 at 1,200, 0.65-0.74 at 2,400) and its val_unseen loss still falls at
-# 2,400 while Speaker-Follower's rises after ~1,600.
-CPU_TRAIN = dict(iterations=2000, batch_size=16, lr=1e-3, val_every=400, ckpt_every=200, log_every=20,
+# 1,200 iterations keep the embedded DAG near 11 min on 2 cores. Both speakers still improve
+# after it (2,000 iterations: the DAG took 14 min 43 s; Speaker-Follower gained more than SAS,
+# README "Quality, measured"); SAS's panoramic branch only comes alive after ~800-1,200
+# (validation pano_g_std 0.004 at 400, 0.3-0.5 at 1,200, 0.65 at 2,000).
+CPU_TRAIN = dict(iterations=1200, batch_size=16, lr=1e-3, val_every=400, ckpt_every=200, log_every=20,
                  val_max_paths=120, val_max_instructions=240, uls_every=2, pm_share=0.15)
 
 _DIM_FIELDS = {"vocab_size", "n_views", "view_dim", "angle_dim", "obj_dim", "obj_geo_dim", "max_objects",
