@@ -320,7 +320,7 @@ def test_bootstrap_section_gives_intervals_and_verdicts(tmp_path):
     t = [t for t in md_tables(md.read_text()) if t[0][:3] == ["Split", "B vs A", "Metric"]]
     assert len(t) == 1
     body = t[0][2:]
-    assert body[0][3:8] == ["30.0", "33.0", "+3.0", "[+1.0, +5.0]", "0.002"] and body[0][-1] == "B better"
+    assert body[0][3:8] == ["30.0", "33.0", "+3.0", "[+1.0, +5.0]", "0.002"] and body[0][-1] == "sas better"
     assert body[1][-1] == "not resolved"
     md2, _ = build_report(ReportInputs(dataset="r2r", scores=scores_df()), tmp_path / "out2")
     assert "paired bootstrap): missing." in md2.read_text()

@@ -454,7 +454,8 @@ def _section_bootstrap(doc: Document, inputs: ReportInputs):
     notes, rows = Notes(), []
     for _, r in df.iterrows():
         lab = lambda m: inputs.model_labels.get(str(m), str(m))  # noqa: E731
-        verdict = "B better" if r["lo"] > 0 else ("A better" if r["hi"] < 0 else "not resolved")
+        verdict = (f"{lab(r['model_b'])} better" if r["lo"] > 0 else
+                   (f"{lab(r['model_a'])} better" if r["hi"] < 0 else "not resolved"))
         rows.append([str(r["split"]), f"{lab(r['model_b'])} vs {lab(r['model_a'])}", str(r["metric"]),
                      f"{100 * r['a']:.1f}", f"{100 * r['b']:.1f}", f"{100 * r['delta']:+.1f}",
                      f"[{100 * r['lo']:+.1f}, {100 * r['hi']:+.1f}]", f"{r['p_not_better']:.3f}",
