@@ -73,6 +73,12 @@ class Report(Stage):
                     arl_logs[m] = pd.read_parquet(p)
             else:
                 logs[m] = pd.read_parquet(t / "train_log.parquet")
+        picked = []  # how each checkpoint was selected (train summaries)
+        for m in self.models:
+            summ = _json(d[f"train.{m}"] / "summary.json") or {}
+            if summ.get("best_metric"):
+                picked.append(f"{m}: {summ['best_metric']} (iteration {summ.get('best_iteration')})")
+        selection = ("checkpoints selected by " + "; ".join(picked)) if picked else ""
         feats = _json(d["features"] / "coverage.json") or {}
         synthetic = dataset().name == "synthetic"
         if synthetic:
@@ -100,7 +106,7 @@ class Report(Stage):
         mix = pd.read_parquet(d["mix"] / "stats.parquet")
         path_mixing = {r.metric: {"ours": r.ours, "paper": r.paper} for r in mix.itertuples()}
         inputs = report.ReportInputs(
-            dataset=dataset().name, description=description,
+            dataset=dataset().name, description=description, selection=selection,
             scores=d["score"] / "scores.parquet", referral=d["score"] / "referral.parquet",
             train_logs=logs, arl_logs=arl_logs or None, detection=detection, lifting=lifting,
             path_mixing=path_mixing, r4r_counts=_json(d["r4r"] / "counts.json"), alignment=alignment,

@@ -73,7 +73,11 @@ CPU_MODEL = dict(word_emb=64, hidden=128, enc_hidden=128, qkv=128, action_emb=16
 # README "Quality, measured"); SAS's panoramic branch only comes alive after ~800-1,200
 # (validation pano_g_std 0.004 at 400, 0.3-0.5 at 1,200, 0.65 at 2,000).
 CPU_TRAIN = dict(iterations=1200, batch_size=16, lr=1e-3, val_every=400, ckpt_every=200, log_every=20,
-                 val_max_paths=120, val_max_instructions=240, uls_every=2, pm_share=0.15)
+                 val_max_paths=120, val_max_instructions=240, uls_every=2, pm_share=0.15, best_metric="loss")
+# best_metric "loss" (val_seen teacher-forced LM loss), not BLEU-4: on 60-80 validation paths the
+# quick BLEU-4 / CIDEr of greedy outputs are noisy and reward generic text (the constant floor
+# scores BLEU-4 30 on the embedded val_unseen). Measured: BLEU-4 selection picked SAS's iteration
+# 400, when its panoramic branch was still dead (5 % unique instructions on val_unseen).
 
 _DIM_FIELDS = {"vocab_size", "n_views", "view_dim", "angle_dim", "obj_dim", "obj_geo_dim", "max_objects",
                "sem_dim", "action_dim", "pad_id", "unk_id", "bos_id", "eos_id"}
