@@ -32,9 +32,10 @@ Reading of the paper where it is loose:
   on) is our addition. Without it the gate saturated within the CPU budget (|pre-activation|
   6.5 on average, 94-100 % of units beyond 3, measured on the embedded world after 1,200
   iterations): c_t is dominated by the part of the attended views that is the same for
-  every step, tanh turns it into a constant, and g_t then varied across paths by 0.000-0.003
+  every step, tanh turns it into a constant, and g_t then varied across paths by 0.000-0.03
   (std), so nothing of the views, objects or rooms reached the decoder. With the norm g_t
-  varies (std 0.53) and the view attention sharpens (mean max weight 0.92 vs 0.50).
+  varies (std 0.3-0.65 over our runs) and the view attention sharpens (mean largest weight
+  0.44-0.95 vs 0.1-0.5). ``SASEncoder.diagnostics`` logs both at every validation.
   ``pano_norm=False`` is the formula as printed; checkpoints from before the switch load
   with it off.
 * f_p: ``affinity="fixed"`` is the row-normalised 8-neighbourhood (+ self) of the 3x12
