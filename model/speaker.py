@@ -306,11 +306,16 @@ class SASEncoder(nn.Module):
         self.drop = Dropout(cfg.dropout)
         self.out_dim = E
 
+    def panoramic(self, b: dict):
+        """Action states h^a (B,T,E), gated panoramic features g (B,T,H), view attention (B,T,V)."""
+        a = self.action(b["actions"])
+        h_a, _ = run_lstm(self.bilstm_a, a, b["n_steps"])
+        g, alpha = self.pano(h_a, b, a)
+        return h_a, g, alpha
+
     def forward(self, b: dict) -> Encoded:
         mask, n = b["step_mask"], b["n_steps"]
-        a = self.action(b["actions"])
-        h_a, _ = run_lstm(self.bilstm_a, a, n)
-        g, _ = self.pano(h_a, b, a)
+        h_a, g, _ = self.panoramic(b)
         h_v, _ = run_lstm(self.lstm_v, self.drop(g), n)
         s = self.q_a(h_a) @ self.k_v(h_v).transpose(1, 2) / math.sqrt(self.q_a.out_features)
         alpha_w = torch.softmax(s.masked_fill(~mask.unsqueeze(1), NEG_INF), -1)   # (B,T,T)
@@ -325,9 +330,7 @@ class SASEncoder(nn.Module):
         the batch's steps (averaged over units; ~0 means the views, objects and rooms do not
         reach the decoder, see ``pano_norm``); ``pano_attn_max``: mean largest view weight
         (1/36 = uniform attention)."""
-        a = self.action(b["actions"])
-        h_a, _ = run_lstm(self.bilstm_a, a, b["n_steps"])
-        g, alpha = self.pano(h_a, b, a)
+        _, g, alpha = self.panoramic(b)
         sm = b["step_mask"]
         return {"pano_g_std": float(g[sm].std(0).mean()) if int(sm.sum()) > 1 else float("nan"),
                 "pano_attn_max": float(alpha.max(-1).values[sm].mean())}

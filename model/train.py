@@ -38,6 +38,7 @@ import pandas as pd
 import torch
 
 from pipeline.errors import InputError
+from pipeline.scoring.bootstrap import bleu_from_statistics, bleu_statistics
 
 from .config import RESUME_SAFE_FIELDS, SpeakerConfig, TrainConfig
 from .data import SpeakerDataset, collate
@@ -57,26 +58,11 @@ def _ngrams(words: Sequence[str], n: int) -> Counter:
 
 def quick_bleu4(hyps: Sequence[Sequence[str]], refs: Sequence[Sequence[Sequence[str]]]) -> float:
     """Corpus BLEU-4 (Papineni et al.), clipped counts over all references, brevity penalty
-    with the closest reference length, as pycocoevalcap computes it (no smoothing)."""
-    match = np.zeros(4)
-    total = np.zeros(4)
-    hyp_len = ref_len = 0
-    for h, rs in zip(hyps, refs):
-        hyp_len += len(h)
-        ref_len += min((abs(len(r) - len(h)), len(r)) for r in rs)[1]
-        for n in range(1, 5):
-            hc = _ngrams(h, n)
-            best: Counter = Counter()
-            for r in rs:
-                best |= _ngrams(r, n)
-            match[n - 1] += sum(min(c, best[g]) for g, c in hc.items())
-            total[n - 1] += max(len(h) - n + 1, 0)
-    if hyp_len == 0:
+    with the closest reference length, as pycocoevalcap computes it (no smoothing): the
+    bootstrap's per-path statistics summed over the corpus."""
+    if not hyps:
         return 0.0
-    # pycocoevalcap's guards against zero counts, so the two agree to float precision
-    logp = np.log((match + 1e-15) / (total + 1e-9)).mean()
-    bp = 1.0 if hyp_len >= ref_len else math.exp(1.0 - ref_len / hyp_len)
-    return float(bp * math.exp(logp))
+    return float(bleu_from_statistics(bleu_statistics(hyps, refs).sum(0)))
 
 
 def quick_cider(hyps: Sequence[Sequence[str]], refs: Sequence[Sequence[Sequence[str]]], sigma: float = 6.0) -> float:
@@ -318,16 +304,18 @@ def evaluate(model: Speaker, ds: SpeakerDataset, cfg: TrainConfig) -> dict[str, 
         idx = ds.first_item_per_path()
         idx = idx[_spread(len(idx), cfg.val_max_paths)]
         refs_by_path = ds.references()
-        hyps, refs = [], []
+        hyps, refs, first = [], [], None
         for s in range(0, len(idx), cfg.val_batch_size):
             items = [ds[int(i)] for i in idx[s:s + cfg.val_batch_size]]
-            ids, _ = greedy_decode(model, collate(items), cfg.decode_max_len)
+            batch = collate(items)
+            first = batch if first is None else first
+            ids, _ = greedy_decode(model, batch, cfg.decode_max_len)
             hyps += [ds.vocab.decode(x) for x in ids]
             refs += [refs_by_path[it["path_id"]] for it in items]
         out = {"loss": lm_sum / max(tokens, 1), "tal": tal_sum / max(tokens, 1),
                "bleu4": quick_bleu4(hyps, refs), "cider": quick_cider(hyps, refs)}
-        if hasattr(model.encoder, "diagnostics"):  # SAS: log whether the panoramic branch is used
-            out.update(model.encoder.diagnostics(collate([ds[int(i)] for i in idx[:cfg.val_batch_size]])))
+        if hasattr(model.encoder, "diagnostics") and first is not None:  # SAS: is the panoramic branch used?
+            out.update(model.encoder.diagnostics(first))
     return out
 
 

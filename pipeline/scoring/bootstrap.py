@@ -31,12 +31,15 @@ BOOTSTRAP_COLUMNS = ("split", "model_a", "model_b", "metric", "a", "b", "delta",
                      "p_not_better", "n", "n_boot")
 
 
-def bleu_statistics(hyps: Sequence[str], refs: Sequence[Sequence[str]], n: int = 4) -> np.ndarray:
-    """(N, 2n + 2): clipped matches 1..n, hypothesis n-grams 1..n, hyp length, closest ref length."""
+def bleu_statistics(hyps: Sequence[str | Sequence[str]], refs: Sequence[Sequence[str | Sequence[str]]],
+                    n: int = 4) -> np.ndarray:
+    """(N, 2n + 2): clipped matches 1..n, hypothesis n-grams 1..n, hyp length, closest ref length.
+    Texts are space-joined tokens or token lists."""
+    words = lambda t: t.split() if isinstance(t, str) else list(t)  # noqa: E731
     out = np.zeros((len(hyps), 2 * n + 2))
     for i, (h, rs) in enumerate(zip(hyps, refs)):
-        hw = h.split()
-        rws = [r.split() for r in rs]
+        hw = words(h)
+        rws = [words(r) for r in rs]
         for k in range(1, n + 1):
             hc = Counter(tuple(hw[j:j + k]) for j in range(len(hw) - k + 1))
             best: Counter = Counter()

@@ -100,6 +100,21 @@ class MeteorProcess:
         except OSError as exc:  # broken pipe: reported by the reader as a dead process
             errors.append(exc)
 
+    def _exchange(self, requests: bytes, read):
+        """Send ``requests`` and return ``read()`` of the answers, under the process lock.
+        The requests are streamed from a thread while ``read`` consumes the answers here:
+        writing them all first could fill both pipes and deadlock."""
+        with self._lock:
+            if not self.alive:
+                raise self._died("is not running")
+            errors: list = []
+            writer = threading.Thread(target=self._write, args=(requests, errors), daemon=True)
+            writer.start()
+            try:
+                return read()
+            finally:
+                writer.join()
+
     def corpus_score(self, hyps: Sequence[str], refs: Sequence[Sequence[str]]) -> float:
         return self.eval_stats(self.segment_stats(hyps, refs))
 
@@ -112,18 +127,7 @@ class MeteorProcess:
         requests = "".join(
             "SCORE ||| " + " ||| ".join(_clean_ref(r) for r in rs) + " ||| " + _clean_hyp(h) + "\n"
             for h, rs in zip(hyps, refs)).encode("utf-8")
-        with self._lock:
-            if not self.alive:
-                raise self._died("is not running")
-            # Stream all requests from a thread while reading answers here: writing them
-            # all first could fill both pipes and deadlock.
-            errors: list = []
-            writer = threading.Thread(target=self._write, args=(requests, errors), daemon=True)
-            writer.start()
-            try:
-                return [self._readline() for _ in hyps]
-            finally:
-                writer.join()
+        return self._exchange(requests, lambda: [self._readline() for _ in hyps])
 
     def eval_stats(self, stats: Sequence[str]) -> float:
         """Corpus METEOR of the segments whose ``segment_stats`` lines are given."""
@@ -135,20 +139,15 @@ class MeteorProcess:
         if not groups or any(len(g) == 0 for g in groups):
             raise ValueError("eval_many needs groups of at least one segment")
         requests = "".join("EVAL ||| " + " ||| ".join(g) + "\n" for g in groups).encode("utf-8")
-        finals = []
-        with self._lock:
-            if not self.alive:
-                raise self._died("is not running")
-            errors: list = []
-            writer = threading.Thread(target=self._write, args=(requests, errors), daemon=True)
-            writer.start()
-            try:
-                for g in groups:
-                    for _ in g:  # per-segment scores: not needed for the corpus figure
-                        self._readline()
-                    finals.append(self._readline())
-            finally:
-                writer.join()
+
+        def read() -> list[str]:
+            finals = []
+            for g in groups:
+                for _ in g:  # per-segment scores: not needed for the corpus figure
+                    self._readline()
+                finals.append(self._readline())
+            return finals
+        finals = self._exchange(requests, read)
         try:
             return [float(f) for f in finals]
         except ValueError:
