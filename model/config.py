@@ -82,6 +82,11 @@ class SpeakerConfig:
                                       # when generating: tagged augmentation (Caswell et al. 2019), see speaker.py
     pano_norm: bool = True            # LayerNorm on the panoramic context c before the tanh gate g_t
                                       # (False: the paper's formula as printed; see speaker.py)
+    temporal_values: str = "action"   # values of the step attention alpha_w: "action" = c_w = alpha_w h^a (the
+                                      # paper as printed); "panoramic" = alpha_w h^v (our earlier reading)
+    va_input: str = "fused"           # BiLSTM_VA input: "fused" = h~ (which holds c_w; 14.36M parameters at
+                                      # the paper size, the count of the published code); "concat" = [c_w ; h~]
+                                      # (a literal reading of BiLSTM_VA(c_w, h~), +1.05M parameters)
     object_pool: str = "mean"         # pooling of a view's objects into E_so: "mean" | "max"
     use_structural: bool = True       # E_so (objects) in f_cs
     use_semantic: bool = True         # E_sm (per-view obj-rel-obj triple) in f_cs
@@ -102,6 +107,10 @@ class SpeakerConfig:
             raise ValueError(f"SpeakerConfig.affinity: expected 'fixed' or 'learnt', got {self.affinity!r}")
         if self.pano_query not in ("state", "state_action"):
             raise ValueError(f"SpeakerConfig.pano_query: expected 'state' or 'state_action', got {self.pano_query!r}")
+        if self.temporal_values not in ("action", "panoramic"):
+            raise ValueError(f"SpeakerConfig.temporal_values: expected 'action' or 'panoramic', got {self.temporal_values!r}")
+        if self.va_input not in ("concat", "fused"):
+            raise ValueError(f"SpeakerConfig.va_input: expected 'concat' or 'fused', got {self.va_input!r}")
         if self.object_pool not in ("mean", "max"):
             raise ValueError(f"SpeakerConfig.object_pool: expected 'mean' or 'max', got {self.object_pool!r}")
         if self.affinity_self > 1.0:
@@ -149,7 +158,8 @@ class SpeakerConfig:
 
 # SpeakerConfig fields added after checkpoints were written, with the value that reproduces
 # those checkpoints' models (their state dicts have no parameters for the new behaviour).
-_SPEAKER_LEGACY = {"pano_norm": False, "pano_query": "state", "tag_synthetic": False}
+_SPEAKER_LEGACY = {"pano_norm": False, "pano_query": "state", "tag_synthetic": False,
+                   "temporal_values": "panoramic"}
 
 
 # TrainConfig fields that may differ between a checkpoint and the run resuming it: they do

@@ -12,7 +12,7 @@ SAS (``arch="sas"``)::
     c_t    = sum_i alpha_i (f_p f_cs)_i                     f_p: 36x36 view-patch affinity
     g_t    = tanh(W_g [c_t ; h^a_t]);  h^v = LSTM_v(g)      (B,T,H)
     alpha_w= softmax(Q_a(h^a) K_v(h^v)^T / sqrt(d))         over steps (B,T,T)
-    c_w    = alpha_w h^v;  h~ = tanh(W [c_w ; h^v]);  h^va = BiLSTM_VA(h~)   (B,T,E)
+    c_w    = alpha_w h^a;  h~ = tanh(W [c_w ; h^v]);  h^va = BiLSTM_VA(h~)   (B,T,E)
     decoder: h^X = LSTM_X(emb(w_<t)) from BiLSTM_VA's final state; scaled-dot
              attention A_D = softmax(Q_X(h^X) h^va^T / sqrt(d)) over steps, values
              F_v(h^va); logits = W_o tanh(W_c [ctx ; h^X]).
@@ -21,9 +21,15 @@ Reading of the paper where it is loose:
 
 * The paper's values ``V = F_v(h^X)`` would come from the query side; we take the values
   from the vision-action context ``F_v(h^va)`` (the keys are ``h^va`` itself, as written).
-* ``c_w = sum alpha_w h^a`` reads as attention *values* from the action state; we use the
-  panoramic state h^v as values (the text: "attention to the panoramic feature").
-* ``BiLSTM_VA(c_w, h~)`` is fed h~ (which already mixes c_w and h^v).
+* ``c_w = sum alpha_w h^a`` as printed: the step attention's values are the action states
+  (``temporal_values="action"``). Sessions 1-4 took the values from h^v ("panoramic", what
+  checkpoints of then load with). That cut the actions off the decoder: they reached it only
+  through the tanh gate g_t, where the normalised panoramic context outweighs them, and SAS
+  named the first turn of a val_unseen path correctly 40 % of the time against
+  Speaker-Follower's 80 % (embedded world, greedy; 69-82 % with the printed values).
+* ``BiLSTM_VA(c_w, h~)`` is fed h~ (which holds c_w): ``va_input="fused"``, 14.36M parameters
+  at the paper size, the published code's count; ``"concat"`` feeds [c_w ; h~] (+1.05M) and
+  measured the same (val_unseen loss 1.246 vs 1.245, one seed).
 * Objects are pooled per view with a masked **mean** (``object_pool="max"``: masked max)
   of the raw encodings [f_o, cx, cy, s_o, d_o]; views without objects give zeros.
 * The room encoding is one vector per step: ``W_r e_room`` is the same for all 36 views,
@@ -299,8 +305,10 @@ class SASEncoder(nn.Module):
         self.lstm_v = nn.LSTM(H, H, batch_first=True)
         self.q_a = nn.Linear(E, Q)
         self.k_v = nn.Linear(H, Q)
-        self.fuse = nn.Linear(2 * H, H)
-        self.bilstm_va = nn.LSTM(H, E // 2, num_layers=cfg.va_layers, bidirectional=True, batch_first=True,
+        self.cfg = cfg
+        cw_dim = E if cfg.temporal_values == "action" else H
+        self.fuse = nn.Linear(cw_dim + H, H)
+        self.bilstm_va = nn.LSTM(H + (cw_dim if cfg.va_input == "concat" else 0), E // 2, num_layers=cfg.va_layers, bidirectional=True, batch_first=True,
                                  dropout=cfg.dropout if cfg.va_layers > 1 else 0.0)
         self.init = StateBridge(E, H)
         self.drop = Dropout(cfg.dropout)
@@ -319,9 +327,10 @@ class SASEncoder(nn.Module):
         h_v, _ = run_lstm(self.lstm_v, self.drop(g), n)
         s = self.q_a(h_a) @ self.k_v(h_v).transpose(1, 2) / math.sqrt(self.q_a.out_features)
         alpha_w = torch.softmax(s.masked_fill(~mask.unsqueeze(1), NEG_INF), -1)   # (B,T,T)
-        c_w = alpha_w @ h_v
+        c_w = alpha_w @ (h_a if self.cfg.temporal_values == "action" else h_v)
         h_t = torch.tanh(self.fuse(torch.cat([c_w, h_v], -1)))
-        h_va, (hn, cn) = run_lstm(self.bilstm_va, self.drop(h_t), n)
+        x_va = torch.cat([c_w, h_t], -1) if self.cfg.va_input == "concat" else h_t
+        h_va, (hn, cn) = run_lstm(self.bilstm_va, self.drop(x_va), n)
         return Encoded(h_va, mask, self.init(final_state(hn, True), final_state(cn, True)))
 
     @torch.no_grad()

@@ -130,6 +130,33 @@ def test_pano_diagnostics_detect_a_dead_gate():
     assert m.encoder.diagnostics(b)["pano_g_std"] < 1e-6
 
 
+@pytest.mark.parametrize("reading", [dict(temporal_values="action", va_input="fused"),
+                                     dict(temporal_values="action", va_input="concat"),
+                                     dict(temporal_values="panoramic", va_input="concat")])
+def test_actions_reach_the_decoder_without_the_panoramic_gate(reading):
+    """With g_t constant (a dead gate) and a uniform step attention, the printed formula
+    c_w = alpha_w h^a still carries the actions to BiLSTM_VA; with values from h^v (the
+    reading of sessions 1-4) nothing of the actions reaches the decoder, concat or not."""
+    def outputs(cfg):
+        torch.manual_seed(0)
+        m = Speaker(cfg).eval()
+        with torch.no_grad():
+            m.encoder.pano.gate.weight.zero_()
+            m.encoder.q_a.weight.zero_()
+            m.encoder.q_a.bias.zero_()
+        b = random_batch(cfg, 2, 4, 6, seed=4)
+        b2 = dict(b, actions=torch.flip(b["actions"], [0]))   # same views, other actions
+        return m.encoder(b).ctx, m.encoder(b2).ctx
+    cfg = tiny_cfg(dropout=0.0, feat_dropout=0.0, **reading)
+    x, y = outputs(cfg)
+    if reading["temporal_values"] == "action":
+        assert (x - y).abs().max() > 1e-3
+    else:  # h^v is the same for every path: actions never reach the decoder
+        assert torch.allclose(x, y, atol=1e-6)
+    legacy = outputs(tiny_cfg(dropout=0.0, feat_dropout=0.0, temporal_values="panoramic", va_input="fused"))
+    assert torch.allclose(*legacy, atol=1e-6)
+
+
 def test_synthetic_tag_changes_only_tagged_items():
     cfg = tiny_cfg(dropout=0.0, feat_dropout=0.0)
     torch.manual_seed(0)
@@ -452,3 +479,15 @@ def test_generate_one_per_path(real):
     assert list(df.columns) == ["path_id", "instr_id", "decoding", "text"]
     assert len(df) == real["paths"]["path_id"].nunique() and (df["decoding"] == "beam3").all()
 
+
+
+def test_checkpoint_config_without_new_switches_loads_the_model_it_was():
+    """A config dict written before a switch existed rebuilds that model (its state dict
+    loads strictly): the session-1-4 SAS took the step attention's values from h^v."""
+    cfg = tiny_cfg()
+    old = {k: v for k, v in cfg.to_dict().items() if k not in ("temporal_values", "pano_norm")}
+    back = SpeakerConfig.from_dict(old)
+    assert back.temporal_values == "panoramic" and not back.pano_norm
+    assert SpeakerConfig.from_dict(cfg.to_dict()) == cfg
+    old_model = Speaker(tiny_cfg(temporal_values="panoramic", pano_norm=False))
+    Speaker(back).load_state_dict(old_model.state_dict())
