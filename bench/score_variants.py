@@ -9,7 +9,8 @@ Each name is a ``tasks.speaker.VARIANTS`` key (or ``arl_cnn`` / ``arl_gru``); mi
 ``--no-train``: score what is there). Scores val_seen / val_unseen with the code the Score
 stage runs (``tasks.evaluate.score_generations``, landmarks, diversity) but without R4R,
 SPICE, referral analysis or writing ``score/``: a quick look, not an artifact. Prints one
-row per split and model, x100 (length in R2R tokens, ``distinct`` = distinct instructions).
+row per split and model, x100 (length in R2R tokens, ``distinct`` = distinct instructions;
+``first_turn`` / ``room_recall`` from ``pipeline.scoring.grounding``).
 """
 from __future__ import annotations
 
@@ -47,12 +48,13 @@ def main():
                      ignore_index=True)
     gens = gens[gens.split.isin(args.splits)]
     with scoring.Scorer(metrics=["BLEU", "METEOR", "ROUGE-L", "CIDEr"]) as sc:
-        rows = [score_generations(gens, refs, sc), Score._diversity(gens, refs)]
+        rows = [score_generations(gens, refs, sc), Score._diversity(gens, refs), Score._grounding(gens, refs)]
     if d["boxes"].exists():  # the embedded world: landmark grounding
         rows.append(Score._landmarks(d, gens, refs))
     s = pd.concat(rows, ignore_index=True)
     t = s.pivot_table(index=["split", "model"], columns="metric", values="value")
-    cols = [c for c in ("BLEU-4", "METEOR", "ROUGE-L", "CIDEr", "landmark_precision", "landmark_recall") if c in t]
+    cols = [c for c in ("BLEU-4", "METEOR", "ROUGE-L", "CIDEr", "landmark_precision", "landmark_recall",
+                        "first_turn", "room_recall") if c in t]
     out = (t[cols] * 100).round(1)
     out["length"] = t["mean_length"].round(1)
     out["distinct"] = gens.groupby(["split", "model"]).text.nunique()

@@ -17,7 +17,7 @@ import pandas as pd
 
 from pipeline import augment, landmarks, nlp, referral, scoring
 from pipeline import floors as floors_lib  # (Score has a `floors` parameter)
-from pipeline.scoring import diversity
+from pipeline.scoring import diversity, grounding
 from pipeline.scoring import tables as score_tables
 from tasks.base import Stage, dataset
 from tasks.speaker import VARIANTS, Generate, SpeakerData, TrainSpeaker, speaker_requires
@@ -110,7 +110,7 @@ class Score(Stage):
             c = counts.loc[g["text"].to_numpy()].reset_index(drop=True).assign(instr_id=g["path_id"].astype(str).to_numpy())
             rows.append({"model": m, "split": s, **referral.referral_summary(c)})
         out.write_parquet("referral.parquet", pd.DataFrame(rows))
-        scores = pd.concat([scores, self._diversity(gens, refs)], ignore_index=True)
+        scores = pd.concat([scores, self._diversity(gens, refs), self._grounding(gens, refs)], ignore_index=True)
         if "boxes" in d:
             scores = pd.concat([scores, self._landmarks(d, gens, refs)], ignore_index=True)
         out.write_parquet("scores.parquet", scores)
@@ -166,6 +166,17 @@ class Score(Stage):
             for k, v in diversity.diversity(first["text"]).items():
                 rows.append({"model": "human", "split": s, "metric": k, "value": v, "n": len(first),
                              "note": "R2R tokens, the first human reference of every path"})
+        return pd.DataFrame(rows)
+
+    @staticmethod
+    def _grounding(gens, refs) -> pd.DataFrame:
+        """Turn / room / stop-word agreement with the references per model and split."""
+        rows = []
+        for (m, s), g in gens.groupby(["model", "split"]):
+            res = grounding.grounding_scores(g, refs[refs.split == s])
+            for k in grounding.METRICS:
+                rows.append({"model": m, "split": s, "metric": k, "value": res[k], "n": res["n"],
+                             "note": "against the human references of the path (pipeline/scoring/grounding.py)"})
         return pd.DataFrame(rows)
 
     @staticmethod

@@ -309,6 +309,19 @@ def test_diversity_section_from_score_rows(tmp_path):
     assert "Length and diversity of the generations: missing." in md2.read_text()
 
 
+def test_grounding_section_from_score_rows(tmp_path):
+    from pipeline.report import ReportInputs
+    from pipeline.scoring import grounding
+
+    extra = [("sas_tf", "val_unseen", k, 0.5 if k == "first_turn" else 0.75, 783, "") for k in grounding.METRICS]
+    scores = pd.concat([scores_df(), pd.DataFrame(extra, columns=scores_df().columns)], ignore_index=True)
+    md, _ = build_report(ReportInputs(dataset="r2r", scores=scores), tmp_path / "out")
+    tab = [t for t in md_tables(md.read_text()) if t[0][:3] == ["Speaker", "Split", "First turn"]]
+    assert len(tab) == 1 and tab[0][2][:4] == ["sas_tf", "val_unseen", "0.5", "0.75"]
+    md2, _ = build_report(ReportInputs(dataset="r2r", scores=scores_df()), tmp_path / "out2")
+    assert "Turns, rooms and stop word against the references: missing." in md2.read_text()
+
+
 def test_bootstrap_section_gives_intervals_and_verdicts(tmp_path):
     from pipeline.report import ReportInputs
 

@@ -412,13 +412,12 @@ DIVERSITY_FIELDS = (("mean_length", "Mean length"), ("distinct-1", "Distinct-1")
                     ("unique_instructions", "Unique instr."))
 
 
-def _section_diversity(doc: Document, inputs: ReportInputs):
-    """Length and distinct-n per model and split: the scores table's diversity rows (Score)."""
-    title = "Length and diversity of the generations"
+def _section_metric_rows(doc: Document, inputs: ReportInputs, title: str, fields, note: str):
+    """One row per model and split of the scores table's ``fields`` metrics (Score writes them)."""
     doc.h(1, title)
     inp = _load(inputs, "scores")
     df = inp.value if isinstance(inp.value, pd.DataFrame) else None
-    keys = [k for k, _ in DIVERSITY_FIELDS]
+    keys = [k for k, _ in fields]
     if df is None or "metric" not in df or not df["metric"].isin(keys).any():
         doc.missing(title, inp.reason or f"{inp.source} has no {', '.join(keys)} rows (Score writes them)")
         return
@@ -429,10 +428,28 @@ def _section_diversity(doc: Document, inputs: ReportInputs):
         v = dict(zip(g["metric"], g["value"]))
         rows.append([inputs.model_labels.get(str(model), str(model)), str(split)]
                     + [fmt(v[k], notes) if k in v else notes.cell("—", f"no {k} row in {inp.source}") for k in keys])
-    doc.table(Table(["Speaker", "Split"] + [n for _, n in DIVERSITY_FIELDS], rows, caption=title,
-                    source=f"this run: {inp.source}", notes=[
-                        "R2R tokens, one instruction per path; distinct-n = distinct n-grams / all n-grams of "
-                        "the split; 'human' = the first reference of every path."] + notes.lines()))
+    doc.table(Table(["Speaker", "Split"] + [n for _, n in fields], rows, caption=title,
+                    source=f"this run: {inp.source}", notes=[note] + notes.lines()))
+
+
+def _section_diversity(doc: Document, inputs: ReportInputs):
+    """Length and distinct-n per model and split: the scores table's diversity rows (Score)."""
+    _section_metric_rows(doc, inputs, "Length and diversity of the generations", DIVERSITY_FIELDS,
+                         "R2R tokens, one instruction per path; distinct-n = distinct n-grams / all n-grams of "
+                         "the split; 'human' = the first reference of every path.")
+
+
+GROUNDING_FIELDS = (("first_turn", "First turn"), ("turn_sequence", "Turn sequence"),
+                    ("room_precision", "Room P"), ("room_recall", "Room R"), ("final_room", "Final room"),
+                    ("stop_word", "Stop word"))
+
+
+def _section_grounding(doc: Document, inputs: ReportInputs):
+    """Turns, rooms and stop word against the references (``pipeline.scoring.grounding``)."""
+    _section_metric_rows(doc, inputs, "Turns, rooms and stop word against the references", GROUNDING_FIELDS,
+                         "Fractions of paths (room P/R: means over paths naming a room): the first turn phrase / "
+                         "the whole turn sequence / the last room / the last word equal those of some human "
+                         "reference of the path; room categories with synonyms folded (pipeline/scoring/grounding.py).")
 
 
 BOOTSTRAP_NEED = ("split", "model_a", "model_b", "metric", "a", "b", "delta", "lo", "hi", "p_not_better")
@@ -758,6 +775,7 @@ def build_document(inputs: ReportInputs) -> Document:
     _section_ablation(doc, inputs)
     _section_referral(doc, inputs)
     _section_diversity(doc, inputs)
+    _section_grounding(doc, inputs)
     _section_bootstrap(doc, inputs)
     counter = [0]
     doc.h(1, "Training")
