@@ -94,6 +94,8 @@ class SpeakerConfig:
     # --- regularisation ---
     dropout: float = 0.3              # embedding / hidden dropout
     feat_dropout: float = 0.3         # feature dropout on image features (EnvDrop-style)
+    room_dropout: float = 0.0         # training: drop a whole item's room encoding with this probability, so
+                                      # SAS also learns to speak without room labels (R2R: val_unseen has none)
     # --- special token ids (fixed by model.vocab) ---
     pad_id: int = 0
     unk_id: int = 1
@@ -113,6 +115,8 @@ class SpeakerConfig:
             raise ValueError(f"SpeakerConfig.va_input: expected 'concat' or 'fused', got {self.va_input!r}")
         if self.object_pool not in ("mean", "max"):
             raise ValueError(f"SpeakerConfig.object_pool: expected 'mean' or 'max', got {self.object_pool!r}")
+        if not 0.0 <= self.room_dropout < 1.0:
+            raise ValueError(f"SpeakerConfig.room_dropout: expected a probability in [0, 1), got {self.room_dropout}")
         if self.affinity_self > 1.0:
             raise ValueError(f"SpeakerConfig.affinity_self: expected <= 1 (< 0 = uniform), got {self.affinity_self}")
         if self.enc_hidden % 2:

@@ -276,16 +276,27 @@ class PanoramicRoomObjectAttention(nn.Module):
             z = torch.matmul(beta, x)                          # (B,T,1,D) = sum_j beta_j x_j
             c = c + w((z if m is None else z * m).squeeze(-2))
         if self.w_room is not None:
-            c = c + self.w_room(b["room_sem"] * b["room_sem_mask"].unsqueeze(-1).to(c.dtype))
+            c = c + self.w_room(self.room_input(b, c.dtype))
         g = torch.tanh(self.gate(torch.cat([self.norm(c), h_a], -1)))
         return g, alpha
+
+    def room_input(self, b: dict, dtype) -> torch.Tensor:
+        """Room encodings (B,T,S), zero where the provider has none; in training a whole
+        item's rooms are dropped with ``room_dropout``: on R2R no val_unseen viewpoint has a
+        room label, and a SAS that always had them in training stops talking sense without
+        them (session 5: pano_g_std 0.76 on val_seen vs 0.11 on val_unseen)."""
+        m = b["room_sem_mask"]
+        p = self.cfg.room_dropout
+        if self.training and p > 0:
+            m = m & (torch.rand(m.shape[0], 1) >= p)
+        return b["room_sem"] * m.unsqueeze(-1).to(dtype)
 
     def forward_direct(self, h_a: torch.Tensor, b: dict, a: torch.Tensor | None = None) -> torch.Tensor:
         """The unfolded formula (f_cs materialised for every view); reference for tests."""
         parts = self.inputs(b)
         f_cs = sum(w(x if m is None else x * m) for x, w, m in parts)
         if self.w_room is not None:
-            f_cs = f_cs + self.w_room(b["room_sem"] * b["room_sem_mask"].unsqueeze(-1).to(f_cs.dtype)).unsqueeze(-2)
+            f_cs = f_cs + self.w_room(self.room_input(b, f_cs.dtype)).unsqueeze(-2)
         q = self._query(h_a, a).unsqueeze(-2)                  # (B,T,1,Q)
         k = self.key(f_cs)                                     # (B,T,V,Q)
         alpha = torch.softmax((q * k).sum(-1) / math.sqrt(q.shape[-1]), -1)

@@ -100,7 +100,7 @@ def test_view_affinity_grid():
 
 @pytest.mark.parametrize("variant", [dict(), dict(affinity="learnt"), dict(object_pool="max"),
                                      dict(use_structural=False, use_semantic=False, use_room=False),
-                                     dict(pano_query="state_action", pano_norm=False)])
+                                     dict(pano_query="state_action", pano_norm=False), dict(room_dropout=0.5)])
 def test_folded_panoramic_attention_equals_direct_formula(variant):
     cfg = tiny_cfg(**variant)
     m = Speaker(cfg)
@@ -155,6 +155,29 @@ def test_actions_reach_the_decoder_without_the_panoramic_gate(reading):
         assert torch.allclose(x, y, atol=1e-6)
     legacy = outputs(tiny_cfg(dropout=0.0, feat_dropout=0.0, temporal_values="panoramic", va_input="fused"))
     assert torch.allclose(*legacy, atol=1e-6)
+
+
+def test_room_dropout_drops_whole_items_in_training_only():
+    cfg = tiny_cfg(dropout=0.0, feat_dropout=0.0, room_dropout=0.5)
+    torch.manual_seed(0)
+    m = Speaker(cfg)
+    b = random_batch(cfg, 16, 4, 6, seed=5)
+    b["room_sem_mask"] = torch.ones_like(b["room_sem_mask"])
+    pano = m.encoder.pano
+    h_a = torch.randn(16, 4, cfg.enc_hidden)
+    none = dict(b, room_sem_mask=torch.zeros_like(b["room_sem_mask"]))
+    m.eval()
+    g_full, _ = pano(h_a, b)
+    g_none, _ = pano(h_a, none)
+    assert torch.allclose(pano(h_a, b)[0], g_full)          # no dropout at evaluation
+    m.train()
+    torch.manual_seed(1)
+    g, _ = pano(h_a, b)
+    dropped = [bool(torch.allclose(g[i], g_none[i], atol=1e-6)) for i in range(16)]
+    kept = [bool(torch.allclose(g[i], g_full[i], atol=1e-6)) for i in range(16)]
+    assert all(d != k for d, k in zip(dropped, kept)) and 0 < sum(dropped) < 16
+    with pytest.raises(ValueError, match="room_dropout"):
+        tiny_cfg(room_dropout=1.0)
 
 
 def test_synthetic_tag_changes_only_tagged_items():
