@@ -217,8 +217,10 @@ class TrainSpeaker(Stage):
                  if hasattr(self, f.name) and getattr(self, f.name) is not None}
         set_m = {f.name: getattr(self, f.name) for f in dataclasses.fields(mc)
                  if hasattr(self, f.name) and getattr(self, f.name) is not None}
-        tc = tc.replace(**set_t, **{k: v for k, v in ov.items() if k in {f.name for f in dataclasses.fields(tc)}})
-        mc = mc.replace(**set_m, **{k: v for k, v in ov.items() if k in {f.name for f in dataclasses.fields(mc)}})
+        # the variant's own entry wins over a [TrainSpeaker] setting of the same field: it is
+        # what the variant is (sas_no_room has no rooms whatever the profile says)
+        tc = tc.replace(**{**set_t, **{k: v for k, v in ov.items() if k in {f.name for f in dataclasses.fields(tc)}}})
+        mc = mc.replace(**{**set_m, **{k: v for k, v in ov.items() if k in {f.name for f in dataclasses.fields(mc)}}})
         return tc, mc
 
     def work_dir(self):

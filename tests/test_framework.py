@@ -183,3 +183,17 @@ def test_speaker_variant_table_is_fingerprinted_per_entry(monkeypatch):
     after = fp("sas"), fp("speaker_follower")
     assert after[0] != before[0] and after[1] == before[1]
     Register.clear_instance_cache()
+
+
+def test_variant_entry_wins_over_a_profile_setting_of_the_same_field():
+    """[TrainSpeaker] use_room = true with variant sas_no_room: no rooms, and no TypeError
+    for the field being given twice."""
+    from luigi.task_register import Register
+
+    from tasks import speaker
+    Register.clear_instance_cache()
+    tc, mc = speaker.TrainSpeaker(variant="sas_no_room", use_room=True, room_dropout=0.25).configs()
+    assert mc.use_room is False and mc.room_dropout == 0.25
+    tc, mc = speaker.TrainSpeaker(variant="sas_room_drop", room_dropout=0.1).configs()
+    assert mc.room_dropout == 0.5
+    Register.clear_instance_cache()
