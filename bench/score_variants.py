@@ -54,6 +54,7 @@ def main():
     s = pd.concat(rows, ignore_index=True)
     t = s.pivot_table(index=["split", "model"], columns="metric", values="value")
     cols = [c for c in ("BLEU-4", "METEOR", "ROUGE-L", "CIDEr", "landmark_precision", "landmark_recall",
+                        "landmark_ref_precision",
                         "first_turn", "room_recall") if c in t]
     out = (t[cols] * 100).round(1)
     out["length"] = t["mean_length"].round(1)

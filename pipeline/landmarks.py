@@ -7,6 +7,10 @@ found in the instruction's R2R tokens. Per model and split:
 - ``landmark_precision``: mentions that are visible along the path / all mentions;
 - ``landmark_recall``: distinct visible classes named / distinct visible classes that the
   human references of the path name (the ones worth naming);
+- ``landmark_ref_precision``: mentions of a class that some human reference of the path
+  names / all mentions. Visibility alone rewards naming the commonest objects (a speaker
+  that always says "the doorway next to the pictures" is right wherever pictures hang
+  along the path); this one asks whether a person describing the walk named it too;
 - ``mentions_per_instruction``.
 """
 from __future__ import annotations
@@ -50,7 +54,7 @@ def landmark_scores(texts: pd.DataFrame, paths: pd.DataFrame, visible: dict[tupl
     names = {tuple(c.split()): c for c in classes}
     vis_path = {pid: set().union(*[visible.get((scan, v), set()) for v in path])
                 for pid, scan, path in zip(paths.path_id, paths.scan, paths.path)}
-    n_ment = n_ok = 0
+    n_ment = n_ok = n_ref = 0
     rec_num = rec_den = 0
     if ref_named is None:
         ref_named = reference_mentions(references, classes) if references is not None else {}
@@ -63,11 +67,13 @@ def landmark_scores(texts: pd.DataFrame, paths: pd.DataFrame, visible: dict[tupl
         vis = vis_path.get(pid, set())
         n_ment += len(m)
         n_ok += sum(x in vis for x in m)
+        n_ref += sum(x in ref_named.get(pid, ()) for x in m)
         worth = ref_named.get(pid, set()) & vis
         rec_den += len(worth)
         rec_num += len(worth & set(m))
     return {"landmark_precision": n_ok / n_ment if n_ment else float("nan"),
             "landmark_recall": rec_num / rec_den if rec_den else float("nan"),
+            "landmark_ref_precision": n_ref / n_ment if n_ment and ref_named else float("nan"),
             "mentions_per_instruction": n_ment / max(len(texts), 1), "n": int(len(texts))}
 
 

@@ -195,7 +195,7 @@ class Score(Stage):
             if s not in named:  # the references' mentions are the same for every model
                 named[s] = landmarks.reference_mentions(refs[refs.split == s], classes)
             res = landmarks.landmark_scores(g, p, vis, classes, ref_named=named[s])
-            for k in ("landmark_precision", "landmark_recall", "mentions_per_instruction"):
+            for k in ("landmark_precision", "landmark_recall", "landmark_ref_precision", "mentions_per_instruction"):
                 rows.append({"model": m, "split": s, "metric": k, "value": res[k], "n": res["n"],
                              "note": "objects visible along the path: ground-truth instance buffers (embedded world)"})
         return pd.DataFrame(rows)

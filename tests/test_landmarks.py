@@ -23,6 +23,8 @@ def test_landmark_scores_hand_counted():
     assert r["landmark_precision"] == pytest.approx(2 / 4)
     assert r["landmark_recall"] == pytest.approx(2 / 4)
     assert r["mentions_per_instruction"] == pytest.approx(4 / 2) and r["n"] == 2
+    # named by a reference of the same path: bed, coffee table (path 1; sink is path 2's) -> 2 of 4
+    assert r["landmark_ref_precision"] == pytest.approx(2 / 4)
     assert landmarks.landmark_scores(gens, paths, visible, CLASSES, ref_named=named) == r
 
 
