@@ -125,9 +125,9 @@ def channel_dropout_mask(x: torch.Tensor, p: float, keep_tail: int, training: bo
     if not training or p <= 0:
         return None
     B, T, D = x.shape[0], x.shape[1], x.shape[-1]
-    m = (torch.rand(B, T, 1, D - keep_tail, dtype=x.dtype) >= p).to(x.dtype).div_(1.0 - p)
+    m = (torch.rand(B, T, 1, D - keep_tail, dtype=x.dtype, device=x.device) >= p).to(x.dtype).div_(1.0 - p)
     if keep_tail > 0:
-        m = torch.cat([m, torch.ones(B, T, 1, keep_tail, dtype=x.dtype)], -1)
+        m = torch.cat([m, torch.ones(B, T, 1, keep_tail, dtype=x.dtype, device=x.device)], -1)
     return m
 
 
@@ -288,7 +288,7 @@ class PanoramicRoomObjectAttention(nn.Module):
         m = b["room_sem_mask"]
         p = self.cfg.room_dropout
         if self.training and p > 0:
-            m = m & (torch.rand(m.shape[0], 1) >= p)
+            m = m & (torch.rand(m.shape[0], 1, device=m.device) >= p)
         return b["room_sem"] * m.unsqueeze(-1).to(dtype)
 
     def forward_direct(self, h_a: torch.Tensor, b: dict, a: torch.Tensor | None = None) -> torch.Tensor:

@@ -43,7 +43,7 @@ METRICS = ("first_turn", "turn_sequence", "room_precision", "room_recall", "fina
 
 
 def _lexicon(rooms: dict[str, tuple[str, ...]]) -> list[tuple[tuple[str, ...], str]]:
-    """(word tuple, category), longest first so "living room" wins over "room"-less matches."""
+    """(word tuple, category), longest first so "laundry room" wins over "laundry"."""
     out = [(tuple(w.split()), cat) for cat, ws in rooms.items() for w in ws]
     return sorted(out, key=lambda x: -len(x[0]))
 
@@ -86,7 +86,7 @@ def grounding_scores(texts: pd.DataFrame, references: pd.DataFrame,
     refs: dict = {}
     for pid, t in zip(references.path_id, references.text):
         tok = r2r_tokenize(str(t))
-        refs.setdefault(pid, []).append((turns(tok), rooms(tok, lex), tok[-1:] ))
+        refs.setdefault(pid, []).append((turns(tok), rooms(tok, lex), tok[-1:]))
     sums = dict.fromkeys(METRICS, 0.0)
     n = n_rp = n_rr = 0
     for pid, t in zip(texts.path_id, texts.text):
