@@ -91,6 +91,10 @@ class SpeakerConfig:
     use_structural: bool = True       # E_so (objects) in f_cs
     use_semantic: bool = True         # E_sm (per-view obj-rel-obj triple) in f_cs
     use_room: bool = True             # obj-in-room encoding joined per step
+    decoder_objects: bool = True      # SAS only: the decoder also attends over the path's single objects (E_so
+                                      # of every detection, with its view's angle and its step's h^va) beside
+                                      # the steps; a learnt sentinel lets it look at none. Our addition (see
+                                      # speaker.py); False = the paper's decoder (the paper profile)
     # --- regularisation ---
     dropout: float = 0.3              # embedding / hidden dropout
     feat_dropout: float = 0.3         # feature dropout on image features (EnvDrop-style)
@@ -129,7 +133,8 @@ class SpeakerConfig:
         """The paper's sizes. SAS: ~14.3M parameters with the R2R vocabulary (992)."""
         common = dict(arch=arch, vocab_size=vocab_size, n_views=36, view_dim=2176, angle_dim=128,
                       obj_dim=2048 + 4, obj_geo_dim=4, max_objects=6, sem_dim=3 * 300,
-                      word_emb=300, hidden=512, dropout=0.5, feat_dropout=0.3)
+                      word_emb=300, hidden=512, dropout=0.5, feat_dropout=0.3,
+                      decoder_objects=False)  # the paper's decoder: 14.36M (True: 18.9M)
         if arch == "sas":
             common.update(action_emb=64, enc_hidden=512, enc_layers=1, va_layers=1, qkv=768)
         else:  # Fried et al. 2018 / Tan et al. 2019 speakers: hidden 512 throughout
@@ -163,7 +168,7 @@ class SpeakerConfig:
 # SpeakerConfig fields added after checkpoints were written, with the value that reproduces
 # those checkpoints' models (their state dicts have no parameters for the new behaviour).
 _SPEAKER_LEGACY = {"pano_norm": False, "pano_query": "state", "tag_synthetic": False,
-                   "temporal_values": "panoramic"}
+                   "temporal_values": "panoramic", "decoder_objects": False}
 
 
 # TrainConfig fields that may differ between a checkpoint and the run resuming it: they do

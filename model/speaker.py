@@ -44,6 +44,19 @@ Reading of the paper where it is loose:
   0.44-0.95 vs 0.1-0.5). ``SASEncoder.diagnostics`` logs both at every validation.
   ``pano_norm=False`` is the formula as printed; checkpoints from before the switch load
   with it off.
+* ``decoder_objects`` (default on for SAS; our addition, off in the paper profile): the paper's
+  decoder attends over the trajectory steps h^va only, so an object's identity reaches a word
+  through pooling over a view's objects, the 3x3 view affinity, the gate, LSTM_v, the fusion
+  and BiLSTM_VA. Trained like that (embedded world, 1,200 iterations), SAS named objects from
+  the language prior on unseen houses: "past the clock" 23 times on 80 val_unseen paths, where
+  the references never name a clock, and 3 of its 26 "past" objects were visible at all. The
+  decoder now also attends over every detected object of the path: key = W[E_so ; view angle]
+  + W' h^va_(object's step), value = W''[E_so ; view angle], a learnt sentinel key with a zero
+  value for words that name no object (Lu et al. 2017), combine W_c[ctx ; h ; ctx_o]. This is
+  bottom-up region attention of image captioning (Anderson et al. 2018) under the paper's step
+  attention. Measured (seeds 0 / 1): val_seen loss 1.013 / 1.004 vs 1.123 / 1.111, val_unseen
+  landmark precision 96 / 96 % vs 69 / 78 %. ``decoder_objects=False`` is the paper's decoder
+  (variant ``sas_paper_decoder``); the baselines ignore the switch.
 * f_p: ``affinity="fixed"`` is the row-normalised 8-neighbourhood (+ self) of the 3x12
   view grid, headings wrapping around; ``"learnt"`` is a softmax over learnt 36x36 logits
   initialised to that neighbourhood.
@@ -188,12 +201,19 @@ class Encoded:
     values: torch.Tensor | None = None
     step: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None
     tag: torch.Tensor | None = None   # (B, word_emb) added to every input word embedding (synthetic items)
+    # decoder_objects: the path's objects (features (B,N,F), step index (B,N), mask (B,N)) from the
+    # encoder; ``obj_kv`` = their keys, values (B,N+1,Q) and mask, slot 0 the sentinel (decoder.memory);
+    # ``obj_step`` = the keys folded with the object query map, key bias, values folded with combine
+    objects: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None
+    obj_kv: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None
+    obj_step: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None
 
     def _map(self, f, state_f) -> "Encoded":
         g = lambda t: None if t is None else f(t)  # noqa: E731
+        tup = lambda x: None if x is None else tuple(f(t) for t in x)  # noqa: E731
         return Encoded(f(self.ctx), f(self.mask),
                        (state_f(self.state[0]), state_f(self.state[1])), g(self.keys), g(self.values),
-                       None if self.step is None else tuple(f(t) for t in self.step), g(self.tag))
+                       tup(self.step), g(self.tag), tup(self.objects), tup(self.obj_kv), tup(self.obj_step))
 
     def index_select(self, idx: torch.Tensor) -> "Encoded":
         return self._map(lambda t: t[idx], lambda t: t[:, idx])
@@ -342,7 +362,24 @@ class SASEncoder(nn.Module):
         h_t = torch.tanh(self.fuse(torch.cat([c_w, h_v], -1)))
         x_va = torch.cat([c_w, h_t], -1) if self.cfg.va_input == "concat" else h_t
         h_va, (hn, cn) = run_lstm(self.bilstm_va, self.drop(x_va), n)
-        return Encoded(h_va, mask, self.init(final_state(hn, True), final_state(cn, True)))
+        return Encoded(h_va, mask, self.init(final_state(hn, True), final_state(cn, True)),
+                       objects=self.path_objects(b) if self.cfg.decoder_objects else None)
+
+    def path_objects(self, b: dict) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Every detected object of the path as one slot for the decoder (``decoder_objects``):
+        features [E_so ; angle feature of its view] (B,N,F), step index (B,N), mask (B,N), with
+        N the batch's largest number of objects on a path (the valid slots first; stable order)."""
+        obj, om = b["objects"], b["object_mask"] & b["step_mask"][:, :, None, None]
+        B, T, V, K, _ = obj.shape
+        x = obj
+        if self.cfg.angle_dim:
+            ang = b["views"][..., -self.cfg.angle_dim:]                          # (B,T,V,A)
+            x = torch.cat([obj, ang.unsqueeze(3).expand(B, T, V, K, ang.shape[-1])], -1)
+        x, om = x.reshape(B, T * V * K, -1), om.reshape(B, -1)
+        n = max(int(om.sum(1).max()), 1) if om.numel() else 1
+        order = torch.argsort((~om).to(torch.int8), dim=1, stable=True)[:, :n]   # valid slots first
+        step = torch.div(order, V * K, rounding_mode="floor")
+        return x.gather(1, order.unsqueeze(-1).expand(B, n, x.shape[-1])), step, om.gather(1, order)
 
     @torch.no_grad()
     def diagnostics(self, b: dict) -> dict[str, float]:
@@ -409,7 +446,7 @@ class EnvDropEncoder(nn.Module):
 class InstructionDecoder(nn.Module):
     """LSTM_X over word embeddings + scaled-dot attention over the encoder steps."""
 
-    def __init__(self, cfg: SpeakerConfig, ctx_dim: int, attn_dim: int):
+    def __init__(self, cfg: SpeakerConfig, ctx_dim: int, attn_dim: int, obj_dim: int = 0):
         super().__init__()
         H = cfg.hidden
         self.embedding = nn.Embedding(cfg.vocab_size, cfg.word_emb, padding_idx=cfg.pad_id)
@@ -417,7 +454,18 @@ class InstructionDecoder(nn.Module):
         self.query = nn.Linear(H, attn_dim)
         self.key = nn.Identity() if ctx_dim == attn_dim else nn.Linear(ctx_dim, attn_dim)
         self.value = nn.Linear(ctx_dim, attn_dim)
-        self.combine = nn.Linear(attn_dim + H, H)
+        # decoder_objects (obj_dim > 0): a second scaled-dot attention, over the path's objects;
+        # an object's key joins its own features and its step's context (which object of which
+        # step), its value is the object alone; a learnt sentinel key with a zero value lets a
+        # token look at no object (Lu et al. 2017's visual sentinel). combine = W_c[ctx ; h ; ctx_o].
+        self.obj_dim = obj_dim
+        if obj_dim:
+            self.obj_query = nn.Linear(H, attn_dim)
+            self.obj_key = nn.Linear(obj_dim, attn_dim)
+            self.obj_key_step = nn.Linear(ctx_dim, attn_dim, bias=False)
+            self.obj_value = nn.Linear(obj_dim, attn_dim)
+            self.obj_sentinel = nn.Parameter(torch.zeros(attn_dim))
+        self.combine = nn.Linear(attn_dim * (2 if obj_dim else 1) + H, H)
         self.out = nn.Linear(H, cfg.vocab_size)
         self.drop = Dropout(cfg.dropout)
         self.scale = 1.0 / math.sqrt(attn_dim)
@@ -425,7 +473,24 @@ class InstructionDecoder(nn.Module):
     def memory(self, enc: Encoded) -> Encoded:
         if enc.keys is None:
             enc.keys, enc.values = self.key(enc.ctx), self.value(enc.ctx)
+        if self.obj_dim and enc.obj_kv is None:
+            if enc.objects is None:
+                raise ValueError("decoder_objects: the encoder gave no objects (Encoded.objects is None)")
+            x, step, m = enc.objects
+            x = self.drop(x)
+            sctx = enc.ctx.gather(1, step.unsqueeze(-1).expand(*step.shape, enc.ctx.shape[-1]))
+            k = self.obj_key(x) + self.obj_key_step(sctx)
+            B, Q = k.shape[0], k.shape[-1]
+            enc.obj_kv = (torch.cat([self.obj_sentinel.expand(B, 1, Q), k], 1),
+                          torch.cat([k.new_zeros(B, 1, Q), self.obj_value(x)], 1),
+                          torch.cat([m.new_ones(B, 1), m], 1))
         return enc
+
+    def object_context(self, h: torch.Tensor, enc: Encoded) -> torch.Tensor:
+        """(B,L,H) decoder states -> (B,L,Q) attended object values (zero for the sentinel)."""
+        k, v, m = enc.obj_kv
+        s = (self.obj_query(self.drop(h)) @ k.transpose(1, 2)) * self.scale
+        return torch.softmax(s.masked_fill(~m.unsqueeze(1), NEG_INF), -1) @ v
 
     def forward(self, tokens: torch.Tensor, enc: Encoded, state=None):
         """tokens (B,L) -> logits (B,L,vocab), attention A_D (B,L,T), final LSTM state."""
@@ -437,7 +502,8 @@ class InstructionDecoder(nn.Module):
         s = (self.query(self.drop(h)) @ enc.keys.transpose(1, 2)) * self.scale
         attn = torch.softmax(s.masked_fill(~enc.mask.unsqueeze(1), NEG_INF), -1)
         ctx = attn @ enc.values
-        o = torch.tanh(self.combine(torch.cat([ctx, h], -1)))
+        parts = [ctx, h] + ([self.object_context(h, enc)] if self.obj_dim else [])
+        o = torch.tanh(self.combine(torch.cat(parts, -1)))
         return self.out(self.drop(o)), attn, state
 
     def step_memory(self, enc: Encoded) -> Encoded:
@@ -451,6 +517,12 @@ class InstructionDecoder(nn.Module):
             kb = ((enc.keys @ self.query.bias) * self.scale).masked_fill(~enc.mask, NEG_INF)
             vc = enc.values @ self.combine.weight[:, :Q].t()                         # (B,T,H)
             enc.step = (kq, kb, vc)
+        if self.obj_dim and enc.obj_step is None:
+            k, v, m = enc.obj_kv
+            H = self.lstm.hidden_size
+            enc.obj_step = ((k @ self.obj_query.weight) * self.scale,
+                            ((k @ self.obj_query.bias) * self.scale).masked_fill(~m, NEG_INF),
+                            v @ self.combine.weight[:, Q + H:].t())
         return enc
 
     def step(self, tok: torch.Tensor, enc: Encoded, state):
@@ -464,9 +536,14 @@ class InstructionDecoder(nn.Module):
                                lstm.weight_hh_l0, lstm.bias_ih_l0, lstm.bias_hh_l0)
         s = torch.baddbmm(kb.unsqueeze(1), self.drop(h).unsqueeze(1), kq.transpose(1, 2)).squeeze(1)
         attn = torch.softmax(s, -1)                                                   # (B,T)
-        Q = self.query.out_features
-        o = torch.tanh(torch.baddbmm(torch.addmm(self.combine.bias, h, self.combine.weight[:, Q:].t()).unsqueeze(1),
-                                     attn.unsqueeze(1), vc).squeeze(1))
+        Q, H = self.query.out_features, h.shape[-1]
+        pre = torch.baddbmm(torch.addmm(self.combine.bias, h, self.combine.weight[:, Q:Q + H].t()).unsqueeze(1),
+                            attn.unsqueeze(1), vc)
+        if self.obj_dim:
+            okq, okb, ovc = enc.obj_step
+            so = torch.baddbmm(okb.unsqueeze(1), self.drop(h).unsqueeze(1), okq.transpose(1, 2))
+            pre = torch.baddbmm(pre, torch.softmax(so, -1), ovc)
+        o = torch.tanh(pre.squeeze(1))
         return self.out(self.drop(o)), attn, (h.unsqueeze(0), c.unsqueeze(0))
 
 
@@ -477,16 +554,18 @@ class Speaker(nn.Module):
     def __init__(self, cfg: SpeakerConfig):
         super().__init__()
         self.cfg = cfg
+        obj_dim = 0
         if cfg.arch == "sas":
             self.encoder = SASEncoder(cfg)
             attn_dim = cfg.qkv
+            obj_dim = cfg.obj_dim + cfg.angle_dim if cfg.decoder_objects else 0
         elif cfg.arch == "speaker_follower":
             self.encoder = SpeakerFollowerEncoder(cfg)
             attn_dim = cfg.hidden
         else:
             self.encoder = EnvDropEncoder(cfg)
             attn_dim = cfg.hidden
-        self.decoder = InstructionDecoder(cfg, self.encoder.out_dim, attn_dim)
+        self.decoder = InstructionDecoder(cfg, self.encoder.out_dim, attn_dim, obj_dim)
         # Tagged augmentation: path-mixing texts are joined micro-instructions, longer and
         # flatter than human ones (the embedded world: SAS wrote 42-46 words per instruction
         # with them vs 36-39 without, humans 38). A learnt vector on the decoder input of

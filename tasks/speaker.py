@@ -55,6 +55,8 @@ VARIANTS: dict[str, dict] = {
     "sas_no_room": {"arch": "sas", "use_pm": True, "use_room": False},
     # rooms dropped for half of the training items: for data whose test houses have no room labels
     "sas_room_drop": {"arch": "sas", "use_pm": True, "room_dropout": 0.5},
+    # the paper's decoder: attention over the trajectory steps only (no object-level attention)
+    "sas_paper_decoder": {"arch": "sas", "use_pm": True, "decoder_objects": False},
     # objective ablations of SAS (the paper's table has no row without ULS)
     "sas_no_uls": {"arch": "sas", "use_pm": True, "use_tal": True, "use_uls": False},
     # the SAS encoder with the baselines' objective and data: isolates the architecture

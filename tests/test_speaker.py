@@ -21,6 +21,7 @@ DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 needs_data = pytest.mark.skipif(not (DATA / "R2R" / "R2R_train.json").exists(), reason="shared data absent")
 torch.set_num_threads(1)  # tiny tensors: threads only add contention on the shared 2-core box
 ARCHS = ("sas", "speaker_follower", "envdrop")
+CASES = ARCHS + ("sas+objects",)  # sas+objects: SAS with the object-level decoder attention
 
 
 # ---------------------------------------------------------------------------- fixtures
@@ -51,6 +52,8 @@ def make_ds(real, **kw):
 
 
 def tiny_cfg(arch="sas", vocab_size=40, **kw):
+    if arch == "sas+objects":
+        arch, kw = "sas", {"decoder_objects": True, **kw}
     return SpeakerConfig(arch=arch, vocab_size=vocab_size, **kw)
 
 
@@ -212,7 +215,7 @@ def test_switches_change_parameters():
         assert Speaker(tiny_cfg(**{sw: False})).num_parameters() < full
 
 
-@pytest.mark.parametrize("arch", ARCHS)
+@pytest.mark.parametrize("arch", CASES)
 def test_forward_shapes_and_padding_invariance(arch):
     cfg = tiny_cfg(arch)
     torch.manual_seed(0)
@@ -244,7 +247,7 @@ def _padding_checks(m, b, cfg):
     assert torch.allclose(a1[0], attn[j, :L, :T], atol=1e-6)
 
 
-@pytest.mark.parametrize("arch", ARCHS)
+@pytest.mark.parametrize("arch", CASES)
 def test_stepwise_decoder_equals_teacher_forcing(arch):
     cfg = tiny_cfg(arch)
     torch.manual_seed(0)
@@ -259,7 +262,7 @@ def test_stepwise_decoder_equals_teacher_forcing(arch):
             assert torch.allclose(lt, logits[:, t], atol=1e-5) and torch.allclose(at, attn[:, t], atol=1e-6)
 
 
-@pytest.mark.parametrize("arch", ARCHS)
+@pytest.mark.parametrize("arch", CASES)
 def test_training_step_reduces_loss(arch):
     cfg = tiny_cfg(arch, dropout=0.0, feat_dropout=0.0)
     torch.manual_seed(0)
@@ -277,6 +280,35 @@ def test_training_step_reduces_loss(arch):
         first = stats["lm"] if first is None else first
         assert set(stats) >= {"lm", "tal", "uls", "loss"}
     assert stats["lm"] < 0.8 * first
+
+
+def test_decoder_objects_read_single_objects_and_survive_a_path_without_any():
+    cfg = tiny_cfg("sas+objects", dropout=0.0, feat_dropout=0.0)
+    torch.manual_seed(4)
+    m = Speaker(cfg).eval()
+    b = random_batch(cfg, 3, 4, 6, seed=9, ragged=True)
+    with torch.no_grad():
+        enc = m.encode(b)
+        feat, step, mask = enc.objects
+        n_valid = (b["object_mask"] & b["step_mask"][:, :, None, None]).sum((1, 2, 3))
+        assert torch.equal(mask.sum(1), n_valid) and feat.shape[1] == int(n_valid.max())
+        assert bool((step[mask] < b["n_steps"].unsqueeze(1).expand_as(step)[mask]).all())
+        base, _ = m(b)
+        # one object's features change -> that item's words change, the others' do not
+        i = int(n_valid.argmax())
+        t, v, k = [int(x[0]) for x in torch.nonzero(b["object_mask"][i] & b["step_mask"][i, :, None, None])[:1].T]
+        b2 = {**b, "objects": b["objects"].clone()}
+        b2["objects"][i, t, v, k, :-cfg.obj_geo_dim] += 3.0
+        moved, _ = m(b2)
+        assert not torch.allclose(moved[i], base[i], atol=1e-4)
+        others = [j for j in range(3) if j != i]
+        assert torch.allclose(moved[others], base[others], atol=1e-6)
+        # no object anywhere: only the sentinel is there, the output stays finite
+        b3 = {**b, "object_mask": torch.zeros_like(b["object_mask"])}
+        assert torch.isfinite(m(b3)[0]).all()
+    # the baselines have no objects: the switch is SAS's only
+    sf = tiny_cfg("speaker_follower")
+    assert Speaker(sf.replace(decoder_objects=True)).num_parameters() == Speaker(sf.replace(decoder_objects=False)).num_parameters()
 
 
 # ---------------------------------------------------------------------------- data
@@ -444,7 +476,7 @@ def test_student_forcing_runs():
 
 
 # ---------------------------------------------------------------------------- decoding
-@pytest.mark.parametrize("arch", ARCHS)
+@pytest.mark.parametrize("arch", CASES)
 def test_greedy_equals_beam_width_one_and_unk_masked(arch):
     cfg = tiny_cfg(arch, vocab_size=30)
     torch.manual_seed(1)
@@ -478,8 +510,9 @@ def _rescore(m, b, seqs, finished):
     return torch.tensor(out)
 
 
-def test_decoding_scores_match_teacher_forced_rescoring():
-    cfg = tiny_cfg(vocab_size=25)
+@pytest.mark.parametrize("arch", ["sas", "sas+objects"])
+def test_decoding_scores_match_teacher_forced_rescoring(arch):
+    cfg = tiny_cfg(arch, vocab_size=25)
     torch.manual_seed(3)
     m = Speaker(cfg)
     with torch.no_grad():
