@@ -2,6 +2,7 @@
 
     .venv/bin/python bench/bench_speaker.py                 # batch 8 and 64, all archs
     .venv/bin/python bench/bench_speaker.py --batches 8 --reps 10 --no-decode
+    .venv/bin/python bench/bench_speaker.py --archs sas sas+objects --batches 8 --no-decode
 
 Inputs are random but shaped like R2R: 7 steps x 36 views x 2176-d view features, K = 6
 objects of 2052-d, 80 tokens, vocabulary 992 (``model.data.random_batch``). A training
@@ -42,7 +43,10 @@ class Stepper:
 
     def __init__(self, arch, objective, tcfg):
         self.arch, self.objective, self.tcfg = arch, objective, tcfg
-        self.model = Speaker(SpeakerConfig.paper(arch))
+        # "sas+objects": SAS with the object-level decoder attention (decoder_objects, the CPU
+        # default's decoder; off in the paper profile)
+        self.model = Speaker(SpeakerConfig.paper("sas", decoder_objects=True) if arch == "sas+objects"
+                             else SpeakerConfig.paper(arch))
         self.opt = torch.optim.AdamW(self.model.parameters(), lr=5e-4, fused=True)
         self.rng = np.random.default_rng(0)
         self.i = 0
@@ -97,7 +101,8 @@ def main(argv=None):
     lm_only = TrainConfig(use_tal=False, use_uls=False)
     steppers = []
     for arch in args.archs:
-        objectives = [("LM+TAL+ULS", full), ("LM+TAL", lm_tal)] if arch == "sas" else [("LM", lm_only)]
+        objectives = ([("LM+TAL+ULS", full), ("LM+TAL", lm_tal)] if arch == "sas" else
+                      [("LM+TAL+ULS", full)] if arch == "sas+objects" else [("LM", lm_only)])
         steppers += [Stepper(arch, name, tc) for name, tc in objectives]
     rows = []
     cfg = SpeakerConfig.paper()  # all paper profiles share the feature dims: one batch for all

@@ -201,19 +201,15 @@ class Encoded:
     values: torch.Tensor | None = None
     step: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None
     tag: torch.Tensor | None = None   # (B, word_emb) added to every input word embedding (synthetic items)
-    # decoder_objects: the path's objects (features (B,N,F), step index (B,N), mask (B,N)) from the
-    # encoder; ``obj_kv`` = their keys, values (B,N+1,Q) and mask, slot 0 the sentinel (decoder.memory);
-    # ``obj_step`` = the keys folded with the object query map, key bias, values folded with combine
+    # decoder_objects: the path's objects (features (B,N,F), step index (B,N), mask (B,N)) from the encoder
     objects: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None
-    obj_kv: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None
-    obj_step: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None
 
     def _map(self, f, state_f) -> "Encoded":
         g = lambda t: None if t is None else f(t)  # noqa: E731
         tup = lambda x: None if x is None else tuple(f(t) for t in x)  # noqa: E731
         return Encoded(f(self.ctx), f(self.mask),
                        (state_f(self.state[0]), state_f(self.state[1])), g(self.keys), g(self.values),
-                       tup(self.step), g(self.tag), tup(self.objects), tup(self.obj_kv), tup(self.obj_step))
+                       tup(self.step), g(self.tag), tup(self.objects))
 
     def index_select(self, idx: torch.Tensor) -> "Encoded":
         return self._map(lambda t: t[idx], lambda t: t[:, idx])
@@ -379,7 +375,12 @@ class SASEncoder(nn.Module):
         n = max(int(om.sum(1).max()), 1) if om.numel() else 1
         order = torch.argsort((~om).to(torch.int8), dim=1, stable=True)[:, :n]   # valid slots first
         step = torch.div(order, V * K, rounding_mode="floor")
-        return x.gather(1, order.unsqueeze(-1).expand(B, n, x.shape[-1])), step, om.gather(1, order)
+        x = x.gather(1, order.unsqueeze(-1).expand(B, n, x.shape[-1]))
+        p, tail = self.cfg.feat_dropout, self.cfg.obj_geo_dim + self.cfg.angle_dim
+        if self.training and p > 0:  # EnvDrop-style: the same ROI channels dropped for all of an item's objects
+            keep = (torch.rand(B, 1, x.shape[-1] - tail, dtype=x.dtype, device=x.device) >= p).to(x.dtype) / (1 - p)
+            x = x * torch.cat([keep, keep.new_ones(B, 1, tail)], -1)
+        return x, step, om.gather(1, order)
 
     @torch.no_grad()
     def diagnostics(self, b: dict) -> dict[str, float]:
@@ -473,24 +474,26 @@ class InstructionDecoder(nn.Module):
     def memory(self, enc: Encoded) -> Encoded:
         if enc.keys is None:
             enc.keys, enc.values = self.key(enc.ctx), self.value(enc.ctx)
-        if self.obj_dim and enc.obj_kv is None:
-            if enc.objects is None:
-                raise ValueError("decoder_objects: the encoder gave no objects (Encoded.objects is None)")
-            x, step, m = enc.objects
-            x = self.drop(x)
-            sctx = enc.ctx.gather(1, step.unsqueeze(-1).expand(*step.shape, enc.ctx.shape[-1]))
-            k = self.obj_key(x) + self.obj_key_step(sctx)
-            B, Q = k.shape[0], k.shape[-1]
-            enc.obj_kv = (torch.cat([self.obj_sentinel.expand(B, 1, Q), k], 1),
-                          torch.cat([k.new_zeros(B, 1, Q), self.obj_value(x)], 1),
-                          torch.cat([m.new_ones(B, 1), m], 1))
+        if self.obj_dim and enc.objects is None:
+            raise ValueError("decoder_objects: the encoder gave no objects (Encoded.objects is None)")
         return enc
 
     def object_context(self, h: torch.Tensor, enc: Encoded) -> torch.Tensor:
-        """(B,L,H) decoder states -> (B,L,Q) attended object values (zero for the sentinel)."""
-        k, v, m = enc.obj_kv
-        s = (self.obj_query(self.drop(h)) @ k.transpose(1, 2)) * self.scale
-        return torch.softmax(s.masked_fill(~m.unsqueeze(1), NEG_INF), -1) @ v
+        """(B,L,H) decoder states -> (B,L,Q) attended object values (zero for the sentinel).
+
+        Folded like the panoramic attention: q.(W_k x + b_k + W_s c) = (W_k^T q).x + q.b_k +
+        (W_s^T q).c and sum_j a_j (W_v x_j + b_v) = W_v (sum_j a_j x_j) + (1 - a_0) b_v, so the
+        N objects of a path are never projected (L tokens < the Q outputs of W_k, W_v: at the
+        paper's sizes 5x fewer FLOPs; decoding steps use it with L = 1)."""
+        x, step, m = enc.objects
+        B, L, N = h.shape[0], h.shape[1], x.shape[1]
+        q = self.obj_query(self.drop(h))                                            # (B,L,Q)
+        s = (q @ self.obj_key.weight) @ x.transpose(1, 2) + (q @ self.obj_key.bias).unsqueeze(-1)
+        s_step = (q @ self.obj_key_step.weight) @ enc.ctx.transpose(1, 2)           # (B,L,T)
+        s = s + s_step.gather(2, step.unsqueeze(1).expand(B, L, N))
+        s = torch.cat([(q @ self.obj_sentinel).unsqueeze(-1), s.masked_fill(~m.unsqueeze(1), NEG_INF)], -1)
+        a = torch.softmax(s * self.scale, -1)[..., 1:]                              # objects' weights
+        return (a @ x) @ self.obj_value.weight.t() + a.sum(-1, keepdim=True) * self.obj_value.bias
 
     def forward(self, tokens: torch.Tensor, enc: Encoded, state=None):
         """tokens (B,L) -> logits (B,L,vocab), attention A_D (B,L,T), final LSTM state."""
@@ -517,12 +520,6 @@ class InstructionDecoder(nn.Module):
             kb = ((enc.keys @ self.query.bias) * self.scale).masked_fill(~enc.mask, NEG_INF)
             vc = enc.values @ self.combine.weight[:, :Q].t()                         # (B,T,H)
             enc.step = (kq, kb, vc)
-        if self.obj_dim and enc.obj_step is None:
-            k, v, m = enc.obj_kv
-            H = self.lstm.hidden_size
-            enc.obj_step = ((k @ self.obj_query.weight) * self.scale,
-                            ((k @ self.obj_query.bias) * self.scale).masked_fill(~m, NEG_INF),
-                            v @ self.combine.weight[:, Q + H:].t())
         return enc
 
     def step(self, tok: torch.Tensor, enc: Encoded, state):
@@ -540,9 +537,7 @@ class InstructionDecoder(nn.Module):
         pre = torch.baddbmm(torch.addmm(self.combine.bias, h, self.combine.weight[:, Q:Q + H].t()).unsqueeze(1),
                             attn.unsqueeze(1), vc)
         if self.obj_dim:
-            okq, okb, ovc = enc.obj_step
-            so = torch.baddbmm(okb.unsqueeze(1), self.drop(h).unsqueeze(1), okq.transpose(1, 2))
-            pre = torch.baddbmm(pre, torch.softmax(so, -1), ovc)
+            pre = pre + self.object_context(h.unsqueeze(1), enc) @ self.combine.weight[:, Q + H:].t()
         o = torch.tanh(pre.squeeze(1))
         return self.out(self.drop(o)), attn, (h.unsqueeze(0), c.unsqueeze(0))
 

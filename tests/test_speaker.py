@@ -294,6 +294,15 @@ def test_decoder_objects_read_single_objects_and_survive_a_path_without_any():
         assert torch.equal(mask.sum(1), n_valid) and feat.shape[1] == int(n_valid.max())
         assert bool((step[mask] < b["n_steps"].unsqueeze(1).expand_as(step)[mask]).all())
         base, _ = m(b)
+        # the folded attention equals the formula: keys W_k x + W_s h^va_step, values W_v x, sentinel
+        d = m.decoder
+        h = torch.randn(3, 5, cfg.hidden)
+        k = d.obj_key(feat) + d.obj_key_step(enc.ctx.gather(1, step.unsqueeze(-1).expand(*step.shape, enc.ctx.shape[-1])))
+        sc = torch.cat([(d.obj_query(h) @ d.obj_sentinel).unsqueeze(-1),
+                        (d.obj_query(h) @ k.transpose(1, 2)).masked_fill(~mask.unsqueeze(1), float("-inf"))], -1)
+        a = torch.softmax(sc * d.scale, -1)
+        direct = a[..., 1:] @ d.obj_value(feat)       # the sentinel's value is zero
+        assert torch.allclose(d.object_context(h, enc), direct, atol=1e-5)
         # one object's features change -> that item's words change, the others' do not
         i = int(n_valid.argmax())
         t, v, k = [int(x[0]) for x in torch.nonzero(b["object_mask"][i] & b["step_mask"][i, :, None, None])[:1].T]
