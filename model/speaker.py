@@ -376,11 +376,10 @@ class SASEncoder(nn.Module):
         order = torch.argsort((~om).to(torch.int8), dim=1, stable=True)[:, :n]   # valid slots first
         step = torch.div(order, V * K, rounding_mode="floor")
         x = x.gather(1, order.unsqueeze(-1).expand(B, n, x.shape[-1]))
-        p, tail = self.cfg.feat_dropout, self.cfg.obj_geo_dim + self.cfg.angle_dim
-        if self.training and p > 0:  # EnvDrop-style: the same ROI channels dropped for all of an item's objects
-            keep = (torch.rand(B, 1, x.shape[-1] - tail, dtype=x.dtype, device=x.device) >= p).to(x.dtype) / (1 - p)
-            x = x * torch.cat([keep, keep.new_ones(B, 1, tail)], -1)
-        return x, step, om.gather(1, order)
+        # Plain dropout on every object's features (each object its own mask). EnvDrop-style
+        # channel dropout shared by an item's objects (feat_dropout 0.3) was measured worse on
+        # unseen houses: landmark precision 84 % vs 96 %, recall 13.5 vs 29.7 (seed 0; README).
+        return dropout(x, self.cfg.dropout, self.training), step, om.gather(1, order)
 
     @torch.no_grad()
     def diagnostics(self, b: dict) -> dict[str, float]:
