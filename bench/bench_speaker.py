@@ -101,8 +101,8 @@ def main(argv=None):
     lm_only = TrainConfig(use_tal=False, use_uls=False)
     steppers = []
     for arch in args.archs:
-        objectives = ([("LM+TAL+ULS", full), ("LM+TAL", lm_tal)] if arch == "sas" else
-                      [("LM+TAL+ULS", full)] if arch == "sas+objects" else [("LM", lm_only)])
+        objectives = {"sas": [("LM+TAL+ULS", full), ("LM+TAL", lm_tal)],
+                      "sas+objects": [("LM+TAL+ULS", full)]}.get(arch, [("LM", lm_only)])
         steppers += [Stepper(arch, name, tc) for name, tc in objectives]
     rows = []
     cfg = SpeakerConfig.paper()  # all paper profiles share the feature dims: one batch for all

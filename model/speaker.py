@@ -54,8 +54,8 @@ Reading of the paper where it is loose:
   + W' h^va_(object's step), value = W''[E_so ; view angle], a learnt sentinel key with a zero
   value for words that name no object (Lu et al. 2017), combine W_c[ctx ; h ; ctx_o]. This is
   bottom-up region attention of image captioning (Anderson et al. 2018) under the paper's step
-  attention. Measured (seeds 0 / 1): val_seen loss 1.013 / 1.004 vs 1.123 / 1.111, val_unseen
-  landmark precision 96 / 96 % vs 69 / 78 %. ``decoder_objects=False`` is the paper's decoder
+  attention. Measured (seeds 0 / 1 / 2): val_seen loss 1.016 / 1.008 / 1.007 vs 1.123 / 1.111 /
+  1.111, val_unseen landmark precision 96.6 / 97.2 / 97.2 % vs 68.9 / 77.9 / 72.5 %. ``decoder_objects=False`` is the paper's decoder
   (variant ``sas_paper_decoder``); the baselines ignore the switch.
 * f_p: ``affinity="fixed"`` is the row-normalised 8-neighbourhood (+ self) of the 3x12
   view grid, headings wrapping around; ``"learnt"`` is a softmax over learnt 36x36 logits
@@ -366,16 +366,17 @@ class SASEncoder(nn.Module):
         features [E_so ; angle feature of its view] (B,N,F), step index (B,N), mask (B,N), with
         N the batch's largest number of objects on a path (the valid slots first; stable order)."""
         obj, om = b["objects"], b["object_mask"] & b["step_mask"][:, :, None, None]
-        B, T, V, K, _ = obj.shape
-        x = obj
-        if self.cfg.angle_dim:
-            ang = b["views"][..., -self.cfg.angle_dim:]                          # (B,T,V,A)
-            x = torch.cat([obj, ang.unsqueeze(3).expand(B, T, V, K, ang.shape[-1])], -1)
-        x, om = x.reshape(B, T * V * K, -1), om.reshape(B, -1)
+        B, T, V, K, D = obj.shape
+        om = om.reshape(B, -1)
         n = max(int(om.sum(1).max()), 1) if om.numel() else 1
         order = torch.argsort((~om).to(torch.int8), dim=1, stable=True)[:, :n]   # valid slots first
         step = torch.div(order, V * K, rounding_mode="floor")
-        x = x.gather(1, order.unsqueeze(-1).expand(B, n, x.shape[-1]))
+        # gather the N kept slots first, then join their views' angles (not all T*V*K slots)
+        x = obj.reshape(B, T * V * K, D).gather(1, order.unsqueeze(-1).expand(B, n, D))
+        if self.cfg.angle_dim:
+            ang = b["views"][..., -self.cfg.angle_dim:].reshape(B, T * V, -1)      # (B,T*V,A)
+            view = torch.div(order, K, rounding_mode="floor")                     # t * V + v
+            x = torch.cat([x, ang.gather(1, view.unsqueeze(-1).expand(B, n, ang.shape[-1]))], -1)
         # Plain dropout on every object's features (each object its own mask). EnvDrop-style
         # channel dropout shared by an item's objects (feat_dropout 0.3) was measured worse on
         # unseen houses: landmark precision 84 % vs 96 %, recall 13.5 vs 29.7 (seed 0; README).
