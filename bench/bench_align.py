@@ -2,7 +2,7 @@
 
     .venv/bin/python bench/bench_align.py [--train N]
 
-Prints pipeline.align.evaluate_alignment's figures for all annotated instructions and for
+Prints pipeline.language.align.evaluate_alignment's figures for all annotated instructions and for
 the even / odd path ids separately (AlignParams defaults were chosen on the even half, so
 the odd half is the held-out figure), next to the equally-spaced baseline; then, with
 ``--train N``, the time align_split takes to chunk and align the first N R2R train
@@ -19,9 +19,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from pipeline.align import align_split, evaluate_alignment  # noqa: E402
-from pipeline.dataset_io import read_connectivity, read_fgr2r, read_r2r  # noqa: E402
-from pipeline.nlp import load_nlp  # noqa: E402
+from pipeline.language.align import align_split, evaluate_alignment  # noqa: E402
+from pipeline.dataset.importer import read_connectivity, read_fgr2r, read_r2r  # noqa: E402
+from pipeline.language.nlp import load_nlp  # noqa: E402
 
 DATA = ROOT.parent / "shared" / "data"
 SHOW = ["n_instructions", "n_sub_instructions", "chunk_count_agreement", "chunk_count_mae",

@@ -19,9 +19,9 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from pipeline.augment import augmentation_stats, export_r2r_json, sample_augmentation_paths  # noqa: E402
-from pipeline.dataset_io import import_dataset  # noqa: E402
-from pipeline.graph import Graphs  # noqa: E402
+from pipeline.dataset.augment import augmentation_stats, export_r2r_json, sample_augmentation_paths  # noqa: E402
+from pipeline.dataset.importer import import_dataset  # noqa: E402
+from pipeline.dataset.graph import Graphs  # noqa: E402
 
 DATA = REPO.parent / "shared" / "data"
 

@@ -35,13 +35,13 @@ import numpy as np
 import pandas as pd
 import torch
 
-from pipeline.detection import (
+from pipeline.perception.detection import (
     TrainConfig, build_detector, class_of_objects, compact_vocab, detect_rendered_views, detect_views,
     evaluate_detections, gt_from_renders, load_real_views, roi_feature_dim, samples_from_renders, train_detector,
 )
 from pipeline.world.generate import WorldConfig, generate_house, house_rng, random_scan_id
 from pipeline.world.render import read_views, render_house
-from pipeline.world.vocab import CLASSES
+from pipeline.world.catalogue import CLASSES
 
 REPO = Path(__file__).resolve().parents[1]
 DATA = REPO.parent / "shared" / "data"

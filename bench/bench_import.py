@@ -9,9 +9,9 @@ import argparse
 import time
 from pathlib import Path
 
-from pipeline.connectivity import read_connectivity, read_room_labels
-from pipeline.dataset_io import import_dataset
-from pipeline.r2r_io import read_fgr2r, read_r2r
+from pipeline.dataset.connectivity import read_connectivity, read_room_labels
+from pipeline.dataset.importer import import_dataset
+from pipeline.dataset.r2r_json import read_fgr2r, read_r2r
 
 ROOT = Path(__file__).resolve().parents[1]
 

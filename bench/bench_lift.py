@@ -1,4 +1,4 @@
-"""LiftBoxes throughput: boxes/s of pipeline.lift.lift_viewpoint (+ multi-view fusion) on rendered views.
+"""LiftBoxes throughput: boxes/s of pipeline.perception.lift.lift_viewpoint (+ multi-view fusion) on rendered views.
 
     .venv/bin/python bench/bench_lift.py [--backend both|open3d|numpy] [--viewpoints 12] [--reps 5]
                                          [--cold] [--reference]
@@ -29,7 +29,7 @@ import pandas as pd
 
 
 def _render_jobs(n_viewpoints: int):
-    from pipeline import camera
+    from pipeline.perception import camera
     from pipeline.world import generate
     from pipeline.world.house import CAMERA_HEIGHT
     from pipeline.world.render import HouseRenderer, gt_boxes_table
@@ -86,19 +86,19 @@ def main():
     args = ap.parse_args()
     repo = Path(__file__).resolve().parents[1]
     sys.path.insert(0, str(repo))
-    if args.cold:  # numba reads its cache dir at import: set it before pipeline.lift imports numba
+    if args.cold:  # numba reads its cache dir at import: set it before pipeline.perception.lift imports numba
         os.environ["NUMBA_CACHE_DIR"] = tempfile.mkdtemp(prefix="bench_lift_numba_")
     import torch
 
     torch.set_num_threads(2)
-    from pipeline.o3d import import_open3d
+    from pipeline.perception.open3d_loader import import_open3d
 
     import_open3d()  # not part of the warm-up
     jobs, priors, K, angles = _render_jobs(args.viewpoints)  # priors: (floor classes, depth prior)
     backends = ["open3d", "numpy"] if args.backend == "both" else [args.backend]
 
     t0 = time.perf_counter()
-    from pipeline import lift
+    from pipeline.perception import lift
     t_import = time.perf_counter() - t0
     first = {}
     for b in backends:

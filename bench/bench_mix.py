@@ -25,9 +25,9 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from pipeline.connectivity import read_connectivity  # noqa: E402
-from pipeline.path_mixing import build_micro_instructions, mix_paths, spacy_pos_filter, stats_table  # noqa: E402
-from pipeline.r2r_io import read_fgr2r, read_r2r  # noqa: E402
+from pipeline.dataset.connectivity import read_connectivity  # noqa: E402
+from pipeline.language.path_mixing import build_micro_instructions, mix_paths, spacy_pos_filter, stats_table  # noqa: E402
+from pipeline.dataset.r2r_json import read_fgr2r, read_r2r  # noqa: E402
 
 DATA = REPO.parent / "shared" / "data"
 _PIECE = re.compile(r"[.;,!?]+")

@@ -1,4 +1,4 @@
-"""Throughput of Algorithm 2 (pipeline.actions.parse_actions) on the whole R2R train split.
+"""Throughput of Algorithm 2 (pipeline.language.actions.parse_actions) on the whole R2R train split.
 
     .venv/bin/python bench/bench_parse.py [--n-process 1] [--batch-size 256] [--limit N]
                                           [--spacy-ruler]
@@ -6,7 +6,7 @@
 Prints instructions/s, phrases per instruction, the kind mix, the skipped counts, the
 machine load (other jobs share the 2 cores) and a check that lower-casing kept spaCy's tokenisation.
 ``--spacy-ruler`` runs spaCy's own attribute_ruler instead of the exact table-driven
-FastAttributeRuler (pipeline/nlp.py) that the stages use: the "before" figure. Run both
+FastAttributeRuler (pipeline/language/nlp.py) that the stages use: the "before" figure. Run both
 back to back and compare them only at a similar load average; the CPU-second figure is the
 steadier one on a shared machine. Batch size 256 (the stage default) beat 64 and 1000, and
 ``--n-process 2`` took about 3x the CPU-seconds of one process on the busy 2-core box.
@@ -26,8 +26,8 @@ sys.path.insert(0, str(ROOT))
 
 import pandas as pd  # noqa: E402
 
-from pipeline.actions import parse_actions  # noqa: E402
-from pipeline.nlp import load_nlp  # noqa: E402
+from pipeline.language.actions import parse_actions  # noqa: E402
+from pipeline.language.nlp import load_nlp  # noqa: E402
 
 DATA = ROOT.parent / "shared" / "data"
 
@@ -81,7 +81,7 @@ def main() -> None:
     print("top action phrases: " + ", ".join(f"{p!r}:{c}" for p, c in top.items()))
 
     # Spans must index nlp.tokenizer(text)'s tokens even though tagging sees lower case.
-    from pipeline.actions import lowercase_docs
+    from pipeline.language.actions import lowercase_docs
     sample = df["text"].head(3000).tolist()
     moved = sum(len(a) != len(b) for a, b in zip(nlp.tokenizer.pipe(sample),
                                                     lowercase_docs(nlp, sample)))

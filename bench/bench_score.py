@@ -20,7 +20,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from pipeline.scoring import Scorer, ptb_tokenize, r2r_join  # noqa: E402
+from pipeline.evaluation.scoring import Scorer, ptb_tokenize, r2r_join  # noqa: E402
 
 
 def load(data: Path):

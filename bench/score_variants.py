@@ -7,10 +7,10 @@ embedded-world ablation table).
 Each name is a ``tasks.speaker.VARIANTS`` key (or ``arl_cnn`` / ``arl_gru``); missing
 ``TrainSpeaker`` / ``Generate`` stages are built first with ``--workers 2`` (skip with
 ``--no-train``: score what is there). Scores val_seen / val_unseen with the code the Score
-stage runs (``tasks.evaluate.score_generations``, landmarks, diversity) but without R4R,
+stage runs (``tasks.evaluation.score_generations``, landmarks, diversity) but without R4R,
 SPICE, referral analysis or writing ``score/``: a quick look, not an artifact. Prints one
 row per split and model, x100 (length in R2R tokens, ``distinct`` = distinct instructions;
-``first_turn`` / ``room_recall`` from ``pipeline.scoring.grounding``).
+``first_turn`` / ``room_recall`` from ``pipeline.evaluation.scoring.grounding``).
 """
 from __future__ import annotations
 
@@ -31,9 +31,9 @@ def main():
     import luigi
     import pandas as pd
 
-    from pipeline import scoring
-    from tasks.base import dataset
-    from tasks.evaluate import Score, _references, score_generations
+    from pipeline.evaluation import scoring
+    from dag.stage import dataset
+    from tasks.evaluation import Score, _references, score_generations
     from tasks.speaker import Generate
 
     if not args.no_train:

@@ -65,16 +65,16 @@ import torch.nn.functional as F
 
 from pipeline.errors import InputError
 
-from .config import SpeakerConfig, TrainConfig
-from .data import SpeakerDataset, collate
-from .decode import greedy_decode
-from .losses import eval_mode, lm_loss, speaker_loss
-from .reward import (RewardConfig, RewardModel, pairwise_accuracy, trajectory_visual, visual_dim,
+from model.config import SpeakerConfig, TrainConfig
+from model.data import SpeakerDataset, collate
+from model.decode import greedy_decode
+from model.losses import eval_mode, lm_loss, speaker_loss
+from model.reward import (RewardConfig, RewardModel, pairwise_accuracy, trajectory_visual, visual_dim,
                      words_of_samples, words_of_targets)
-from .speaker import Encoded, Speaker
-from .train import (CKPT_FORMAT, EpochSampler, _atomic_torch_save, _checked_val_sets, _rng_states, _seed_all,
+from model.speaker import Encoded, Speaker
+from model.train import (CKPT_FORMAT, EpochSampler, _atomic_torch_save, _checked_val_sets, _rng_states, _seed_all,
                     _selection, _set_rng_states, check_checkpoint, evaluate, load_checkpoint)
-from .vocab import Vocab
+from model.instruction_vocab import Vocab
 
 ARL_FORMAT = "sas-arl-checkpoint/1"
 # A finite "minus infinity" for banned tokens: exp() is exactly 0, and 0 * logp stays 0

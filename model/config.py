@@ -100,7 +100,7 @@ class SpeakerConfig:
     feat_dropout: float = 0.3         # feature dropout on image features (EnvDrop-style)
     room_dropout: float = 0.0         # training: drop a whole item's room encoding with this probability, so
                                       # SAS also learns to speak without room labels (R2R: val_unseen has none)
-    # --- special token ids (fixed by model.vocab) ---
+    # --- special token ids (fixed by model.instruction_vocab) ---
     pad_id: int = 0
     unk_id: int = 1
     bos_id: int = 2

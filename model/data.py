@@ -46,7 +46,7 @@ import torch
 
 from pipeline.errors import InputError, require_columns
 
-from .vocab import BOS, EOS, PAD, Vocab, tokenize
+from model.instruction_vocab import BOS, EOS, PAD, Vocab, tokenize
 
 FEATURE_KEYS = ("views", "objects", "object_mask", "view_sem", "view_sem_mask", "room_sem", "room_sem_mask")
 DIM_KEYS = ("n_views", "view", "max_objects", "object", "sem")

@@ -16,10 +16,10 @@ import numpy as np
 import pandas as pd
 import torch
 
-from .data import collate
-from .losses import eval_mode
-from .speaker import NEG_INF, Encoded, Speaker
-from .vocab import Vocab
+from model.data import collate
+from model.losses import eval_mode
+from model.speaker import NEG_INF, Encoded, Speaker
+from model.instruction_vocab import Vocab
 
 
 def _banned(model: Speaker) -> torch.Tensor:

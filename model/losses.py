@@ -29,9 +29,9 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from .config import TrainConfig
-from .speaker import NEG_INF, Encoded, Speaker
-from .vocab import EOS, PAD
+from model.config import TrainConfig
+from model.speaker import NEG_INF, Encoded, Speaker
+from model.instruction_vocab import EOS, PAD
 
 
 def lm_loss(logits: torch.Tensor, targets: torch.Tensor, pad_id: int = PAD) -> torch.Tensor:

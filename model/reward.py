@@ -42,7 +42,7 @@ import numpy as np
 import torch
 import torch.nn as nn
 
-from .vocab import SPECIALS, Vocab
+from model.instruction_vocab import SPECIALS, Vocab
 
 ARCHS = ("cnn", "gru")
 
@@ -116,7 +116,7 @@ def glove_matrix(vocab: Vocab, source: str, seed: int = 0) -> tuple[np.ndarray, 
 
     -> (table, number of vocabulary words found in GloVe). <PAD> (id 0) is zeros.
     """
-    from pipeline.glove import load_glove
+    from pipeline.knowledge.glove import load_glove
 
     g = load_glove(source, vocab=set(vocab.words))
     if len(g.words) == 0:

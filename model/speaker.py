@@ -84,7 +84,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn as nn
 
-from .config import SpeakerConfig
+from model.config import SpeakerConfig
 
 NEG_INF = float("-inf")
 

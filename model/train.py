@@ -38,14 +38,14 @@ import pandas as pd
 import torch
 
 from pipeline.errors import InputError
-from pipeline.scoring.bootstrap import bleu_from_statistics, bleu_statistics
+from pipeline.evaluation.scoring.bootstrap import bleu_from_statistics, bleu_statistics
 
-from .config import RESUME_SAFE_FIELDS, SpeakerConfig, TrainConfig
-from .data import SpeakerDataset, collate
-from .decode import greedy_decode
-from .losses import eval_mode, lm_loss, speaker_loss, tal_loss
-from .speaker import Speaker
-from .vocab import Vocab
+from model.config import RESUME_SAFE_FIELDS, SpeakerConfig, TrainConfig
+from model.data import SpeakerDataset, collate
+from model.decode import greedy_decode
+from model.losses import eval_mode, lm_loss, speaker_loss, tal_loss
+from model.speaker import Speaker
+from model.instruction_vocab import Vocab
 
 CKPT_FORMAT = "sas-speaker-checkpoint/1"
 VAL_METRICS = ("loss", "tal", "bleu4", "cider")

@@ -15,18 +15,18 @@ if os.pathsep in _paths:
         if _p:
             luigi.configuration.add_config_path(_p)
 
-from tasks.base import Stage, dataset  # noqa: E402,F401
+from dag.stage import Stage, dataset  # noqa: E402,F401
 from tasks.world import BuildWorld, RenderViews, RenderViewsScan  # noqa: E402,F401
-from tasks.import_dataset import ImportDataset  # noqa: E402,F401
+from tasks.dataset import ImportDataset  # noqa: E402,F401
 from tasks.perception import (  # noqa: E402,F401
     LiftBoxes, LiftBoxesScan, PrecomputeBoxes, PrecomputeBoxesScan, TrainDetector, ViewFeatures, ViewFeaturesScan,
 )
 from tasks.language import AlignSubInstructions, ParseActions  # noqa: E402,F401
-from tasks.derive import DeriveR4R, MixPaths  # noqa: E402,F401
+from tasks.derived_paths import DeriveR4R, MixPaths  # noqa: E402,F401
 from tasks.knowledge import KnowledgeTriples  # noqa: E402,F401
 from tasks.speaker import Generate, TrainSpeaker  # noqa: E402,F401
 from tasks.arl import TrainARL  # noqa: E402,F401
 from tasks.floors import Floors  # noqa: E402,F401
-from tasks.evaluate import Ablation, ExportAugmentation, Score  # noqa: E402,F401
+from tasks.evaluation import Ablation, ExportAugmentation, Score  # noqa: E402,F401
 from tasks.report import Report  # noqa: E402,F401
 from tasks.all import All  # noqa: E402,F401

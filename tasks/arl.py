@@ -15,7 +15,7 @@ import luigi
 
 from model import arl as model_arl
 from model import reward as model_reward
-from tasks.base import Stage, dataset
+from dag.stage import Stage, dataset
 from tasks.speaker import (VARIANTS, SpeakerData, TrainSpeaker, set_torch_threads, speaker_requires,
                            torch_threads_param)
 

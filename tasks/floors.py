@@ -5,7 +5,7 @@ decoding, text; models ``floor_constant`` and ``floor_retrieval``) for every eva
 Generate decodes (val_seen / val_unseen / test when present, and the R4R splits),
 ``floors/retrieval.parquet`` (which train path and instruction each path retrieved, edit
 distance, distance difference) and ``floors/summary.json`` (the constant instruction and how
-it was chosen, counts). The rules are documented in :mod:`pipeline.floors`.
+it was chosen, counts). The rules are documented in :mod:`pipeline.evaluation.floors`.
 """
 from __future__ import annotations
 
@@ -14,8 +14,8 @@ import time
 import luigi
 import pandas as pd
 
-from pipeline import floors
-from tasks.base import Stage
+from pipeline.evaluation import floors
+from dag.stage import Stage
 from tasks.speaker import evaluation_splits
 
 
@@ -30,8 +30,8 @@ class Floors(Stage):
     seed = luigi.IntParameter(default=0)
 
     def requires(self):
-        from tasks.derive import DeriveR4R
-        from tasks.import_dataset import ImportDataset
+        from tasks.derived_paths import DeriveR4R
+        from tasks.dataset import ImportDataset
 
         return {"import": ImportDataset(), "r4r": DeriveR4R()}
 

@@ -17,9 +17,12 @@ import luigi
 import numpy as np
 import pandas as pd
 
-from pipeline import conceptnet, features, glove, triples
-from tasks.base import Stage, dataset
-from tasks.import_dataset import ImportDataset
+from pipeline.knowledge import conceptnet
+from pipeline.perception import features
+from pipeline.knowledge import glove
+from pipeline.knowledge import triples
+from dag.stage import Stage, dataset
+from tasks.dataset import ImportDataset
 
 
 class KnowledgeTriples(Stage):

@@ -15,10 +15,13 @@ import luigi
 import numpy as np
 import pandas as pd
 
-from pipeline import actions, align, nlp, referral
-from pipeline.dataset_io import ARROW_SCHEMAS
-from tasks.base import Stage
-from tasks.import_dataset import ImportDataset
+from pipeline.language import actions
+from pipeline.language import align
+from pipeline.language import nlp
+from pipeline.language import referral
+from pipeline.dataset.importer import ARROW_SCHEMAS
+from dag.stage import Stage
+from tasks.dataset import ImportDataset
 
 
 def _has_chunks(v) -> bool:

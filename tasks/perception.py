@@ -11,9 +11,11 @@ import luigi
 import numpy as np
 import pandas as pd
 
-from pipeline import camera, features, lift
-from tasks.base import ShardedStage, Stage, dataset
-from tasks.import_dataset import ImportDataset
+from pipeline.perception import camera
+from pipeline.perception import features
+from pipeline.perception import lift
+from dag.stage import ShardedStage, Stage, dataset
+from tasks.dataset import ImportDataset
 
 FEATURE_BACKENDS = ["descriptor", "resnet152", "tsv", "h5", "blind"]
 
@@ -173,7 +175,7 @@ class TrainDetector(Stage):
 
     @property
     def code(self):
-        from pipeline import detection
+        from pipeline.perception import detection
 
         return (detection,)
 
@@ -184,7 +186,7 @@ class TrainDetector(Stage):
                 "render": [render_shard(s) for s in _train_scans_from_config()]}
 
     def build(self, out):
-        from pipeline import detection
+        from pipeline.perception import detection
 
         d = self.input_dirs()
         names = [detection.BACKGROUND] + _world_classes(d["world"])
@@ -233,7 +235,7 @@ class PrecomputeBoxesScan(Stage):
 
     @property
     def code(self):
-        from pipeline import detection
+        from pipeline.perception import detection
 
         return (detection,)
 
@@ -249,7 +251,7 @@ class PrecomputeBoxesScan(Stage):
         return [Path(self.checkpoint)] if self.checkpoint else []
 
     def build(self, out):
-        from pipeline import detection
+        from pipeline.perception import detection
         from pipeline.world import render
 
         d = self.input_dirs()
@@ -315,7 +317,7 @@ class PrecomputeBoxes(ShardedStage):
 
     stage = "boxes"
     backend = luigi.ChoiceParameter(choices=["detector", "groundtruth"], default="detector")
-    checkpoint = luigi.Parameter(default="", description="a detector checkpoint (pipeline.detection format)")
+    checkpoint = luigi.Parameter(default="", description="a detector checkpoint (pipeline.perception.detection format)")
     top_k = luigi.IntParameter(default=6, description="boxes kept per view (paper: K = 6)")
     score_threshold = luigi.FloatParameter(default=0.3, description="detector backend: boxes scoring at most this "
                                                                     "are dropped (0.3: best P/R balance on val_unseen)")
@@ -328,7 +330,7 @@ class PrecomputeBoxes(ShardedStage):
 
     @property
     def code(self):
-        from pipeline import detection
+        from pipeline.perception import detection
 
         return (detection,)
 
@@ -347,7 +349,7 @@ class PrecomputeBoxes(ShardedStage):
                 for s in world_scans()]
 
     def merge(self, out, shards):
-        from pipeline import detection
+        from pipeline.perception import detection
 
         dets = pd.concat([pd.read_parquet(t.path("detections.parquet")) for t in shards], ignore_index=True)
         gts = pd.concat([pd.read_parquet(t.path("ground_truth_boxes.parquet")) for t in shards], ignore_index=True)
@@ -407,7 +409,7 @@ class LiftBoxesScan(Stage):
         # amodal floor completion: classes standing on the floor in the TRAIN houses' ground truth
         gt_objects = pd.read_parquet(d["world"] / "ground_truth" / "objects.parquet")
         floor = lift.floor_standing_classes(gt_objects, vps, _train_scans_from_config()) if self.fuse_views else []
-        # amodal depth: class thickness of the TRAIN houses for faces seen head-on (see pipeline/lift.py)
+        # amodal depth: class thickness of the TRAIN houses for faces seen head-on (see pipeline/perception/lift.py)
         depth_prior = (lift.class_depth_prior(gt_objects, _train_scans_from_config())
                        if self.fuse_views and self.amodal_depth else None)
         frames = []

@@ -12,9 +12,10 @@ import luigi
 import numpy as np
 import pandas as pd
 
-from pipeline import maps, report
-from tasks.base import Stage, dataset
-from tasks.evaluate import DEFAULT_MODELS, Ablation, ExportAugmentation, Score
+from pipeline import report
+from pipeline.report import maps
+from dag.stage import Stage, dataset
+from tasks.evaluation import DEFAULT_MODELS, Ablation, ExportAugmentation, Score
 
 
 def _json(p):
@@ -31,8 +32,8 @@ class Report(Stage):
     seed = luigi.IntParameter(default=0)
 
     def requires(self):
-        from tasks.derive import DeriveR4R, MixPaths
-        from tasks.import_dataset import ImportDataset
+        from tasks.derived_paths import DeriveR4R, MixPaths
+        from tasks.dataset import ImportDataset
         from tasks.language import AlignSubInstructions
         from tasks.perception import ViewFeatures
         from tasks.speaker import Generate

@@ -34,8 +34,8 @@ from model import decode as model_decode
 from model import losses as model_losses
 from model import speaker as model_speaker
 from model import train as model_train
-from model import vocab as model_vocab
-from tasks.base import Stage, dataset
+from model import instruction_vocab as model_vocab
+from dag.stage import Stage, dataset
 
 # variant -> overrides of TrainConfig / SpeakerConfig fields, plus "use_pm" (train on path-mixing pairs)
 VARIANTS: dict[str, dict] = {
@@ -165,8 +165,8 @@ class SpeakerData:
 
 
 def speaker_requires(with_pm: bool = True) -> dict:
-    from tasks.derive import DeriveR4R, MixPaths
-    from tasks.import_dataset import ImportDataset
+    from tasks.derived_paths import DeriveR4R, MixPaths
+    from tasks.dataset import ImportDataset
     from tasks.knowledge import KnowledgeTriples
     from tasks.language import AlignSubInstructions
     from tasks.perception import ViewFeatures

@@ -16,9 +16,9 @@ import dataclasses
 import luigi
 import pandas as pd
 
-from pipeline import camera
+from pipeline.perception import camera
 from pipeline.world import generate, house, instructions, render, write
-from tasks.base import ShardedStage, Stage, dataset
+from dag.stage import ShardedStage, Stage, dataset
 
 
 def _world_params():

@@ -1,10 +1,10 @@
 """Frozen oracle for tests: the vectorised numpy implementation of LiftBoxes that
-pipeline/lift.py had before its numba kernels (commit 2b2d3da), kept verbatim except for the
+pipeline/perception/lift.py had before its numba kernels (commit 2b2d3da), kept verbatim except for the
 imports. tests/test_lift.py checks that the kernels give the same results (bit-identical with the
 numpy backend; within float32 rounding with open3d, whose packing of the pixels differs).
 
-It reads the tunables (CREASE, RING, ...) from pipeline.lift, so retuning them keeps the oracle
-valid; a deliberate change of a *rule* in pipeline/lift.py needs the same change here (or the
+It reads the tunables (CREASE, RING, ...) from pipeline.perception.lift, so retuning them keeps the oracle
+valid; a deliberate change of a *rule* in pipeline/perception/lift.py needs the same change here (or the
 equivalence tests retired).
 """
 from __future__ import annotations
@@ -12,8 +12,8 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from pipeline import camera
-from pipeline.lift import (_EXT, _GAP_BINS, _POS, CENTRAL, CREASE, FUSE_MARGIN, FUSE_OVERLAP, GAP_MIN, GAP_PX,
+from pipeline.perception import camera
+from pipeline.perception.lift import (_EXT, _GAP_BINS, _POS, CENTRAL, CREASE, FUSE_MARGIN, FUSE_OVERLAP, GAP_MIN, GAP_PX,
                            GRAZE_MIN, KEEP_MIN, OUT_COLUMNS, PLANE_EPS, PLANE_K, PLANE_SUPPORT, PLANES, RING,
                            TOL_MAX, TOL_MIN, TOL_SCALE)
 
@@ -191,7 +191,7 @@ def _pixel_points(depth: np.ndarray, flat: np.ndarray, K: np.ndarray, headings, 
         return out
     if backend != "open3d":
         raise ValueError(f"backend must be 'open3d' or 'numpy', got {backend!r}")
-    from pipeline.o3d import import_open3d
+    from pipeline.perception.open3d_loader import import_open3d
 
     o3d = import_open3d()
     # only the image rows holding wanted pixels go to open3d, stacked: a pixel of stacked row i that

@@ -1,7 +1,7 @@
 """Action parsing (Algorithm 2), spaCy loading, R2R tokenisation and referral counts.
 
 Expected phrases below were checked by reading en_core_web_sm's parse of each sentence
-(POS, dependency, head) against the class mapping documented in pipeline/actions.py.
+(POS, dependency, head) against the class mapping documented in pipeline/language/actions.py.
 """
 import json
 from pathlib import Path
@@ -9,10 +9,10 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
-from pipeline.actions import KINDS, explode_instructions, parse_actions
+from pipeline.language.actions import KINDS, explode_instructions, parse_actions
 from pipeline.errors import InputError
-from pipeline.nlp import ModelNotInstalled, load_nlp, r2r_tokenize
-from pipeline.referral import load_vocab, referral_counts, referral_summary
+from pipeline.language.nlp import ModelNotInstalled, load_nlp, r2r_tokenize
+from pipeline.language.referral import load_vocab, referral_counts, referral_summary
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 EXAMPLE = ("Walk past the television and out of the bedroom. "
@@ -195,7 +195,7 @@ def test_load_vocab_errors(tmp_path):
 
 def test_referral_counts_handle_words_with_four_singular_forms(nlp):
     # "stories" -> stories / story / stori / storie: four candidate forms (a crash on R2R train)
-    from pipeline import referral
+    from pipeline.language import referral
 
     df = pd.DataFrame({"instr_id": ["a"], "text": ["Walk past the stories and the pillows."]})
     c = referral.referral_counts(df, nlp)

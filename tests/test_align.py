@@ -1,15 +1,15 @@
-"""Sub-instruction chunking and viewpoint-span alignment (pipeline.align)."""
+"""Sub-instruction chunking and viewpoint-span alignment (pipeline.language.align)."""
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import pytest
 
-from pipeline.align import (AlignParams, align_chunks, align_split, best_spans, chunk_cues,
+from pipeline.language.align import (AlignParams, align_chunks, align_split, best_spans, chunk_cues,
                             chunk_instruction, chunk_texts, evaluate_alignment, path_geometry,
                             span_scores, uniform_spans)
 from pipeline.errors import InputError
-from pipeline.nlp import load_nlp
+from pipeline.language.nlp import load_nlp
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 FGR2R = DATA / "FGR2R" / "FGR2R_val_seen.json"
@@ -161,7 +161,7 @@ def test_align_split_names_missing_paths_and_viewpoints(nlp):
 
 @pytest.mark.skipif(not FGR2R.exists(), reason="no shared data")
 def test_alignment_against_fgr2r_human_annotation(nlp):
-    from pipeline.dataset_io import read_connectivity, read_fgr2r
+    from pipeline.dataset.importer import read_connectivity, read_fgr2r
 
     paths, ins = read_fgr2r(FGR2R, "val_seen")
     keep = paths["path_id"].iloc[:100]  # 300 annotated instructions keep the test quick

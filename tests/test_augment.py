@@ -8,8 +8,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from pipeline.augment import augmentation_stats, export_r2r_json, sample_augmentation_paths
-from pipeline.dataset_io import import_dataset, read_r2r
+from pipeline.dataset.augment import augmentation_stats, export_r2r_json, sample_augmentation_paths
+from pipeline.dataset.importer import import_dataset, read_r2r
 from pipeline.errors import InputError
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
@@ -110,7 +110,7 @@ def test_all_candidates_and_limits(houses):
 def real_scan():
     if not (DATA / "R2R" / "R2R_train.json").is_file():
         pytest.skip(f"{DATA} not present")
-    from pipeline.connectivity import read_connectivity
+    from pipeline.dataset.connectivity import read_connectivity
 
     paths, _ = read_r2r(DATA / "R2R" / "R2R_train.json", "train")
     vp, edges = read_connectivity(DATA / "connectivity", [SCAN])

@@ -2,7 +2,7 @@
 import configparser
 from pathlib import Path
 
-from tasks.config_doc import SKIP, stage_classes
+from dag.config_doc import SKIP, stage_classes
 
 CFG = Path(__file__).resolve().parents[1] / "luigi.cfg"
 

@@ -9,13 +9,13 @@ import pandas as pd
 import pytest
 import torch
 
-from pipeline.detection import (
+from pipeline.perception.detection import (
     BACKGROUND, DETECTION_COLUMNS, DetectorError, TrainConfig, box_features, box_iou, build_detector, build_kwargs,
     class_of_objects, compact_vocab, detect_rendered_views, detect_views, evaluate_detections, groundtruth_detections, gt_from_renders,
     gt_objects_table, load_detector, load_real_views, load_vocab, load_vocab_synonyms, samples_from_renders,
     save_detector, train_detector,
 )
-from pipeline.detection.train import _batch
+from pipeline.perception.detection.train import _batch
 from pipeline.errors import InputError
 from pipeline.world.house import Box, House, Obj, Room, Viewpoint
 from pipeline.world.render import gt_boxes_table, read_views, render_house
@@ -246,7 +246,7 @@ def test_fast_roi_align_matches_torchvision():
     sampling ratio 2), forward and backward, for boxes inside the image."""
     from torchvision.ops import MultiScaleRoIAlign
 
-    from pipeline.detection.tiny import FastRoIAlign
+    from pipeline.perception.detection.tiny import FastRoIAlign
 
     g = torch.Generator().manual_seed(0)
     feat = torch.randn(3, 8, 16, 20, generator=g, requires_grad=True)

@@ -5,7 +5,7 @@ import h5py
 import numpy as np
 import pytest
 
-from pipeline import features
+from pipeline.perception import features
 from pipeline.errors import InputError
 
 
@@ -79,7 +79,7 @@ def test_resnet_backend_runs_a_user_weights_file_on_real_views(tmp_path):
     torchvision = pytest.importorskip("torchvision")
     from pathlib import Path
 
-    from pipeline.detection.data import load_real_views
+    from pipeline.perception.detection.data import load_real_views
 
     views = Path(__file__).resolve().parents[2] / "shared" / "data" / "views" / "17DRP5sb8fy_10c252c90fa24ef3b698c6f54d984c5c"
     if not views.is_dir():

@@ -1,4 +1,4 @@
-"""Floor speakers (pipeline.floors, tasks.floors.Floors): the constant "medoid" choice, turn
+"""Floor speakers (pipeline.evaluation.floors, tasks.floors.Floors): the constant "medoid" choice, turn
 symbols on a hand-made graph, retrieval and its tie-breaks, the edit distance against a plain
 Python DP, the generations schema, determinism, bad input, the stage on a tiny embedded world
 and both floors scored on real R2R val_unseen."""
@@ -6,8 +6,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from pipeline import floors
-from pipeline.connectivity import edge_geometry
+from pipeline.evaluation import floors
+from pipeline.dataset.connectivity import edge_geometry
 from pipeline.errors import InputError
 from pipeline_env import DATA, TINY_WORLD, luigi_cmd, write_cfg
 
@@ -182,8 +182,9 @@ def test_floors_stage_on_a_tiny_embedded_world(tmp_path):
 
 @pytest.mark.skipif(not (DATA / "R2R" / "R2R_val_unseen.json").exists(), reason="no R2R data")
 def test_floors_on_r2r_val_unseen_land_near_the_issue_figures():
-    from pipeline import dataset_io, scoring
-    from pipeline.scoring import tables
+    from pipeline.dataset import importer as dataset_io
+    from pipeline.evaluation import scoring
+    from pipeline.evaluation.scoring import tables
 
     t = dataset_io.import_dataset(DATA, ["train", "val_unseen"])
     res = floors.floor_generations(t["paths"], t["instructions"], t["edges"], ["val_unseen"])

@@ -169,7 +169,7 @@ def test_speaker_variant_table_is_fingerprinted_per_entry(monkeypatch):
     from luigi.task_register import Register
 
     from tasks import speaker
-    from tasks.base import stage_source
+    from dag.stage import stage_source
 
     src = stage_source(speaker.TrainSpeaker)
     assert "sas_lm_only" not in src and "VARIANTS[self.variant]" in src  # the table is out, its use is in

@@ -14,10 +14,10 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from pipeline.connectivity import ROOM_NAMES, read_connectivity, read_room_labels
-from pipeline.dataset_io import ARROW_SCHEMAS, import_dataset
+from pipeline.dataset.connectivity import ROOM_NAMES, read_connectivity, read_room_labels
+from pipeline.dataset.importer import ARROW_SCHEMAS, import_dataset
 from pipeline.errors import InputError
-from pipeline.r2r_io import chunk_view_problem, read_fgr2r, read_r2r, write_r2r
+from pipeline.dataset.r2r_json import chunk_view_problem, read_fgr2r, read_r2r, write_r2r
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 needs_data = pytest.mark.skipif(not (DATA / "R2R").is_dir(), reason="../shared/data not present")

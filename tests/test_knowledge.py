@@ -7,7 +7,9 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from pipeline import conceptnet, glove, triples
+from pipeline.knowledge import conceptnet
+from pipeline.knowledge import glove
+from pipeline.knowledge import triples
 from pipeline.errors import InputError
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"

@@ -2,7 +2,7 @@
 import pandas as pd
 import pytest
 
-from pipeline import landmarks
+from pipeline.evaluation import landmarks
 
 CLASSES = ["bed", "coffee table", "lamp", "sink", "table"]
 
@@ -30,7 +30,7 @@ def test_landmark_scores_hand_counted():
 
 # ---------------------------------------------------------------- turns, rooms, stop word
 def test_grounding_scores_hand_counted():
-    from pipeline.scoring import grounding
+    from pipeline.evaluation.scoring import grounding
     refs = pd.DataFrame({"path_id": [1, 1, 2], "text": [
         "Turn left and walk through the hallway into the kitchen. Stop at the sink.",
         "Go left, then slightly right into the bathroom and stop by the sink.",

@@ -3,7 +3,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from pipeline import camera, lift
+from pipeline.perception import camera
+from pipeline.perception import lift
 
 
 def _render_box_scene(width=160, height=120, box_lo=(-0.4, 2.6, -1.5), box_hi=(0.4, 3.4, -0.7), wall_y=5.0):

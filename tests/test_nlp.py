@@ -1,4 +1,4 @@
-"""FastAttributeRuler (pipeline/nlp.py) against spaCy's own attribute_ruler.
+"""FastAttributeRuler (pipeline/language/nlp.py) against spaCy's own attribute_ruler.
 
 The reference is spaCy's component on the same Docs: real R2R instructions through the
 project pipeline, and hand-built Docs for rule semantics the R2R text rarely exercises
@@ -13,8 +13,8 @@ import pytest
 import spacy
 from spacy.tokens import Doc
 
-from pipeline.actions import lowercase_docs, parse_actions
-from pipeline.nlp import (FAST_RULER, FastAttributeRuler, UnsupportedPattern, load_nlp,
+from pipeline.language.actions import lowercase_docs, parse_actions
+from pipeline.language.nlp import (FAST_RULER, FastAttributeRuler, UnsupportedPattern, load_nlp,
                           use_fast_ruler)
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"

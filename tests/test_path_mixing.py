@@ -8,10 +8,10 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from pipeline import path_mixing
-from pipeline.connectivity import edge_geometry
+from pipeline.language import path_mixing
+from pipeline.dataset.connectivity import edge_geometry
 from pipeline.errors import InputError
-from pipeline.path_mixing import (ARROW_SCHEMAS, build_micro_instructions, mix_paths, mix_stats, spacy_pos_filter,
+from pipeline.language.path_mixing import (ARROW_SCHEMAS, build_micro_instructions, mix_paths, mix_stats, spacy_pos_filter,
                                   stats_table, write_r2r_json)
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
@@ -247,7 +247,7 @@ def test_grid_all_rules_hold_and_seed_is_deterministic():
 
 def test_sources_read_back_from_parquet_give_the_same_pairs(tmp_path):
     """Parquet hands lists back as numpy arrays; mixing must not care."""
-    from pipeline.dataset_io import ARROW_SCHEMAS as CANON
+    from pipeline.dataset.importer import ARROW_SCHEMAS as CANON
 
     coords, links, specs = grid_world(3)
     vp, edges = house(coords, links)
@@ -332,7 +332,7 @@ def test_bad_span_and_bad_hop_name_the_record():
 # ----------------------------------------------------------------------- stats, export
 
 def test_stats_and_r2r_export_round_trip(tmp_path):
-    from pipeline.r2r_io import read_fgr2r
+    from pipeline.dataset.r2r_json import read_fgr2r
 
     coords, links, specs = grid_world(2)
     vp, edges = house(coords, links)
@@ -364,8 +364,8 @@ def test_stats_and_r2r_export_round_trip(tmp_path):
 def val_seen():
     if not (DATA / "FGR2R" / "FGR2R_val_seen.json").is_file():
         pytest.skip(f"{DATA} not present")
-    from pipeline.connectivity import read_connectivity
-    from pipeline.r2r_io import read_fgr2r
+    from pipeline.dataset.connectivity import read_connectivity
+    from pipeline.dataset.r2r_json import read_fgr2r
 
     p, i = read_fgr2r(DATA / "FGR2R" / "FGR2R_val_seen.json", "val_seen")
     vp, edges = read_connectivity(DATA / "connectivity", sorted(p["scan"].unique()))

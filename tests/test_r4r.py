@@ -6,10 +6,10 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from pipeline.connectivity import edge_geometry
+from pipeline.dataset.connectivity import edge_geometry
 from pipeline.errors import InputError
-from pipeline.graph import Graphs
-from pipeline.r4r import ARROW_SCHEMAS, R4R_INSTR_EXTRA, R4R_PATH_EXTRA, derive_r4r, r4r_summary
+from pipeline.dataset.graph import Graphs
+from pipeline.dataset.r4r import ARROW_SCHEMAS, R4R_INSTR_EXTRA, R4R_PATH_EXTRA, derive_r4r, r4r_summary
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 
@@ -18,8 +18,8 @@ DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 def val_seen():
     if not (DATA / "R2R" / "R2R_val_seen.json").is_file():
         pytest.skip(f"{DATA} not present")
-    from pipeline.connectivity import read_connectivity
-    from pipeline.r2r_io import read_r2r
+    from pipeline.dataset.connectivity import read_connectivity
+    from pipeline.dataset.r2r_json import read_r2r
 
     p, i = read_r2r(DATA / "R2R" / "R2R_val_seen.json", "val_seen")
     vp, edges = read_connectivity(DATA / "connectivity", sorted(p["scan"].unique()))
@@ -140,7 +140,7 @@ def test_join_when_end_equals_start_and_threshold_inclusive():
 def test_parquet_inputs_and_outputs(tmp_path):
     import pyarrow as pa
     import pyarrow.parquet as pq
-    from pipeline.dataset_io import ARROW_SCHEMAS as CANON
+    from pipeline.dataset.importer import ARROW_SCHEMAS as CANON
 
     g = Graphs(toy_edges(LINE, LINE_LINKS))
     P, I = toy_tables([(1, "abc", ["go up", "climb"]), (2, "cde", ["walk on"])])
@@ -205,8 +205,8 @@ def test_other_splits_close_to_published(split, paths, instructions):
     14025 in the R2R release), so the published counts are checked to 0.2%."""
     if not (DATA / "R2R" / f"R2R_{split}.json").is_file():
         pytest.skip(f"{DATA} not present")
-    from pipeline.connectivity import read_connectivity
-    from pipeline.r2r_io import read_r2r
+    from pipeline.dataset.connectivity import read_connectivity
+    from pipeline.dataset.r2r_json import read_r2r
 
     p, i = read_r2r(DATA / "R2R" / f"R2R_{split}.json", split)
     _, edges = read_connectivity(DATA / "connectivity", sorted(p["scan"].unique()))
@@ -217,7 +217,7 @@ def test_other_splits_close_to_published(split, paths, instructions):
 
 
 def test_sample_paths_is_seeded_ordered_and_keeps_all_instructions(r4r_val_seen):
-    from pipeline.r4r import sample_paths
+    from pipeline.dataset.r4r import sample_paths
 
     P, I = r4r_val_seen
     p1, i1 = sample_paths(P, I, 40, seed=3)

@@ -8,9 +8,9 @@ import h5py
 import numpy as np
 import pytest
 
-from pipeline import camera
+from pipeline.perception import camera
 from pipeline.errors import InputError
-from pipeline.o3d import import_open3d
+from pipeline.perception.open3d_loader import import_open3d
 from pipeline.world.house import Box, House, Obj, Room, Viewpoint
 from pipeline.world.render import (
     HouseRenderer, RenderError, gt_boxes_from_instance, gt_boxes_table, read_views, render_house,

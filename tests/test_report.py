@@ -11,7 +11,7 @@ from matplotlib.figure import Figure
 from PIL import Image
 
 from pipeline.errors import InputError
-from pipeline.maps import draw_trajectory, trajectory_png
+from pipeline.report.maps import draw_trajectory, trajectory_png
 from pipeline.report import ReportInputs, build_report, published_scores
 from pipeline.report.published import WITHHELD_REFERRAL, label
 
@@ -311,7 +311,7 @@ def test_diversity_section_from_score_rows(tmp_path):
 
 def test_grounding_section_from_score_rows(tmp_path):
     from pipeline.report import ReportInputs
-    from pipeline.scoring import grounding
+    from pipeline.evaluation.scoring import grounding
 
     extra = [("sas_tf", "val_unseen", k, 0.5 if k == "first_turn" else 0.75, 783, "") for k in grounding.METRICS]
     scores = pd.concat([scores_df(), pd.DataFrame(extra, columns=scores_df().columns)], ignore_index=True)

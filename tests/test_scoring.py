@@ -10,11 +10,11 @@ import pandas as pd
 import pytest
 
 from pipeline.errors import InputError
-from pipeline.scoring import (CORENLP_JARS, CORENLP_URL, METRICS, SCORES_COLUMNS, Scorer,
+from pipeline.evaluation.scoring import (CORENLP_JARS, CORENLP_URL, METRICS, SCORES_COLUMNS, Scorer,
                               ScoringError,
                               hypotheses_from_generations, ptb_tokenize, r2r_join,
                               references_from_instructions, score_corpus, scores_frame)
-from pipeline.scoring._java import pycocoevalcap_dir
+from pipeline.evaluation.scoring._java import pycocoevalcap_dir
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 HAVE_JAVA = shutil.which("java") is not None
@@ -290,11 +290,11 @@ def test_real_split_tables_and_self_reference(val_unseen):
 
 
 def test_fast_rouge_equals_pycocoevalcap_on_real_r2r(val_unseen):
-    """pipeline.scoring.rouge: pycocoevalcap's ROUGE-L, value for value, on 783 real paths."""
+    """pipeline.evaluation.scoring.rouge: pycocoevalcap's ROUGE-L, value for value, on 783 real paths."""
     from pycocoevalcap.rouge.rouge import Rouge
 
-    from pipeline.nlp import r2r_tokenize
-    from pipeline.scoring.rouge import rouge_l
+    from pipeline.language.nlp import r2r_tokenize
+    from pipeline.evaluation.scoring.rouge import rouge_l
 
     tok = lambda t: " ".join(r2r_tokenize(t))  # noqa: E731
     gts = {p["path_id"]: [tok(t) for t in p["instructions"][1:]] for p in val_unseen}
@@ -314,7 +314,7 @@ def test_fast_rouge_equals_pycocoevalcap_on_real_r2r(val_unseen):
 
 
 def test_diversity_hand_counted():
-    from pipeline.scoring.diversity import diversity
+    from pipeline.evaluation.scoring.diversity import diversity
 
     d = diversity(["Turn left, turn left.", "Turn left, turn left.", "Stop."])
     # tokens: [turn left turn left] x2, [stop] -> 9 tokens, 3 distinct words; bigrams: 3+3+0, distinct
@@ -325,7 +325,7 @@ def test_diversity_hand_counted():
 def test_paired_bootstrap_full_sample_equals_corpus_scores(val_unseen):
     """bootstrap.py: the full-sample values are pycocoevalcap's corpus scores; identical systems
     differ by exactly 0; a real instruction beats another path's instruction everywhere."""
-    from pipeline.scoring.bootstrap import bleu_from_statistics, bleu_statistics
+    from pipeline.evaluation.scoring.bootstrap import bleu_from_statistics, bleu_statistics
 
     sub = val_unseen[:60]
     refs = {p["path_id"]: p["instructions"][1:] for p in sub}

@@ -14,7 +14,7 @@ from model.decode import beam_search, generate, greedy_decode
 from model.losses import (greedy_continuation, lm_loss, repeated_ngram_mask, speaker_loss, tal_loss,
                           uls_candidates, uls_loss, unlikelihood)
 from model.speaker import Speaker, view_adjacency
-from model.vocab import BOS, EOS, PAD, SPECIALS, UNK, Vocab, tokenize
+from model.instruction_vocab import BOS, EOS, PAD, SPECIALS, UNK, Vocab, tokenize
 from pipeline.errors import InputError
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
@@ -30,8 +30,8 @@ def real():
     """Two val_seen scans of FGR2R (sub-instructions + chunk_view) and their graphs."""
     if not (DATA / "FGR2R" / "FGR2R_val_seen.json").exists():
         pytest.skip("shared data absent")
-    from pipeline.connectivity import read_connectivity
-    from pipeline.r2r_io import read_fgr2r
+    from pipeline.dataset.connectivity import read_connectivity
+    from pipeline.dataset.r2r_json import read_fgr2r
 
     paths, instr = read_fgr2r(DATA / "FGR2R" / "FGR2R_val_seen.json", "val_seen")
     scans = sorted(paths["scan"].unique())[:2]

@@ -10,7 +10,7 @@ from model.config import SpeakerConfig, TrainConfig
 from model.data import ArrayFeatureProvider, SpeakerDataset, collate
 from model.train import (EpochSampler, MixedSampler, load_checkpoint, load_speaker, lr_lambda, quick_bleu4, quick_cider,
                          train_speaker)
-from model.vocab import Vocab
+from model.instruction_vocab import Vocab
 from pipeline.errors import InputError
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
@@ -25,8 +25,8 @@ class Killed(Exception):
 def data():
     if not (DATA / "FGR2R" / "FGR2R_val_seen.json").exists():
         pytest.skip("shared data absent")
-    from pipeline.connectivity import read_connectivity
-    from pipeline.r2r_io import read_fgr2r
+    from pipeline.dataset.connectivity import read_connectivity
+    from pipeline.dataset.r2r_json import read_fgr2r
 
     paths, instr = read_fgr2r(DATA / "FGR2R" / "FGR2R_val_seen.json", "val_seen")
     scans = sorted(paths["scan"].unique())[:2]

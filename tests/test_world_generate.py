@@ -17,7 +17,7 @@ from pipeline.world.generate import (WorldConfig, WorldConfigError, generate_hou
                                      random_scan_id)
 from pipeline.world.house import CAMERA_HEIGHT, Box, House, Obj, Room, Viewpoint, house_to_dict
 from pipeline.world.instructions import InstructionWriter, tokenize, wrap
-from pipeline.world.vocab import CLASSES, FLAT_HEIGHT, ROOM_TEMPLATES, check_vocab, vocab_names
+from pipeline.world.catalogue import CLASSES, FLAT_HEIGHT, ROOM_TEMPLATES, check_vocab, vocab_names
 from pipeline.world.write import WorldFileError, load_house, load_world_summary, write_world
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
@@ -135,7 +135,7 @@ def test_every_class_is_a_visual_genome_name(houses):
 
 
 def test_class_colours_are_distinct(houses):
-    from pipeline.world.vocab import CLASS_COLORS
+    from pipeline.world.catalogue import CLASS_COLORS
     cols = np.array(list(CLASS_COLORS.values()), float)
     d = np.sqrt(((cols[:, None] - cols[None]) ** 2).sum(-1))
     np.fill_diagonal(d, np.inf)

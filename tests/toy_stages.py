@@ -6,7 +6,7 @@ the changed stage and its downstream.
 import luigi
 import pandas as pd
 
-from tasks.base import Stage
+from dag.stage import Stage
 
 
 class A(Stage):

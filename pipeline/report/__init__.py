@@ -3,9 +3,9 @@
 Entry point: :func:`build_report` with a :class:`ReportInputs`. The published numbers are in
 :mod:`pipeline.report.published`.
 """
-from .build import DEFAULT_REASONS, SCALE_NOTE, ReportInputs, build_document, build_report, read_artifact, scores_table
-from .document import Document, Image, Notes, Table
-from .published import ABLATION_CONFIG, PAPER_METRICS, WITHHELD_REFERRAL, label, published_scores
+from pipeline.report.build import DEFAULT_REASONS, SCALE_NOTE, ReportInputs, build_document, build_report, read_artifact, scores_table
+from pipeline.report.document import Document, Image, Notes, Table
+from pipeline.report.published import ABLATION_CONFIG, PAPER_METRICS, WITHHELD_REFERRAL, label, published_scores
 
 __all__ = ["ReportInputs", "build_report", "build_document", "read_artifact", "scores_table", "DEFAULT_REASONS",
            "SCALE_NOTE", "Document", "Image", "Notes", "Table", "ABLATION_CONFIG", "PAPER_METRICS",

@@ -25,10 +25,10 @@ import pandas as pd
 
 from pipeline.errors import InputError
 
-from .. import maps
-from . import published as pub
-from .document import Document, Example, Image, Notes, Table
-from .figures import curve_columns, learning_curve_png
+from pipeline.report import maps
+from pipeline.report import published as pub
+from pipeline.report.document import Document, Example, Image, Notes, Table
+from pipeline.report.figures import curve_columns, learning_curve_png
 
 SCORE_METRICS = ("SPICE", "CIDEr", "METEOR", "ROUGE-L", "BLEU-4", "BLEU-1")
 ABLATION_METRICS = pub.PAPER_METRICS
@@ -71,7 +71,7 @@ class ReportInputs:
     ``ablation`` = "#1".."#7", or maps models through ``ablation_models``). R4R rows are taken
     from ``r4r_scores`` with the ``splits`` names, else from ``scores`` with splits "r4r_<split>".
     referral: model ("human" for the references), split, n_instructions and
-    ``pipeline.referral.referral_summary`` keys (n_objects_total/_mean, n_actions_*, n_nonstop_*).
+    ``pipeline.language.referral.referral_summary`` keys (n_objects_total/_mean, n_actions_*, n_nonstop_*).
     train_logs / arl_logs: {model: log} with an ``iteration`` column. detection / lifting /
     alignment / path_mixing / r4r_counts / augmentation: the dicts (or tables) their stages return.
     examples: dicts with scan, path_id, path, human [texts], generated {model: text}, optional
@@ -378,7 +378,7 @@ def _referral_col(df: pd.DataFrame, base: str, stat: str, source: str) -> pd.Ser
         if name in df:
             return df[name]
     raise InputError(source, None, f"{base}_{stat}", f"referral columns {base}_total and {base}_mean "
-                     "(pipeline.referral.referral_summary keys)", list(df.columns))
+                     "(pipeline.language.referral.referral_summary keys)", list(df.columns))
 
 
 def _section_referral(doc: Document, inputs: ReportInputs):
@@ -445,11 +445,11 @@ GROUNDING_FIELDS = (("first_turn", "First turn"), ("turn_sequence", "Turn sequen
 
 
 def _section_grounding(doc: Document, inputs: ReportInputs):
-    """Turns, rooms and stop word against the references (``pipeline.scoring.grounding``)."""
+    """Turns, rooms and stop word against the references (``pipeline.evaluation.scoring.grounding``)."""
     _section_metric_rows(doc, inputs, "Turns, rooms and stop word against the references", GROUNDING_FIELDS,
                          "Fractions of paths (room P/R: means over paths naming a room): the first turn phrase / "
                          "the whole turn sequence / the last room / the last word equal those of some human "
-                         "reference of the path; room categories with synonyms folded (pipeline/scoring/grounding.py).")
+                         "reference of the path; room categories with synonyms folded (pipeline/evaluation/scoring/grounding.py).")
 
 
 BOOTSTRAP_NEED = ("split", "model_a", "model_b", "metric", "a", "b", "delta", "lo", "hi", "p_not_better")

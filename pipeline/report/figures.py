@@ -16,7 +16,7 @@ from matplotlib.figure import Figure
 
 from pipeline.errors import InputError
 
-from ..maps import PNG_METADATA
+from pipeline.report.maps import PNG_METADATA
 
 # Bookkeeping columns that are not curves.
 NOT_CURVES = frozenset({"iteration", "epoch", "step", "time", "wall_s", "seconds", "lr", "learning_rate"})

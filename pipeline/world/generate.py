@@ -20,8 +20,8 @@ from dataclasses import asdict, dataclass, fields
 import networkx as nx
 import numpy as np
 
-from .house import CAMERA_HEIGHT, WALL_HEIGHT, Box, Door, House, Obj, Room, Viewpoint
-from .vocab import CLASS_COLORS, CLASSES, FLAT_HEIGHT, ROOM_TEMPLATES, Item
+from pipeline.world.house import CAMERA_HEIGHT, WALL_HEIGHT, Box, Door, House, Obj, Room, Viewpoint
+from pipeline.world.catalogue import CLASS_COLORS, CLASSES, FLAT_HEIGHT, ROOM_TEMPLATES, Item
 
 SPLITS = ("train", "val_seen", "val_unseen", "test")
 SCAN_ALPHABET = "0123456789ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz"

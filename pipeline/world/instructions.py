@@ -21,9 +21,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .generate import heading_of
-from .house import House
-from .vocab import CLASSES, ROOM_WORDS
+from pipeline.world.generate import heading_of
+from pipeline.world.house import House
+from pipeline.world.catalogue import CLASSES, ROOM_WORDS
 
 SLIGHT, TURN, AROUND = math.radians(20), math.radians(55), math.radians(135)
 BREAK_TURN = math.radians(50)   # a turn this sharp always starts a new piece of the path

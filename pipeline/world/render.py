@@ -2,7 +2,7 @@
 
 Every box of a :class:`~pipeline.world.house.House` becomes 12 triangles of ONE open3d
 ``RaycastingScene``; a viewpoint's 36 views are cast in a single batched ``cast_rays``
-call. Camera, view-index and depth conventions are those of :mod:`pipeline.camera`
+call. Camera, view-index and depth conventions are those of :mod:`pipeline.perception.camera`
 (Matterport3D's): z-depth in metres, 0 where nothing is hit.
 
 Per pixel outputs:
@@ -23,9 +23,9 @@ from typing import Callable
 import numpy as np
 import pandas as pd
 
-from pipeline import camera
+from pipeline.perception import camera
 from pipeline.errors import InputError
-from pipeline.o3d import import_open3d
+from pipeline.perception.open3d_loader import import_open3d
 from pipeline.world.house import Box, House, Viewpoint
 
 FORMAT_VERSION = 1

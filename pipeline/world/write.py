@@ -29,10 +29,10 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 from tqdm import tqdm
 
-from .generate import (SPLITS, Obstacles, WorldConfig, generate_house, house_rng, random_scan_id,
+from pipeline.world.generate import (SPLITS, Obstacles, WorldConfig, generate_house, house_rng, random_scan_id,
                        sample_paths, segments_blocked)
-from .house import House, house_from_dict, house_to_dict
-from .instructions import InstructionWriter
+from pipeline.world.house import House, house_from_dict, house_to_dict
+from pipeline.world.instructions import InstructionWriter
 
 WORLD_FORMAT = 1
 

@@ -1,0 +1,604 @@
+"""The DAG framework every stage is built on.
+
+A stage is a short class::
+
+    class ImportDataset(Stage):
+        stage = "import"                       # artifacts/<dataset>/import/
+        code = (pipeline.dataset.importer,)          # library modules whose source is part of the fingerprint
+        splits = luigi.ListParameter(...)      # tunables, read from the [ImportDataset] section of luigi.cfg
+
+        def requires(self): return {"world": BuildWorld()}
+        def build(self, out):                  # `out` is a Transaction: write through it
+            out.write_parquet("paths.parquet", df)
+
+What the base gives every stage:
+
+* **Stable paths.** Outputs live in ``<root>/<dataset>/<stage>/`` (sharded stages:
+  ``<root>/<dataset>/<stage>_shards/<shard>/``) under the names the stage writes.
+* **Fingerprints.** ``fingerprint = sha256(task family, significant parameters, the [dataset]
+  config, the source of the stage's module and its ``code`` modules, the fingerprints of its
+  requirements)``. It is computed from code and configuration only, so it is known before
+  anything runs, and it changes downstream whenever anything upstream changes.
+* **Completeness** = a ``_stage.json`` marker exists, its fingerprint equals today's, every
+  output it lists exists, and the *run ids* it recorded for its inputs are the run ids those
+  inputs have now (so forcing an upstream stage with ``--rerun`` makes its downstream stale).
+* **Atomic writes.** ``build`` writes into a private temporary directory; the marker is written
+  last and the directory is swapped into place with ``os.rename``. A killed stage leaves either
+  the previous complete artifact or none (plus a ``.tmp-*`` directory that is ignored and
+  cleaned by the next run), never a half-written one that looks complete.
+* **Metadata.** Every Parquet file gets schema metadata ``pipeline`` (JSON of task, parameters,
+  code fingerprint, input fingerprints); every HDF5 file gets a ``<name>.manifest.parquet``
+  beside it; ``<root>/<dataset>/manifest.parquet`` lists every artifact of every stage.
+* **Progress.** ``self.progress(done, total, what)`` feeds Luigi's status message and progress
+  bar (visible in luigid's UI) and the log.
+
+Framework code (this module) is deliberately *not* part of fingerprints: changing how
+artifacts are stored must not silently invalidate every result.
+"""
+from __future__ import annotations
+
+import fcntl
+import hashlib
+import inspect
+import json
+import logging
+import os
+import shutil
+import sys
+import time
+import uuid
+from pathlib import Path
+from types import ModuleType
+from typing import Any, ClassVar, Iterable
+
+import luigi
+import pandas as pd
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+log = logging.getLogger("luigi-interface")
+
+MARKER = "_stage.json"
+_PROCESS_START = time.time()
+_COMPLETE: set[tuple[str, str]] = set()
+
+
+class dataset(luigi.Config):  # noqa: N801  (luigi maps the class name to the [dataset] section)
+    """Which dataset the DAG runs on, and where artifacts go."""
+
+    name = luigi.ChoiceParameter(choices=["synthetic", "r2r"], default="synthetic",
+                                 description="synthetic = the embedded world; r2r = real R2R data")
+    data_dir = luigi.Parameter(default="../shared/data",
+                               description="real-data directory (R2R/, FGR2R/, connectivity/, rooms/ ...); "
+                                           "relative paths are relative to the working directory")
+    root = luigi.Parameter(default="artifacts", description="artifact root")
+
+    def dataset_dir(self) -> Path:
+        return Path(self.root) / self.name
+
+    def as_dict(self) -> dict:
+        # data_dir is part of fingerprints only for real data: the embedded world never reads it.
+        d = {"name": self.name}
+        if self.name != "synthetic":
+            d["data_dir"] = str(self.data_dir)
+        return d
+
+
+# ----------------------------------------------------------------------------- fingerprints
+
+_CODE_CACHE: dict[str, str] = {}
+
+
+def code_fingerprint(modules: Iterable[ModuleType]) -> str:
+    """sha256 over the source files of the given modules (packages: every .py inside)."""
+    h = hashlib.sha256()
+    for mod in sorted(set(modules), key=lambda m: m.__name__):
+        key = mod.__name__
+        if key not in _CODE_CACHE:
+            files = _module_files(mod)
+            mh = hashlib.sha256()
+            for f in files:
+                mh.update(f.name.encode())
+                mh.update(f.read_bytes())
+            _CODE_CACHE[key] = mh.hexdigest()
+        h.update(key.encode())
+        h.update(_CODE_CACHE[key].encode())
+    return h.hexdigest()
+
+
+_STAGE_SRC: dict[type, str] = {}
+
+
+def stage_source(cls: type) -> str:
+    """Source of a task module minus the *other* task classes it defines.
+
+    Several small stages may share a module; editing one must not rerun its siblings, but
+    a change to a module-level helper, or to a base class, counts for every stage using it.
+    """
+    if cls in _STAGE_SRC:
+        return _STAGE_SRC[cls]
+    import ast
+
+    mod = sys.modules[cls.__module__]
+    src = Path(inspect.getfile(mod)).read_text()
+    keep = []
+    skip = set(getattr(cls, "source_exclude", ()))
+    for node in ast.parse(src).body:
+        if isinstance(node, ast.ClassDef):
+            other = getattr(mod, node.name, None)
+            if isinstance(other, type) and issubclass(other, luigi.Task) and other not in cls.__mro__:
+                continue
+        if skip and isinstance(node, (ast.Assign, ast.AnnAssign)):
+            targets = node.targets if isinstance(node, ast.Assign) else [node.target]
+            if any(isinstance(t, ast.Name) and t.id in skip for t in targets):
+                continue
+        keep.append(ast.get_source_segment(src, node) or "")
+    _STAGE_SRC[cls] = "\n".join(keep)
+    return _STAGE_SRC[cls]
+
+
+def _module_files(mod: ModuleType) -> list[Path]:
+    path = Path(inspect.getfile(mod))
+    if path.name == "__init__.py":
+        return sorted(path.parent.rglob("*.py"))
+    return [path]
+
+
+def _jsonable(v: Any) -> Any:
+    if isinstance(v, (list, tuple)):
+        return [_jsonable(x) for x in v]
+    if isinstance(v, dict) or hasattr(v, "items"):
+        return {str(k): _jsonable(x) for k, x in sorted(dict(v).items())}
+    if isinstance(v, (str, int, float, bool)) or v is None:
+        return v
+    return str(v)
+
+
+def _flatten_requires(req: Any) -> dict[str, "Stage"]:
+    """requires() may return a task, a list or a dict; name every requirement."""
+    if req is None:
+        return {}
+    if isinstance(req, luigi.Task):
+        return {"input": req}
+    if isinstance(req, dict):
+        out = {}
+        for k, v in req.items():
+            sub = _flatten_requires(v)
+            out.update({k if n == "input" else f"{k}.{n}": t for n, t in sub.items()})
+        return out
+    out = {}
+    for i, v in enumerate(req):
+        for n, t in _flatten_requires(v).items():
+            out[f"{i}" if n == "input" else f"{i}.{n}"] = t
+    return out
+
+
+def external_signature(paths: Iterable[Path]) -> list:
+    """(path, size, mtime_ns) of every file under the given paths; missing paths recorded as such."""
+    sig = []
+    for p in paths:
+        p = Path(p)
+        if p.is_dir():
+            files = sorted(f for f in p.rglob("*") if f.is_file())
+        else:
+            files = [p]
+        for f in files:
+            try:
+                st = f.stat()
+                sig.append([str(f), st.st_size, st.st_mtime_ns])
+            except FileNotFoundError:
+                sig.append([str(f), None, None])
+    return sig
+
+
+def read_marker(stage_dir: Path) -> dict | None:
+    try:
+        return json.loads((stage_dir / MARKER).read_text())
+    except (FileNotFoundError, json.JSONDecodeError, NotADirectoryError):
+        return None
+
+
+# ----------------------------------------------------------------------------- the stage
+
+
+class Stage(luigi.Task):
+    """Base class of every pipeline stage (see the module docstring)."""
+
+    stage: ClassVar[str] = ""
+    code: ClassVar[tuple[ModuleType, ...]] = ()
+    shard_key: ClassVar[str | None] = None  # name of the parameter that names a shard (sharded stages)
+    # Module-level tables left out of the stage's source fingerprint because a parameter picks
+    # one entry of them (e.g. the speaker VARIANTS): the stage puts the entry it uses in
+    # fingerprint_extra() instead, so adding a variant does not rerun the others.
+    source_exclude: ClassVar[tuple[str, ...]] = ()
+
+    rerun = luigi.BoolParameter(default=False, significant=False, positional=False,
+                                description="force this stage (and so its downstream) to run again")
+
+    # ------------------------------------------------------------ paths
+    def stage_dir(self) -> Path:
+        base = dataset().dataset_dir()
+        if self.shard_key:
+            return base / f"{self.stage}_shards" / str(getattr(self, self.shard_key))
+        return base / self.stage
+
+    def path(self, name: str) -> Path:
+        """Path of one of this stage's (committed) outputs."""
+        return self.stage_dir() / name
+
+    def input_dirs(self) -> dict[str, Path]:
+        return {k: t.stage_dir() for k, t in _flatten_requires(self.requires()).items()}
+
+    # ------------------------------------------------------------ identity
+    def params_dict(self) -> dict:
+        return {k: _jsonable(v) for k, v in self.param_kwargs.items()
+                if self.get_params_dict()[k].significant}
+
+    def get_params_dict(self) -> dict[str, luigi.Parameter]:
+        return dict(self.get_params())
+
+    def code_modules(self) -> list[ModuleType]:
+        return list(self.code)
+
+    def code_fp(self) -> str:
+        """The stage's own source (its class and the module-level code around it, not the
+        other stages defined in the same module) plus the ``code`` library modules."""
+        h = hashlib.sha256(stage_source(type(self)).encode())
+        h.update(code_fingerprint(self.code_modules()).encode())
+        return h.hexdigest()
+
+    def fingerprint(self) -> str:
+        fp = self.__dict__.get("_fp")
+        if fp is None:
+            doc = {
+                "task": self.get_task_family(),
+                "params": self.params_dict(),
+                "dataset": dataset().as_dict(),
+                "code": self.code_fp(),
+                "inputs": {k: t.fingerprint() for k, t in sorted(_flatten_requires(self.requires()).items())},
+                "external": external_signature(self.external_inputs()),
+            }
+            extra = self.fingerprint_extra()
+            if extra:  # only when present: stages without extras keep their fingerprints
+                doc["extra"] = _jsonable(extra)
+            fp = hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()
+            self.__dict__["_fp"] = fp
+        return fp
+
+    def fingerprint_extra(self) -> dict:
+        """What the stage reads from its ``source_exclude`` tables (part of the fingerprint)."""
+        return {}
+
+    def external_inputs(self) -> list[Path]:
+        """Files/directories outside the artifact tree that this stage reads (real datasets,
+        checkpoints). Their sizes and modification times are part of the fingerprint, the
+        way make treats sources."""
+        return []
+
+    def provenance(self) -> dict:
+        reqs = _flatten_requires(self.requires())
+        return {
+            "task": self.get_task_family(),
+            "params": self.params_dict(),
+            "dataset": dataset().as_dict(),
+            "code_fingerprint": self.code_fp(),
+            "input_fingerprints": {k: t.fingerprint() for k, t in sorted(reqs.items())},
+            "fingerprint": self.fingerprint(),
+        }
+
+    # ------------------------------------------------------------ completeness
+    def _forced(self, _seen: set | None = None) -> bool:
+        """True while a --rerun asked for this stage or anything upstream has not happened yet."""
+        # Memoised: the DAG shares ancestors (ImportDataset is reached along hundreds of paths),
+        # so an unmemoised walk is exponential in its depth. A stage with no --rerun anywhere
+        # upstream can never become forced; a walk visits each stage once.
+        if self.__dict__.get("_never_forced"):
+            return False
+        seen = set() if _seen is None else _seen
+        if self.task_id in seen:
+            return False  # fully walked earlier in this call, found nothing
+        seen.add(self.task_id)
+        if self.rerun:
+            m = read_marker(self.stage_dir())
+            if m is None or m.get("created", 0) < _PROCESS_START:
+                return True
+        reqs = list(_flatten_requires(self.requires()).values())
+        if any(t._forced(seen) for t in reqs):
+            return True
+        if not self.rerun and all(t.__dict__.get("_never_forced") for t in reqs):
+            self.__dict__["_never_forced"] = True
+        return False
+
+    def complete(self) -> bool:
+        # Recursive: a stage whose (transitive) input is stale is stale too, so asking `All`
+        # finds a change anywhere upstream. Only positive answers are cached (per process):
+        # a complete stage stays complete while this process runs, an incomplete one may not.
+        if self._forced():
+            return False
+        key = (self.task_id, self.fingerprint())
+        if key in _COMPLETE:
+            return True
+        if self._complete_here() and all(t.complete() for t in _flatten_requires(self.requires()).values()):
+            _COMPLETE.add(key)
+            return True
+        return False
+
+    def _complete_here(self) -> bool:
+        sd = self.stage_dir()
+        m = read_marker(sd)
+        if m is None or m.get("fingerprint") != self.fingerprint():
+            return False
+        if not all((sd / o["path"]).exists() for o in m.get("outputs", [])):
+            return False
+        for name, t in _flatten_requires(self.requires()).items():
+            im = read_marker(t.stage_dir())
+            if im is None or m.get("input_runs", {}).get(name) != im.get("run_id"):
+                return False
+        return True
+
+    def output(self):
+        return luigi.LocalTarget(str(self.stage_dir() / MARKER))
+
+    # ------------------------------------------------------------ running
+    def build(self, out: "Transaction") -> None:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def run(self):
+        t0 = time.time()
+        with Transaction(self) as tx:
+            self.build(tx)
+        log.info("%s finished in %.1f s -> %s", self, time.time() - t0, self.stage_dir())
+        update_manifest(dataset().dataset_dir())
+
+    _last_progress = 0.0
+
+    def progress_fraction(self, msg: str, frac: float) -> None:
+        """Progress callback in the ``(message, fraction)`` style some library functions use."""
+        self.progress(int(round(1000 * frac)), 1000, msg)
+
+    def progress(self, done: int, total: int, what: str = "") -> None:
+        """Report progress to Luigi (status message + percentage), throttled to ~2/s."""
+        now = time.time()
+        if done < total and now - self._last_progress < 0.5:
+            return
+        self._last_progress = now
+        pct = 100.0 * done / max(total, 1)
+        msg = f"{what} {done}/{total}".strip()
+        try:
+            self.set_status_message(msg)
+            self.set_progress_percentage(round(pct, 1))
+        except Exception:  # no scheduler callback outside a worker (e.g. direct calls in tests)
+            pass
+
+
+# ----------------------------------------------------------------------------- transactions
+
+
+class Transaction:
+    """A private temp directory that becomes the stage directory on success, atomically."""
+
+    def __init__(self, task: Stage):
+        self.task = task
+        self.final = task.stage_dir()
+        self.final.parent.mkdir(parents=True, exist_ok=True)
+        self.dir = self.final.parent / f".tmp-{self.final.name}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+        self.meta = json.dumps(task.provenance(), sort_keys=True)
+        self.outputs: list[dict] = []
+
+    def __enter__(self) -> "Transaction":
+        _clean_stale_tmp(self.final)
+        self.dir.mkdir(parents=True)
+        return self
+
+    def path(self, name: str) -> Path:
+        """Where to write output `name` (a relative path; sub-directories are created)."""
+        p = self.dir / name
+        p.parent.mkdir(parents=True, exist_ok=True)
+        return p
+
+    def write_parquet(self, name: str, df: pd.DataFrame, schema: pa.Schema | None = None) -> Path:
+        p = self.path(name)
+        table = pa.Table.from_pandas(df, schema=schema, preserve_index=False)
+        write_table_with_meta(table, p, self.meta)
+        return p
+
+    def write_json(self, name: str, obj: Any) -> Path:
+        p = self.path(name)
+        p.write_text(json.dumps(obj, indent=1, sort_keys=True, default=str))
+        return p
+
+    def __exit__(self, exc_type, exc, tb) -> bool:
+        if exc_type is not None:
+            shutil.rmtree(self.dir, ignore_errors=True)
+            return False
+        self._finalise()
+        return False
+
+    def _finalise(self) -> None:
+        files = sorted(p for p in self.dir.rglob("*") if p.is_file())
+        for p in files:
+            if p.suffix == ".parquet":
+                stamp_parquet(p, self.meta)
+        for p in files:
+            if p.suffix in (".h5", ".hdf5") and not p.with_suffix(".manifest.parquet").exists():
+                write_table_with_meta(pa.Table.from_pandas(h5_manifest(p), preserve_index=False),
+                                      p.with_suffix(".manifest.parquet"), self.meta)
+        files = sorted(p for p in self.dir.rglob("*") if p.is_file())
+        outputs = [{"path": str(p.relative_to(self.dir)), "rows": artifact_rows(p),
+                    "bytes": p.stat().st_size} for p in files]
+        reqs = _flatten_requires(self.task.requires())
+        input_runs = {k: (read_marker(t.stage_dir()) or {}).get("run_id") for k, t in reqs.items()}
+        marker = {
+            **json.loads(self.meta),
+            "run_id": uuid.uuid4().hex,
+            "created": time.time(),
+            "stage": self.task.stage,
+            "task_id": self.task.task_id,
+            "input_runs": input_runs,
+            "outputs": outputs,
+        }
+        (self.dir / MARKER).write_text(json.dumps(marker, indent=1, sort_keys=True))
+        # Swap directories: between the two renames there is no stage dir, i.e. "incomplete".
+        trash = None
+        if self.final.exists():
+            trash = self.final.parent / f".tmp-old-{self.final.name}-{uuid.uuid4().hex[:8]}"
+            os.rename(self.final, trash)
+        os.rename(self.dir, self.final)
+        if trash is not None:
+            shutil.rmtree(trash, ignore_errors=True)
+
+
+def _clean_stale_tmp(final: Path) -> None:
+    """Remove temp dirs of earlier killed runs of this stage (their pid no longer exists)."""
+    for d in final.parent.glob(f".tmp-*{final.name}-*"):
+        parts = d.name.split("-")
+        pid = parts[-2] if len(parts) >= 2 and parts[-2].isdigit() else None
+        if pid is not None and pid != str(os.getpid()) and _pid_alive(int(pid)):
+            continue
+        shutil.rmtree(d, ignore_errors=True)
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+        return True
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+
+
+# ----------------------------------------------------------------------------- artifact helpers
+
+
+def write_table_with_meta(table: pa.Table, path: Path, meta_json: str) -> None:
+    md = dict(table.schema.metadata or {})
+    md[b"pipeline"] = meta_json.encode()
+    tmp = path.with_name(path.name + ".part")
+    pq.write_table(table.replace_schema_metadata(md), tmp)
+    os.replace(tmp, path)
+
+
+def stamp_parquet(path: Path, meta_json: str) -> None:
+    """Give a Parquet file written by library code the `pipeline` metadata (rewrite if missing)."""
+    md = pq.read_schema(path).metadata or {}
+    if md.get(b"pipeline") == meta_json.encode():
+        return
+    write_table_with_meta(pq.read_table(path), path, meta_json)
+
+
+def h5_manifest(path: Path) -> pd.DataFrame:
+    """One row per HDF5 dataset: key, shape, dtype — so pandas users see inside without h5py."""
+    import h5py
+
+    rows: list[dict] = []
+
+    def visit(name, obj):
+        if isinstance(obj, h5py.Dataset):
+            rows.append({"key": name, "shape": list(obj.shape), "dtype": str(obj.dtype)})
+
+    with h5py.File(path, "r") as f:
+        f.visititems(visit)
+    return pd.DataFrame(rows, columns=["key", "shape", "dtype"])
+
+
+def artifact_rows(path: Path) -> int | None:
+    if path.suffix == ".parquet":
+        return pq.ParquetFile(path).metadata.num_rows
+    if path.suffix in (".h5", ".hdf5"):
+        import h5py
+
+        n = 0
+
+        def count(_, obj):
+            nonlocal n
+            n += isinstance(obj, h5py.Dataset)
+
+        with h5py.File(path, "r") as f:
+            f.visititems(count)
+        return n
+    if path.suffix == ".json" and path.stat().st_size < 50_000_000:
+        try:
+            obj = json.loads(path.read_text())
+            return len(obj) if isinstance(obj, (list, dict)) else None
+        except json.JSONDecodeError:
+            return None
+    return None
+
+
+def _subdirs(p: Path) -> list[Path]:
+    """Visible sub-directories of ``p``, sorted; [] when ``p`` vanished meanwhile."""
+    try:
+        with os.scandir(p) as it:
+            return sorted(Path(e.path) for e in it if not e.name.startswith(".") and e.is_dir())
+    except (FileNotFoundError, NotADirectoryError):
+        return []
+
+
+def _stage_markers(ds_dir: Path) -> list[Path]:
+    """Markers of committed stages (``<stage>/MARKER``, then ``<stage>_shards/<shard>/MARKER``).
+
+    Not ``Path.glob``: other workers commit transactions (rename ``.tmp-*`` directories) while
+    we look, and glob raises FileNotFoundError on a directory that vanished under it (seen in a
+    ``--workers 2`` run). Hidden directories (``.tmp-*``, ``.work``) are never stages."""
+    top, nested = [], []
+    for d in _subdirs(ds_dir):
+        if (d / MARKER).is_file():
+            top.append(d / MARKER)
+        nested += [s / MARKER for s in _subdirs(d) if (s / MARKER).is_file()]
+    return top + sorted(nested)
+
+
+def update_manifest(ds_dir: Path) -> pd.DataFrame:
+    """Rebuild <dataset>/manifest.parquet from every stage marker (under a file lock)."""
+    ds_dir.mkdir(parents=True, exist_ok=True)
+    with open(ds_dir / ".manifest.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        rows = []
+        for marker in _stage_markers(ds_dir):
+            m = read_marker(marker.parent)
+            if m is None:
+                continue
+            for o in m["outputs"]:
+                rows.append({
+                    "stage": m.get("stage", marker.parent.name),
+                    "task": m["task"],
+                    "path": str((marker.parent / o["path"]).relative_to(ds_dir)),
+                    "rows": o["rows"],
+                    "bytes": o.get("bytes"),
+                    "fingerprint": m["fingerprint"],
+                    "created": pd.Timestamp(m["created"], unit="s", tz="UTC"),
+                })
+        df = pd.DataFrame(rows, columns=["stage", "task", "path", "rows", "bytes", "fingerprint", "created"])
+        df["rows"] = df["rows"].astype("Int64")
+        meta = json.dumps({"task": "manifest", "params": {}, "dataset": dataset().as_dict()})
+        write_table_with_meta(pa.Table.from_pandas(df, preserve_index=False), ds_dir / "manifest.parquet", meta)
+        return df
+
+
+class ShardedStage(Stage):
+    """A stage computed per shard (one Luigi task per scan), then merged into one artifact.
+
+    Shards are *static* requirements: ``shards()`` must name them from configuration and
+    external inputs alone (the embedded world's scan ids are a pure function of its config;
+    real scans are listed by the connectivity directory), so the whole DAG is known before
+    anything runs, any number of workers (``--workers N``, or many machines against one
+    luigid) can pick shards up, and a changed shard makes the merge stale through the usual
+    fingerprint and run-id checks. Subclasses implement ``upstream()``, ``shards()`` and
+    ``merge(out, shards)``.
+    """
+
+    def upstream(self) -> dict:
+        return {}
+
+    def shards(self) -> list[Stage]:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def requires(self):
+        return {**self.upstream(), "shards": self.shards()}
+
+    def build(self, out: "Transaction") -> None:
+        self.merge(out, self.shards())
+
+    def merge(self, out: "Transaction", shards: list[Stage]) -> None:  # pragma: no cover - abstract
+        raise NotImplementedError
