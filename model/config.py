@@ -8,7 +8,9 @@ checkpoint and compared on resume.
 Profiles:
 
 * ``SpeakerConfig()``            - small CPU default (trains in minutes on 2 cores);
-* ``SpeakerConfig.paper()``      - the paper's SAS: 14.36M parameters (paper: 14.3M);
+* ``SpeakerConfig.paper()``      - the paper's SAS, its sizes and its formula: 14.36M
+  parameters (paper: 14.3M); our additions (``pano_norm``, ``tag_synthetic``,
+  ``decoder_objects``) off, each one override away;
 * ``SpeakerConfig.paper("speaker_follower" | "envdrop")`` - the baselines at the sizes
   of their papers (hidden 512);
 * ``TrainConfig.paper()``        - AdamW, lr 5e-4, batch 8, 100k iterations, 2:1:1 losses.
@@ -130,11 +132,14 @@ class SpeakerConfig:
 
     @classmethod
     def paper(cls, arch: str = "sas", vocab_size: int = 992, **overrides) -> "SpeakerConfig":
-        """The paper's sizes. SAS: ~14.3M parameters with the R2R vocabulary (992)."""
+        """The paper's model: its sizes (SAS: ~14.3M parameters with the R2R vocabulary, 992)
+        and its formula as printed, so none of our additions: no LayerNorm before the gate
+        g_t (``pano_norm``), no synthetic-data tag (``tag_synthetic``), the decoder over the
+        steps only (``decoder_objects``; True: 18.9M). Pass any of them to turn it on."""
         common = dict(arch=arch, vocab_size=vocab_size, n_views=36, view_dim=2176, angle_dim=128,
                       obj_dim=2048 + 4, obj_geo_dim=4, max_objects=6, sem_dim=3 * 300,
                       word_emb=300, hidden=512, dropout=0.5, feat_dropout=0.3,
-                      decoder_objects=False)  # the paper's decoder: 14.36M (True: 18.9M)
+                      pano_norm=False, tag_synthetic=False, decoder_objects=False)
         if arch == "sas":
             common.update(action_emb=64, enc_hidden=512, enc_layers=1, va_layers=1, qkv=768)
         else:  # Fried et al. 2018 / Tan et al. 2019 speakers: hidden 512 throughout

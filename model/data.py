@@ -4,7 +4,9 @@ Feature provider contract (the lead builds one from the perception stages):
 
 * ``provider.dims -> dict`` with ``n_views`` (36), ``view`` (Dv), ``max_objects`` (K),
   ``object`` (Do), ``sem`` (3 * Dg); optionally ``angle`` (trailing angle-feature part of
-  Dv, not feature-dropped) and ``object_geo`` (trailing geometric part of Do, 4).
+  Dv, not feature-dropped: the R2R angle features of :func:`view_angle_features`, checked
+  on every viewpoint read, because the dataset rewrites them in the agent's frame) and
+  ``object_geo`` (trailing geometric part of Do, 4).
 * ``provider.get(scan, viewpoint) -> dict`` of numpy float32/bool arrays:
   ``views`` (36, Dv) view features f_c; ``objects`` (36, K, Do) structural encodings
   [ROI feature, cx, cy, size, distance] with ``object_mask`` (36, K) bool; ``view_sem``
@@ -22,7 +24,17 @@ An item is one instruction of one path (T = len(path) steps, one per viewpoint):
   atan2(dx, dy), clockwise from +y; elevation = atan2(dz, hypot(dx, dy))). The last step is
   the STOP action, encoded as zeros: a real move has cos^2 + sin^2 = 1 in both pairs, so
   zeros are unambiguous and need no extra flag.
-* the step features stacked over the path (``views`` (T, 36, Dv), ...).
+* ``heading`` (T,) the agent's heading at each step (radians, the panorama's frame, float64).
+* the step features stacked over the path (``views`` (T, 36, Dv), ...), **in the agent's
+  frame** (:func:`to_agent_frame`): the provider's 36 views are indexed from the panorama's
+  heading 0 (``12 * row + column``), the actions from the agent's heading, so at each step
+  the 12 heading columns of every elevation row are rolled to start at the view the agent
+  faces, and the angle feature part of ``views`` is rewritten with the views' angles
+  relative to the agent's heading. Objects, their masks and the view semantics move with
+  their views. In the panorama's frame the actions (relative to the agent) and the views
+  would be in frames with an offset the model never sees: it could not tell the view it
+  walks toward from the one behind it. In the agent's frame, rotating a scene and its path
+  together leaves an item unchanged and turning the agent alone changes it.
 * ``tokens`` [<BOS>, w_1..w_n, <EOS>]. When ``sub_instructions`` is non-empty the words are
   the concatenation of the sub-instruction tokens, else the tokens of ``text``.
 * ``tal_span`` (n+1, 2) 0-based inclusive step span of each target token (w_1..w_n, <EOS>):
@@ -45,6 +57,7 @@ import pandas as pd
 import torch
 
 from pipeline.errors import InputError, require_columns
+from pipeline.perception import camera
 
 from model.instruction_vocab import BOS, EOS, PAD, Vocab, tokenize
 
@@ -54,6 +67,64 @@ DIM_KEYS = ("n_views", "view", "max_objects", "object", "sem")
 
 # splits whose instructions are machine-made (path mixing): tagged for the speaker (SpeakerConfig.tag_synthetic)
 SYNTHETIC_SPLITS = frozenset({"pm"})
+
+
+# per-view feature keys: their axis 1 (after the step axis) is the 36 views
+VIEW_KEYS = ("views", "objects", "object_mask", "view_sem", "view_sem_mask")
+HEADING_STEP = np.deg2rad(camera.HEADING_STEP_DEG)
+ANGLE_TOL = 1e-4  # how far a provider's angle columns may be from view_angle_features (float32 files)
+
+
+def view_angle_features(dim: int, heading: np.ndarray | None = None) -> np.ndarray:
+    """R2R angle features [sin h, cos h, sin e, cos e] tiled dim/4 times, of the 36 views.
+
+    ``heading`` None: the views' own angles in the panorama's frame, (36, dim), the layout of
+    ``pipeline.perception.features.angle_features``. ``heading`` (T,) agent headings: the
+    angles of the views of :func:`agent_frame_index` relative to each, (T, 36, dim); view
+    ``12 * row + j`` of step t then lies ``30 j`` degrees minus the residual of t's heading
+    (what rounding it to a view column left) right of where the agent faces."""
+    if dim % 4:
+        raise ValueError(f"view_angle_features: dim must be a multiple of 4, got {dim}")
+    h, e = camera.view_angles()
+    if heading is not None:
+        _, resid = agent_frame_index(heading)
+        h = h[None, :] - resid[:, None]
+        e = np.broadcast_to(e, h.shape)
+    base = np.stack([np.sin(h), np.cos(h), np.sin(e), np.cos(e)], -1)
+    return np.tile(base, dim // 4).astype(np.float32)
+
+
+def agent_frame_index(heading: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Agent headings (...,) (radians, clockwise from +y) -> (view index (..., 36), residual (...,)).
+
+    ``index[..., 12 * row + j]`` is the provider's view ``12 * row + (j + k) mod 12`` with k
+    the heading rounded to a view column: column j of the agent frame looks ``30 j`` degrees
+    right of the agent. ``residual`` = heading - 30 k degrees, in [-15, 15] degrees."""
+    heading = np.asarray(heading, np.float64)
+    n = camera.N_HEADINGS
+    k = np.rint(heading / HEADING_STEP)
+    resid = heading - k * HEADING_STEP
+    v = np.arange(camera.N_VIEWS)
+    idx = (v // n) * n + (v % n + k.astype(np.int64)[..., None]) % n
+    return idx, resid
+
+
+def to_agent_frame(steps: Mapping[str, np.ndarray], heading: np.ndarray, angle_dim: int = 0) -> dict[str, np.ndarray]:
+    """Per-step features (T, 36, ...) in the panorama's frame -> the agent's frame at each step.
+
+    One gather with a per-step view index (:func:`agent_frame_index`) over every per-view key;
+    the last ``angle_dim`` columns of ``views`` (the R2R angle features) are rewritten with
+    the angles relative to the agent (:func:`view_angle_features`). Keys without a view axis
+    (``room_sem``) pass unchanged."""
+    idx, _ = agent_frame_index(heading)
+    rows = np.arange(len(idx))[:, None]
+    out = dict(steps)
+    for k in VIEW_KEYS:
+        if k in steps:
+            out[k] = steps[k][rows, idx]
+    if angle_dim:
+        out["views"][..., -angle_dim:] = view_angle_features(angle_dim, heading)
+    return out
 
 
 def feature_shapes(dims: Mapping[str, int]) -> dict[str, tuple[int, ...]]:
@@ -103,6 +174,8 @@ class ArrayFeatureProvider:
                  "room_sem_mask": np.asarray(rng.random() < sem_rate)}
             a["objects"] *= a["object_mask"][..., None]
             a["view_sem"] = rng.standard_normal(shapes["view_sem"], dtype=np.float32) * a["view_sem_mask"][:, None]
+            if dims.get("angle"):  # a declared angle part holds the views' real angle features
+                a["views"][:, -dims["angle"]:] = view_angle_features(dims["angle"])
             arrays[tuple(key)] = a
         return cls(arrays, dims)
 
@@ -122,6 +195,14 @@ class SpeakerDataset(torch.utils.data.Dataset):
         self.max_steps, self.max_len = max_steps, max_len
         self.dims = dict(provider.dims)
         self._shapes = feature_shapes(self.dims)
+        if self.dims["n_views"] != camera.N_VIEWS:
+            raise ValueError(f"SpeakerDataset: the agent frame needs the {camera.N_VIEWS} views of the "
+                             f"3 x {camera.N_HEADINGS} grid, the provider has n_views={self.dims['n_views']}")
+        self.angle_dim = int(self.dims.get("angle", 0) or 0)
+        if self.angle_dim % 4 or self.angle_dim > self.dims["view"]:
+            raise ValueError(f"SpeakerDataset: the provider's angle part must be a multiple of 4 columns "
+                             f"within the view features ({self.dims['view']}), got {self.angle_dim}")
+        self._angles = view_angle_features(self.angle_dim) if self.angle_dim else None
 
         # Only the paths that have instructions: a full paths table (all splits) is fine.
         used = instructions_df[["split", "path_id"]].drop_duplicates()
@@ -139,7 +220,7 @@ class SpeakerDataset(torch.utils.data.Dataset):
         if len(empty):
             raise InputError("paths", paths["path_id"].iloc[int(empty[0])], "path", "a non-empty path", [])
         self._check_viewpoints(paths, viewpoints_df, lens)
-        self._actions = self._build_actions(paths, edges_df, lens)
+        self._actions, self._headings = self._build_actions(paths, edges_df, lens)
         self._build_items(paths, instructions_df, lens)
 
     # ------------------------------------------------------------------ building
@@ -163,10 +244,18 @@ class SpeakerDataset(torch.utils.data.Dataset):
             raise InputError("paths", paths["path_id"].iloc[pidx[j]], f"path[{pos[j]}]",
                              f"a viewpoint of scan {self._scan[pidx[j]]} in the viewpoints table", vp[j])
 
-    def _build_actions(self, paths, edges_df, lens) -> list[np.ndarray]:
-        """E_a per step (vectorised over all moves of all paths)."""
+    def _build_actions(self, paths, edges_df, lens) -> tuple[list[np.ndarray], list[np.ndarray]]:
+        """E_a per step and the agent's heading at each step (vectorised over all moves of
+        all paths): the path's ``heading`` at its first viewpoint, then the heading of the
+        move that reached the viewpoint."""
         pidx, pos, vp = self._flat(paths, lens)
         starts = np.cumsum(lens) - lens
+        path_heading = paths["heading"].to_numpy(np.float64)
+        bad = ~np.isfinite(path_heading)
+        if bad.any():
+            j = int(np.argmax(bad))
+            raise InputError("paths", paths["path_id"].iloc[j], "heading", "a finite heading in radians",
+                             paths["heading"].iloc[j])
         is_move = pos < np.repeat(lens, lens) - 1          # every step but the last (STOP)
         src_i = np.flatnonzero(is_move)
         moves = pd.DataFrame({"scan": self._scan[pidx[src_i]], "src": vp[src_i], "dst": vp[src_i + 1]})
@@ -186,11 +275,15 @@ class SpeakerDataset(torch.utils.data.Dataset):
         first = pos[src_i] == 0
         prev = np.empty_like(heading)
         prev[1:] = heading[:-1]
-        prev[first] = paths["heading"].to_numpy(np.float64)[pidx[src_i[first]]]
+        prev[first] = path_heading[pidx[src_i[first]]]
         rel_h = heading - prev
         ea = np.zeros((int(lens.sum()), 4), dtype=np.float32)
         ea[src_i] = np.stack([np.cos(elevation), np.sin(elevation), np.cos(rel_h), np.sin(rel_h)], 1)
-        return [ea[s:s + n] for s, n in zip(starts, lens)]
+        agent = np.empty(int(lens.sum()), np.float64)
+        agent[starts] = path_heading
+        agent[src_i + 1] = heading                      # src_i + 1: every step but the first
+        return ([ea[s:s + n] for s, n in zip(starts, lens)],
+                [agent[s:s + n] for s, n in zip(starts, lens)])
 
     def _build_items(self, paths, instructions_df, lens):
         key = paths[["split", "path_id"]].assign(_p=np.arange(len(paths)))
@@ -286,14 +379,21 @@ class SpeakerDataset(torch.utils.data.Dataset):
                 raise InputError(where, f"{scan}_{vp}", k, "finite values (no NaN/inf)",
                                  f"{int((~np.isfinite(a)).sum())} non-finite values")
             out[k] = a
+        if self._angles is not None:
+            dev = float(np.abs(out["views"][:, -self.angle_dim:] - self._angles).max())
+            if not dev <= ANGLE_TOL:
+                raise InputError(where, f"{scan}_{vp}", f"views[:, -{self.angle_dim}:]",
+                                 "the R2R angle features of the 36 views (provider dims 'angle')",
+                                 f"values up to {dev:.3g} away from them")
         return out
 
     def __getitem__(self, i: int) -> dict[str, Any]:
         p = int(self._pidx[i])
         scan = self._scan[p]
         steps = [self._features(scan, vp) for vp in self._vps[p]]
-        item = {k: np.stack([s[k] for s in steps]) for k in FEATURE_KEYS}
-        item.update(actions=self._actions[p], tokens=self._tokens[i], tal_span=self._spans[i],
+        item = to_agent_frame({k: np.stack([s[k] for s in steps]) for k in FEATURE_KEYS}, self._headings[p],
+                              self.angle_dim)
+        item.update(actions=self._actions[p], heading=self._headings[p], tokens=self._tokens[i], tal_span=self._spans[i],
                     instr_id=self.items["instr_id"].iat[i], path_id=self.items["path_id"].iat[i],
                     synthetic=self.items["split"].iat[i] in SYNTHETIC_SPLITS)
         return item
@@ -306,7 +406,9 @@ def collate(items: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     ``tokens_in`` (B,L) [<BOS> w_1..w_n], ``targets`` (B,L) [w_1..w_n <EOS>] with <PAD> = 0
     beyond, ``tal`` (B,L,T) float gold token->step alignment, ``tal_mask`` (B,L) bool
     (tokens with an alignment), ``n_steps`` (B,), ``instr_id``, ``path_id`` (lists),
-    ``synthetic`` (B,) bool (machine-made training text, e.g. path mixing: the speaker's tag).
+    ``synthetic`` (B,) bool (machine-made training text, e.g. path mixing: the speaker's tag),
+    ``heading`` (B,T) float32 the agent's heading per step (the frame the items' views are in;
+    the models never read it).
     """
     B = len(items)
     T = max(len(it["actions"]) for it in items)
@@ -333,6 +435,8 @@ def collate(items: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
                tal=torch.from_numpy(tal.astype(np.float32)), tal_mask=torch.from_numpy(span[..., 0] >= 0),
                n_steps=torch.from_numpy(n_steps), instr_id=[it["instr_id"] for it in items],
                path_id=[it["path_id"] for it in items],
+               heading=torch.from_numpy(np.stack([np.pad(np.asarray(it["heading"], np.float32), (0, T - n))
+                                                  for it, n in zip(items, n_steps)])),
                synthetic=torch.tensor([bool(it.get("synthetic", False)) for it in items]))
     return out
 

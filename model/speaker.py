@@ -19,6 +19,15 @@ SAS (``arch="sas"``)::
 
 Reading of the paper where it is loose:
 
+* The 36 views of a step come in the agent's frame (``model.data.to_agent_frame``): view
+  ``12 * row + j`` looks ``30 j`` degrees right of the agent's heading, and the angle
+  features are relative to it, like E_a. The paper does not say; Speaker-Follower, EnvDrop
+  and the SAS code give the views relative to the agent's current view. Every speaker here
+  gets them so from the data, none of them sees the absolute heading.
+* The keys of the softmax attentions (K over views, K_v over steps, the decoder's key map)
+  have no bias: ``q . b`` is the same for every key, so the softmax ignores it and it gets
+  zero gradient. ``Speaker.load_state_dict`` refuses state dicts that have them.
+
 * The paper's values ``V = F_v(h^X)`` would come from the query side; we take the values
   from the vision-action context ``F_v(h^va)`` (the keys are ``h^va`` itself, as written).
 * ``c_w = sum alpha_w h^a`` as printed: the step attention's values are the action states
@@ -87,6 +96,8 @@ import torch.nn as nn
 from model.config import SpeakerConfig
 
 NEG_INF = float("-inf")
+# parameters a speaker does not have (softmax shift invariance: zero gradient), refused on loading
+DROPPED_KEYS = frozenset({"encoder.pano.key.bias", "encoder.k_v.bias", "decoder.key.bias"})
 
 
 # ---------------------------------------------------------------------------- helpers
@@ -232,7 +243,7 @@ class PanoramicRoomObjectAttention(nn.Module):
         self.w_obj = nn.Linear(cfg.obj_dim, H, bias=False) if cfg.use_structural else None
         self.w_room = nn.Linear(cfg.sem_dim, H, bias=False) if cfg.use_room else None
         self.query = nn.Linear(E + (cfg.action_emb if cfg.pano_query == "state_action" else 0), Q)
-        self.key = nn.Linear(H, Q)
+        self.key = nn.Linear(H, Q, bias=False)   # a key bias shifts every view's score alike: no gradient
         self.gate = nn.Linear(H + E, H)
         self.norm = nn.LayerNorm(H) if cfg.pano_norm else nn.Identity()
         adj = view_adjacency(cfg.n_views)
@@ -331,7 +342,7 @@ class SASEncoder(nn.Module):
         self.pano = PanoramicRoomObjectAttention(cfg)
         self.lstm_v = nn.LSTM(H, H, batch_first=True)
         self.q_a = nn.Linear(E, Q)
-        self.k_v = nn.Linear(H, Q)
+        self.k_v = nn.Linear(H, Q, bias=False)   # no bias: it would shift every step's score alike
         self.cfg = cfg
         cw_dim = E if cfg.temporal_values == "action" else H
         self.fuse = nn.Linear(cw_dim + H, H)
@@ -453,7 +464,8 @@ class InstructionDecoder(nn.Module):
         self.embedding = nn.Embedding(cfg.vocab_size, cfg.word_emb, padding_idx=cfg.pad_id)
         self.lstm = nn.LSTM(cfg.word_emb, H, batch_first=True)
         self.query = nn.Linear(H, attn_dim)
-        self.key = nn.Identity() if ctx_dim == attn_dim else nn.Linear(ctx_dim, attn_dim)
+        # no key bias: q.b is the same for every step, so the softmax ignores it (zero gradient)
+        self.key = nn.Identity() if ctx_dim == attn_dim else nn.Linear(ctx_dim, attn_dim, bias=False)
         self.value = nn.Linear(ctx_dim, attn_dim)
         # decoder_objects (obj_dim > 0): a second scaled-dot attention, over the path's objects;
         # an object's key joins its own features and its step's context (which object of which
@@ -569,6 +581,19 @@ class Speaker(nn.Module):
         # It is added to every input word, not only the start state: a start-state tag fades
         # along the LSTM (measured: 45.8 words per instruction with it, 42.5 without).
         self.synthetic_tag = nn.Parameter(torch.zeros(cfg.word_emb)) if cfg.tag_synthetic else None
+
+    def load_state_dict(self, state_dict, strict: bool = True, assign: bool = False):
+        """``nn.Module.load_state_dict``, refusing state dicts of a different speaker with a
+        clear error: the key biases of ``DROPPED_KEYS`` (shift invariance of the softmax
+        gave them zero gradient) belong to models that read the views in the panorama's
+        frame, not the agent's (``model.data``): such a checkpoint must be retrained, its
+        weights mean something else here."""
+        stale = sorted(k for k in state_dict if k in DROPPED_KEYS)
+        if stale:
+            raise ValueError(f"Speaker.load_state_dict: the state dict has {stale}, key biases of a speaker that "
+                             "read its views in the panorama's frame; this speaker reads them in the agent's "
+                             "frame and has no such biases: retrain the checkpoint")
+        return super().load_state_dict(state_dict, strict=strict, assign=assign)
 
     def num_parameters(self, trainable: bool = True) -> int:
         return sum(p.numel() for p in self.parameters() if p.requires_grad or not trainable)
