@@ -49,7 +49,7 @@ REAL = DATA / "views" / "17DRP5sb8fy_10c252c90fa24ef3b698c6f54d984c5c"
 DEFAULT_THRESHOLD = 0.3  # PrecomputeBoxes.score_threshold, read from the config when tasks import
 
 # (arch, model input height): the embedded default, and torchvision's mobilenet at the
-# renders' native 120 px (its previous default).
+# renders' native 120 px (the FPN arch for real images, at the embedded input size).
 SPEED_CONFIGS = (("fasterrcnn_tiny", 120), ("fasterrcnn_mobilenet_v3_large_fpn", 120))
 
 

@@ -1,5 +1,5 @@
-"""Train, decode and score several speaker variants on one artifact tree (the README's
-embedded-world ablation table).
+"""Train, decode and score several speaker variants on one artifact tree (a quick ablation table,
+e.g. for docs/DECISIONS.md).
 
     .venv/bin/python bench/score_variants.py speaker_follower sas abl4_tal sas_no_uls
     LUIGI_CONFIG_PATH=my.cfg .venv/bin/python bench/score_variants.py sas --no-train

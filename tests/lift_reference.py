@@ -1,6 +1,5 @@
-"""Frozen oracle for tests: the vectorised numpy implementation of LiftBoxes that
-pipeline/perception/lift.py had before its numba kernels (commit 2b2d3da), kept verbatim except for the
-imports. tests/test_lift.py checks that the kernels give the same results (bit-identical with the
+"""Frozen oracle for tests: the vectorised numpy implementation of LiftBoxes that the numba kernels
+of pipeline/perception/lift.py replace, kept verbatim except for the imports. tests/test_lift.py checks that the kernels give the same results (bit-identical with the
 numpy backend; within float32 rounding with open3d, whose packing of the pixels differs).
 
 It reads the tunables (CREASE, RING, ...) from pipeline.perception.lift, so retuning them keeps the oracle
