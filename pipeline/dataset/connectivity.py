@@ -26,6 +26,8 @@ from pipeline.errors import InputError
 SCAN_ID_RE = re.compile(r"[A-Za-z0-9_-]+")
 
 CONNECTIVITY_SUFFIX = "_connectivity.json"
+# Released poses are orthonormal to ~5e-6 (6 printed decimals); 1e-3 leaves room for rounding.
+POSE_TOL = 1e-3
 
 # Matterport3D region-classification label ids -> names. The table is NOT published with
 # the label files; it is inferred from co-occurrence (see shared/data/SOURCES.md), so treat
@@ -106,6 +108,9 @@ def _parse_graph(file: Path, scan: str):
         if not isinstance(r["unobstructed"], list) or len(r["unobstructed"]) != n:
             raise InputError(file, rid, "unobstructed", f"a list of {n} booleans (one per viewpoint)",
                              r["unobstructed"])
+        # `visible` is not used here, but a ragged one means the file is not a graph of n viewpoints.
+        if "visible" in r and (not isinstance(r["visible"], list) or len(r["visible"]) != n):
+            raise InputError(file, rid, "visible", f"a list of {n} booleans (one per viewpoint)", r["visible"])
         ids.append(name)
     if len(set(ids)) != n:
         dup = pd.Series(ids)[pd.Series(ids).duplicated()].iloc[0]
@@ -128,6 +133,17 @@ def _parse_graph(file: Path, scan: str):
     finite = np.isfinite(pose).all(axis=1) & np.isfinite(height)
     if not finite.all():
         raise InputError(file, ids[int(np.argmin(finite))], "pose/height", "finite numbers", "NaN/inf")
+    # The pose maps the skybox frame to the world: a rotation (R R^T = I, det +1) plus a
+    # translation, last row (0, 0, 0, 1). Anything else would give wrong headings silently.
+    m = pose.reshape(n, 4, 4)
+    rot = m[:, :3, :3]
+    err = np.abs(np.einsum("nij,nkj->nik", rot, rot) - np.eye(3)).max(axis=(1, 2))
+    bad = (err > POSE_TOL) | (np.linalg.det(rot) < 0) | (np.abs(m[:, 3] - [0, 0, 0, 1]).max(axis=1) > POSE_TOL)
+    if bad.any():
+        k = int(np.argmax(bad))
+        raise InputError(file, ids[k], "pose", "a rigid 4x4 transform (orthonormal rotation, det +1, "
+                         "last row 0 0 0 1)", f"|R R^T - I| = {err[k]:.3g}, det {np.linalg.det(rot[k]):.3g}, "
+                         f"last row {m[k, 3].tolist()}")
     included = np.asarray([r["included"] for r in recs], dtype=bool)
     # Camera position is the translation column of the row-major 4x4 pose.
     pos = pose[:, [3, 7, 11]]
@@ -211,8 +227,12 @@ def _read_lines(file: Path) -> list[str]:
 def _read_matterport_pair(image_file: Path, label_file: Path) -> pd.DataFrame:
     images, labels = _read_lines(image_file), _read_lines(label_file)
     if len(images) != len(labels):
-        raise InputError(label_file, None, None, f"{len(images)} lines, one per line of {image_file.name}",
-                         f"{len(labels)} lines")
+        # the record is the first line that has no partner in the other file
+        short = label_file if len(labels) < len(images) else image_file
+        raise InputError(short, f"line {min(len(images), len(labels)) + 1}", None,
+                         f"{len(images) if short is label_file else len(labels)} lines, one per line of "
+                         f"{(image_file if short is label_file else label_file).name}",
+                         f"{min(len(images), len(labels))} lines")
     parts = pd.Series(images, dtype="str").str.strip().str.extract(_IMAGE_RE)
     bad = parts[0].isna().to_numpy()
     if bad.any():

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import gzip
 import json
+import math
 from pathlib import Path
 
 import pandas as pd
@@ -38,7 +39,9 @@ def read_assertions_csv(path, relations=HOUSEHOLD_RELATIONS, vocab: set[str] | N
     """Stream a ConceptNet assertions CSV -> DataFrame(subj, rel, obj, weight).
 
     Lines with the wrong column count or unparsable info are counted, not fatal
-    (``df.attrs['skipped_lines']``); a file where *no* line parses raises.
+    (``df.attrs['skipped_lines']``: a 10 GB download may hold a garbled line); a file where
+    *no* line parses raises, and so does a well-formed line whose weight is not a finite
+    number (NaN would poison every triple weight it enters).
     ``vocab`` keeps only edges whose both ends are in it.
     """
     path = Path(path)
@@ -46,7 +49,7 @@ def read_assertions_csv(path, relations=HOUSEHOLD_RELATIONS, vocab: set[str] | N
         raise FileNotFoundError(f"{path}: ConceptNet assertions file not found")
     rels = {f"/r/{r}": r for r in relations}
     opener = gzip.open if path.suffix == ".gz" else open
-    rows, bad, seen = [], 0, 0
+    rows, bad, seen, first_bad = [], 0, 0, None
     with opener(path, "rt", encoding="utf8") as f:
         for n, line in enumerate(f, 1):
             seen += 1
@@ -55,6 +58,7 @@ def read_assertions_csv(path, relations=HOUSEHOLD_RELATIONS, vocab: set[str] | N
             parts = line.rstrip("\n").split("\t")
             if len(parts) != 5:
                 bad += 1
+                first_bad = first_bad or (n, line)
                 continue
             rel = rels.get(parts[1])
             if rel is None:
@@ -65,14 +69,20 @@ def read_assertions_csv(path, relations=HOUSEHOLD_RELATIONS, vocab: set[str] | N
             if vocab is not None and (s not in vocab or o not in vocab):
                 continue
             try:
-                w = float(json.loads(parts[4]).get("weight", 1.0))
-            except (json.JSONDecodeError, AttributeError, TypeError, ValueError):
+                info = json.loads(parts[4])
+                raw_w = info.get("weight", 1.0)
+            except (json.JSONDecodeError, AttributeError):
                 bad += 1
+                first_bad = first_bad or (n, line)
                 continue
+            w = _weight(raw_w)
+            if w is None:  # a well-formed line whose weight is not a number: corrupt, not skippable
+                raise InputError(str(path), f"line {n}", "weight", "a finite number", raw_w)
             rows.append((s, rel, o, w))
     if seen and bad == seen:
-        raise InputError(str(path), "line 1", "columns", "5 tab-separated columns (uri, rel, start, end, info)",
-                         "no parsable line")
+        raise InputError(str(path), f"line {first_bad[0]}", "columns",
+                         "5 tab-separated columns (uri, rel, start, end, info JSON); no line of the file has them",
+                         first_bad[1].rstrip("\n")[:80])
     df = _frame(rows)
     df.attrs["skipped_lines"] = bad
     df.attrs["source"] = str(path)
@@ -90,12 +100,16 @@ def read_edges_json(path, relation: str = "AtLocation", vocab: set[str] | None =
         raise InputError(str(path), "top level", "json", "an object {head: [edges]}", type(data).__name__)
     rows = []
     for head, edges in data.items():
+        if not isinstance(edges, list):
+            raise InputError(str(path), head, None, "a list of ConceptNet edge objects", type(edges).__name__)
         for i, e in enumerate(edges):
             try:
                 s, o = concept_name(e["start"]["@id"]), concept_name(e["end"]["@id"])
-                w = float(e.get("weight", 1.0))
-            except (KeyError, TypeError, ValueError):
+            except (KeyError, TypeError, AttributeError):
                 raise InputError(str(path), f"{head}[{i}]", "start/end/@id", "ConceptNet edge objects", e) from None
+            w = _weight(e.get("weight", 1.0))
+            if w is None:
+                raise InputError(str(path), f"{head}[{i}]", "weight", "a finite number", e.get("weight"))
             rel = e.get("rel", {}).get("@id", f"/r/{relation}").split("/")[-1] if isinstance(e.get("rel"), dict) \
                 else relation
             if s is None or o is None or s == o:
@@ -124,6 +138,17 @@ def load_knowledge(sources: list[str], vocab: set[str] | None = None) -> pd.Data
     df = pd.concat(frames, ignore_index=True)
     df = df.sort_values("weight", ascending=False).drop_duplicates(["subj", "rel", "obj"])
     return df.sort_values(["subj", "rel", "obj"]).reset_index(drop=True)
+
+
+def _weight(v) -> float | None:
+    """An edge weight as a finite float, None when it is not one (text, NaN, inf, a list)."""
+    if isinstance(v, bool):
+        return None
+    try:
+        w = float(v)
+    except (TypeError, ValueError):
+        return None
+    return w if math.isfinite(w) else None
 
 
 def _frame(rows) -> pd.DataFrame:

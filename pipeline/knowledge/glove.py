@@ -100,7 +100,7 @@ def _load_kumo(vocab: set[str] | None) -> GloVe:
 
 def _load_text(path: Path, vocab: set[str] | None) -> GloVe:
     opener = gzip.open if path.suffix == ".gz" else open
-    words, rows, dim = [], [], None
+    words, rows, lines, dim = [], [], [], None
     with opener(path, "rt", encoding="utf8") as f:
         for n, line in enumerate(f, 1):
             parts = line.rstrip("\n").rstrip(" ").split(" ")
@@ -122,9 +122,16 @@ def _load_text(path: Path, vocab: set[str] | None) -> GloVe:
             except ValueError:
                 raise InputError(str(path), f"line {n}", "vector", "numbers", parts[len(parts) - dim][:20]) from None
             words.append(word)
+            lines.append(n)
     if dim is None:
         raise InputError(str(path), "line 1", "vector", "at least one line", "empty file")
     vec = np.stack(rows) if rows else np.zeros((0, dim), np.float32)
+    # float() accepts 'nan' / 'inf'; one such row would poison every phrase mean it enters.
+    finite = np.isfinite(vec).all(axis=1)
+    if not finite.all():
+        k = int(np.argmin(finite))
+        raise InputError(str(path), f"line {lines[k]} ({words[k]!r})", "vector", "finite numbers",
+                         vec[k][~np.isfinite(vec[k])][:3].tolist())
     return GloVe(words, vec, str(path))
 
 

@@ -55,7 +55,11 @@ def read_tsv(path, n_views: int = 36, dim: int = 2048) -> Iterator[tuple[str, st
             if len(raw) != n_views * dim * 4:
                 raise InputError(str(path), f"line {n} ({row['scanId']}_{row['viewpointId']})", "features",
                                  f"{n_views}x{dim} float32 = {n_views * dim * 4} bytes", len(raw))
-            yield row["scanId"], row["viewpointId"], np.frombuffer(raw, np.float32).reshape(n_views, dim)
+            a = np.frombuffer(raw, np.float32).reshape(n_views, dim)
+            if not np.isfinite(a).all():
+                raise InputError(str(path), f"line {n} ({row['scanId']}_{row['viewpointId']})", "features",
+                                 "finite float32 values", f"{int((~np.isfinite(a)).sum())} NaN/inf values")
+            yield row["scanId"], row["viewpointId"], a
 
 
 def write_tsv(path, items: Iterable[tuple[str, str, np.ndarray]], image_w=640, image_h=480, vfov=60) -> None:
@@ -71,12 +75,26 @@ def read_h5(path) -> Iterator[tuple[str, np.ndarray]]:
     """Yield (key, (36, D)) from an HDF5 feature file keyed {scan}_{viewpoint}."""
     import h5py
 
-    with h5py.File(path, "r") as f:
+    try:
+        f = h5py.File(path, "r")
+    except OSError as e:  # truncated, or not HDF5 at all
+        raise InputError(str(path), None, None, "an HDF5 file", str(e).splitlines()[0]) from None
+    dim = None
+    with f:
         for k in sorted(f.keys()):
+            if not isinstance(f[k], h5py.Dataset):
+                raise InputError(str(path), k, None, f"a ({camera.N_VIEWS}, D) dataset", "a group")
             a = f[k][()]
             if a.ndim != 2 or a.shape[0] != camera.N_VIEWS:
                 raise InputError(str(path), k, "shape", f"({camera.N_VIEWS}, D)", a.shape)
-            yield k, a.astype(np.float32)
+            # every viewpoint must have the same D: the model's view_dim is one number
+            dim = a.shape[1] if dim is None else dim
+            if a.shape[1] != dim:
+                raise InputError(str(path), k, "shape", f"({camera.N_VIEWS}, {dim}) like the first dataset", a.shape)
+            a = a.astype(np.float32)
+            if not np.isfinite(a).all():
+                raise InputError(str(path), k, "features", "finite values", f"{int((~np.isfinite(a)).sum())} NaN/inf values")
+            yield k, a
 
 
 # ----------------------------------------------------------------------------- descriptor
