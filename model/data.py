@@ -109,19 +109,30 @@ def agent_frame_index(heading: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return idx, resid
 
 
-def to_agent_frame(steps: Mapping[str, np.ndarray], heading: np.ndarray, angle_dim: int = 0) -> dict[str, np.ndarray]:
-    """Per-step features (T, 36, ...) in the panorama's frame -> the agent's frame at each step.
+def to_agent_frame(steps: Sequence[Mapping[str, np.ndarray]], heading: np.ndarray,
+                   angle_dim: int = 0) -> dict[str, np.ndarray]:
+    """Per-step features (T dicts of (36, ...) arrays, the panorama's frame) -> stacked
+    (T, 36, ...) arrays in the agent's frame at each step.
 
-    One gather with a per-step view index (:func:`agent_frame_index`) over every per-view key;
-    the last ``angle_dim`` columns of ``views`` (the R2R angle features) are rewritten with
-    the angles relative to the agent (:func:`view_angle_features`). Keys without a view axis
-    (``room_sem``) pass unchanged."""
+    Every per-view key is gathered with the step's view index (:func:`agent_frame_index`)
+    straight into the stacked array: one copy (a stack followed by a gather makes two and
+    took over 3x as long at the paper's dims, ``bench/bench_frame.py``); the last
+    ``angle_dim`` columns of ``views`` (the R2R angle features) are then rewritten with the
+    angles relative to the agent (:func:`view_angle_features`). Keys without a view axis
+    (``room_sem``, ``room_sem_mask``) are stacked as they are."""
     idx, _ = agent_frame_index(heading)
-    rows = np.arange(len(idx))[:, None]
-    out = dict(steps)
-    for k in VIEW_KEYS:
-        if k in steps:
-            out[k] = steps[k][rows, idx]
+    if len(idx) != len(steps):
+        raise ValueError(f"to_agent_frame: {len(steps)} steps but {len(idx)} headings")
+    out = {}
+    for k in steps[0]:
+        if k in VIEW_KEYS:
+            first = np.asarray(steps[0][k])
+            buf = np.empty((len(steps),) + first.shape, first.dtype)
+            for t, s in enumerate(steps):
+                np.take(s[k], idx[t], axis=0, out=buf[t])
+            out[k] = buf
+        else:
+            out[k] = np.stack([s[k] for s in steps])
     if angle_dim:
         out["views"][..., -angle_dim:] = view_angle_features(angle_dim, heading)
     return out
@@ -378,6 +389,8 @@ class SpeakerDataset(torch.utils.data.Dataset):
             elif not np.isfinite(a).all():
                 raise InputError(where, f"{scan}_{vp}", k, "finite values (no NaN/inf)",
                                  f"{int((~np.isfinite(a)).sum())} non-finite values")
+            else:
+                a = a.astype(np.float32, copy=False)
             out[k] = a
         if self._angles is not None:
             dev = float(np.abs(out["views"][:, -self.angle_dim:] - self._angles).max())
@@ -391,8 +404,7 @@ class SpeakerDataset(torch.utils.data.Dataset):
         p = int(self._pidx[i])
         scan = self._scan[p]
         steps = [self._features(scan, vp) for vp in self._vps[p]]
-        item = to_agent_frame({k: np.stack([s[k] for s in steps]) for k in FEATURE_KEYS}, self._headings[p],
-                              self.angle_dim)
+        item = to_agent_frame(steps, self._headings[p], self.angle_dim)
         item.update(actions=self._actions[p], heading=self._headings[p], tokens=self._tokens[i], tal_span=self._spans[i],
                     instr_id=self.items["instr_id"].iat[i], path_id=self.items["path_id"].iat[i],
                     synthetic=self.items["split"].iat[i] in SYNTHETIC_SPLITS)

@@ -178,14 +178,17 @@ def test_turning_the_agent_alone_changes_inputs_and_logits(world):
 
 def test_to_agent_frame_keeps_keys_without_a_view_axis():
     rng = np.random.default_rng(0)
-    steps = {"views": rng.standard_normal((2, 36, 12), dtype=np.float32),
-             "room_sem": rng.standard_normal((2, 5), dtype=np.float32)}
+    steps = [{"views": rng.standard_normal((36, 12), dtype=np.float32), "view_sem_mask": rng.random(36) < 0.5,
+              "room_sem": rng.standard_normal(5, dtype=np.float32)} for _ in range(2)]
     out = to_agent_frame(steps, np.array([STEP * 2, -STEP]), angle_dim=4)
-    assert out["room_sem"] is steps["room_sem"]
-    np.testing.assert_array_equal(out["views"][0, 0, :8], steps["views"][0, 2, :8])
-    np.testing.assert_array_equal(out["views"][1, 35, :8], steps["views"][1, 34, :8])
+    np.testing.assert_array_equal(out["room_sem"], np.stack([s["room_sem"] for s in steps]))
+    np.testing.assert_array_equal(out["views"][0, 0, :8], steps[0]["views"][2, :8])
+    np.testing.assert_array_equal(out["views"][1, 35, :8], steps[1]["views"][34, :8])
+    np.testing.assert_array_equal(out["view_sem_mask"][1, :12], np.roll(steps[1]["view_sem_mask"][:12], 1))
     np.testing.assert_allclose(out["views"][:, :, 8:], np.broadcast_to(view_angle_features(4), (2, 36, 4)), atol=1e-6)
-    assert not np.shares_memory(out["views"], steps["views"])
+    assert not np.shares_memory(out["views"], steps[0]["views"])    # the provider's arrays stay as they are
+    with pytest.raises(ValueError, match="headings"):
+        to_agent_frame(steps, np.zeros(3))
 
 
 # ---------------------------------------------------------------------------- the smaller fixes
