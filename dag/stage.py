@@ -4,7 +4,6 @@ A stage is a short class::
 
     class ImportDataset(Stage):
         stage = "import"                       # artifacts/<dataset>/import/
-        code = (pipeline.dataset.importer,)          # library modules whose source is part of the fingerprint
         splits = luigi.ListParameter(...)      # tunables, read from the [ImportDataset] section of luigi.cfg
 
         def requires(self): return {"world": BuildWorld()}
@@ -16,9 +15,13 @@ What the base gives every stage:
 * **Stable paths.** Outputs live in ``<root>/<dataset>/<stage>/`` (sharded stages:
   ``<root>/<dataset>/<stage>_shards/<shard>/``) under the names the stage writes.
 * **Fingerprints.** ``fingerprint = sha256(task family, significant parameters, the [dataset]
-  config, the source of the stage's module and its ``code`` modules, the fingerprints of its
-  requirements)``. It is computed from code and configuration only, so it is known before
-  anything runs, and it changes downstream whenever anything upstream changes.
+  config, the stage's code, the fingerprints of its requirements)``. The code is the stage's
+  class and the helpers of its module, every project module reached from them through imports
+  (transitively, found from the source, see ``code_closure``), the Python version and the
+  installed versions of the third-party packages that closure imports (plus distributions a
+  module loads by name, declared as ``FINGERPRINT_PACKAGES``). It is computed from code and
+  configuration only, so it is known before anything runs, and it changes downstream whenever
+  anything upstream changes.
 * **Completeness** = a ``_stage.json`` marker exists, its fingerprint equals today's, every
   output it lists exists, and the *run ids* it recorded for its inputs are the run ids those
   inputs have now (so forcing an upstream stage with ``--rerun`` makes its downstream stale).
@@ -37,6 +40,7 @@ artifacts are stored must not silently invalidate every result.
 """
 from __future__ import annotations
 
+import ast
 import fcntl
 import hashlib
 import inspect
@@ -88,6 +92,11 @@ class dataset(luigi.Config):  # noqa: N801  (luigi maps the class name to the [d
 
 _CODE_CACHE: dict[str, str] = {}
 
+# Top-level packages whose source is part of fingerprints. ``dag`` (this framework) is not:
+# see the module docstring.
+PROJECT_PACKAGES = ("pipeline", "model", "tasks")
+REPO_ROOT = Path(__file__).resolve().parents[1]
+
 
 def code_fingerprint(modules: Iterable[ModuleType]) -> str:
     """sha256 over the source files of the given modules (packages: every .py inside)."""
@@ -106,6 +115,264 @@ def code_fingerprint(modules: Iterable[ModuleType]) -> str:
     return h.hexdigest()
 
 
+# ----------------------------------------------------------------------------- code closure
+#
+# A stage's code is everything that can change its output: its own class and the module-level
+# code around it, and every project module reached from there through imports, transitively.
+# The closure is found statically (AST), so it is known before anything runs and costs one
+# parse per file per process. Library modules (pipeline/, model/) count whole, with every
+# import they contain (function-local ones too: a lazy import is still a dependency). Task
+# modules count only in part: their stage classes are other stages, whose changes reach a
+# downstream stage through its input fingerprints, so only their module-level helpers and the
+# imports those helpers use are followed. Third-party packages count by installed version.
+
+_FILE_INFO: dict[Path, tuple[ast.Module, str]] = {}
+_DEPS: dict[tuple[str, type | None], tuple[set[str], set[str]]] = {}
+_MODFILE: dict[tuple[Path, str], Path | None] = {}
+_CLOSURE: dict[type, tuple[tuple[str, ...], tuple[str, ...]]] = {}
+_DIST_VERSIONS: dict[str, str | None] = {}
+_PKG_DISTS: dict[str, list[str]] | None = None
+
+
+def _parsed(path: Path) -> tuple[ast.Module, str]:
+    if path not in _FILE_INFO:
+        src = path.read_text()
+        _FILE_INFO[path] = (ast.parse(src, filename=str(path)), src)
+    return _FILE_INFO[path]
+
+
+def _module_file(name: str) -> Path | None:
+    """File of a project module (``a.b`` -> a/b.py or a/b/__init__.py), None if not one."""
+    if name.split(".")[0] not in PROJECT_PACKAGES:
+        return None
+    key = (REPO_ROOT, name)
+    if key not in _MODFILE:
+        base = REPO_ROOT.joinpath(*name.split("."))
+        _MODFILE[key] = next((f for f in (base / "__init__.py", base.with_suffix(".py")) if f.is_file()), None)
+    return _MODFILE[key]
+
+
+def _resolve_from(node: ast.ImportFrom, modname: str, is_pkg: bool) -> str:
+    """Absolute module name of ``from <x> import ...`` inside module ``modname``."""
+    if not node.level:
+        return node.module or ""
+    parts = modname.split(".")
+    pkg = parts if is_pkg else parts[:-1]
+    pkg = pkg[: len(pkg) - (node.level - 1)]
+    return ".".join(pkg + ([node.module] if node.module else []))
+
+
+def _import_targets(node: ast.AST, modname: str, is_pkg: bool) -> dict[str, str]:
+    """{bound name: module or module.attribute} for one import statement."""
+    out: dict[str, str] = {}
+    if isinstance(node, ast.Import):
+        for a in node.names:
+            out[a.asname or a.name.split(".")[0]] = a.name
+    elif isinstance(node, ast.ImportFrom):
+        base = _resolve_from(node, modname, is_pkg)
+        for a in node.names:
+            out[a.asname or a.name] = f"{base}.{a.name}" if a.name != "*" else base
+    return out
+
+
+def _as_modules(target: str) -> list[str]:
+    """A dotted import target -> the project modules it executes (parents included).
+
+    ``pipeline.perception.lift`` -> [pipeline, pipeline.perception, pipeline.perception.lift];
+    ``pipeline.perception.lift.lift_boxes`` -> the same (the last part is an attribute)."""
+    parts = target.split(".")
+    mods = []
+    for i in range(1, len(parts) + 1):
+        name = ".".join(parts[:i])
+        if _module_file(name) is not None:
+            mods.append(name)
+        elif i > 1:
+            break
+    return mods
+
+
+def _imports_in(stmts: list[ast.stmt]) -> Iterable[ast.Import | ast.ImportFrom]:
+    """Import statements among ``stmts`` and every statement nested in them. Imports are
+    statements, so only statement bodies are searched (10x faster than ``ast.walk``)."""
+    for n in stmts:
+        if isinstance(n, (ast.Import, ast.ImportFrom)):
+            yield n
+            continue
+        for field in ("body", "orelse", "finalbody", "handlers", "cases"):
+            sub = getattr(n, field, None)
+            if isinstance(sub, list):
+                yield from _imports_in(sub)
+
+
+def _used_names(nodes: Iterable[ast.AST]) -> set[str]:
+    used: set[str] = set()
+    for n in nodes:
+        for sub in ast.walk(n):
+            if isinstance(sub, ast.Name):
+                used.add(sub.id)
+    return used
+
+
+def _is_task_class(mod: ModuleType | None, name: str) -> bool:
+    obj = getattr(mod, name, None) if mod is not None else None
+    return isinstance(obj, type) and issubclass(obj, luigi.Task)
+
+
+def _module_deps(name: str, keep_task: type | None = None) -> tuple[set[str], set[str]]:
+    """(project modules, third-party top-level names) that module ``name``'s counted code imports.
+
+    Library modules: every import statement anywhere in the file. Task modules: the imports
+    used by the code that counts (module-level helpers, plus ``keep_task``'s own classes)."""
+    key = (name, keep_task)
+    if key in _DEPS:
+        p, t = _DEPS[key]
+        return set(p), set(t)
+    _DEPS[key] = _module_deps_uncached(name, keep_task)
+    return _module_deps(name, keep_task)
+
+
+def _module_deps_uncached(name: str, keep_task: type | None) -> tuple[set[str], set[str]]:
+    path = _module_file(name)
+    tree, _ = _parsed(path)
+    is_pkg = path.name == "__init__.py"
+    if name.split(".")[0] != "tasks":
+        targets = [t for n in _imports_in(tree.body) for t in _import_targets(n, name, is_pkg).values()]
+        return _split_targets(targets)
+    mod = sys.modules.get(name)
+    keep_mro = set(keep_task.__mro__) if keep_task is not None else set()
+    kept, bindings = [], {}
+    skip = set(getattr(keep_task, "source_exclude", ())) if keep_task is not None else set()
+    for node in tree.body:
+        if isinstance(node, (ast.Import, ast.ImportFrom)):
+            bindings.update(_import_targets(node, name, is_pkg))
+            continue
+        if isinstance(node, ast.ClassDef) and _is_task_class(mod, node.name) \
+                and getattr(mod, node.name) not in keep_mro:
+            continue
+        if skip and isinstance(node, (ast.Assign, ast.AnnAssign)):
+            tg = node.targets if isinstance(node, ast.Assign) else [node.target]
+            if any(isinstance(t, ast.Name) and t.id in skip for t in tg):
+                continue
+        kept.append(node)
+    used = _used_names(kept)
+    targets = [t for k, t in bindings.items() if k in used]
+    # imports inside kept functions and classes are dependencies wherever they are used
+    for node in kept:
+        for sub in _imports_in([node]):
+            targets += list(_import_targets(sub, name, is_pkg).values())
+    # a task class imported from another task module is a requirement, not code
+    targets = [t for t in targets if not _names_task_class(t)]
+    return _split_targets(targets)
+
+
+def _names_task_class(target: str) -> bool:
+    mod, _, attr = target.rpartition(".")
+    return bool(mod) and mod.split(".")[0] == "tasks" and _is_task_class(sys.modules.get(mod), attr)
+
+
+def _split_targets(targets: Iterable[str]) -> tuple[set[str], set[str]]:
+    proj, third = set(), set()
+    for t in targets:
+        top = t.split(".")[0]
+        if top in PROJECT_PACKAGES:
+            proj.update(_as_modules(t))
+        elif top and top != "dag" and top not in sys.stdlib_module_names and top != "__future__":
+            third.add(top)
+    return proj, third
+
+
+def code_closure(cls: type) -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """(project modules, third-party top-level import names) a stage's code reaches.
+
+    Starts from the stage's own module (its class and the helpers around it) and its declared
+    ``code`` modules (for what an import cannot show, e.g. a module named in a string)."""
+    if cls in _CLOSURE:
+        return _CLOSURE[cls]
+    own = cls.__module__
+    proj, third = _module_deps(own, keep_task=cls)
+    declared = cls.__dict__.get("code", ())
+    for m in declared if isinstance(declared, (tuple, list)) else ():
+        proj.update(_as_modules(m.__name__))
+    seen: set[str] = set()
+    todo = sorted(proj - {own})
+    while todo:
+        m = todo.pop()
+        if m in seen or m == own or m == "tasks":  # tasks/__init__ only registers the stages
+            continue
+        seen.add(m)
+        p, t = _module_deps(m)
+        third |= t
+        todo += sorted(p - seen)
+    _CLOSURE[cls] = (tuple(sorted(seen)), tuple(sorted(third)))
+    return _CLOSURE[cls]
+
+
+def _closure_runtime_packages(modules: Iterable[str]) -> set[str]:
+    """Distributions a module loads by name at run time (``FINGERPRINT_PACKAGES = (...)``),
+    e.g. the spaCy model package, which no import statement names."""
+    out: set[str] = set()
+    for m in modules:
+        tree, _ = _parsed(_module_file(m))
+        for node in tree.body:
+            if isinstance(node, ast.Assign) and any(isinstance(t, ast.Name) and t.id == "FINGERPRINT_PACKAGES"
+                                                    for t in node.targets):
+                out.update(ast.literal_eval(node.value))
+    return out
+
+
+def package_versions(import_names: Iterable[str], dists: Iterable[str] = ()) -> dict[str, str | None]:
+    """{distribution: installed version} for top-level import names and distribution names."""
+    global _PKG_DISTS
+    from importlib import metadata
+
+    names = sorted(set(import_names))
+    wanted = set(dists)
+    if names:
+        if _PKG_DISTS is None:
+            _PKG_DISTS = metadata.packages_distributions()
+        for n in names:
+            wanted.update(_PKG_DISTS.get(n, [n]))
+    out = {}
+    for d in sorted(wanted):
+        if d not in _DIST_VERSIONS:
+            try:
+                _DIST_VERSIONS[d] = metadata.version(d)
+            except metadata.PackageNotFoundError:
+                _DIST_VERSIONS[d] = None
+        out[d] = _DIST_VERSIONS[d]
+    return out
+
+
+_FILE_HASH: dict[str, str] = {}
+
+
+def clear_code_caches() -> None:
+    """Forget parsed sources, closures and hashes (for tools and tests that edit source files
+    within one process; a new process always starts empty)."""
+    for c in (_FILE_INFO, _MODFILE, _DEPS, _CLOSURE, _FILE_HASH, _STAGE_SRC, _CODE_CACHE):
+        c.clear()
+
+
+def module_file_hash(name: str) -> str:
+    """sha256 of a module's counted code: a library module's file; a task module's
+    module-level code without its stage classes (those are stages of their own)."""
+    if name not in _FILE_HASH:
+        path = _module_file(name)
+        if name.split(".")[0] == "tasks":
+            tree, src = _parsed(path)
+            mod = sys.modules.get(name)
+            lines = src.splitlines()
+            # whole lines of each kept statement (decorators included)
+            kept = ["\n".join(lines[min([n.lineno] + [d.lineno for d in getattr(n, "decorator_list", [])]) - 1:
+                                   n.end_lineno]) for n in tree.body
+                    if not (isinstance(n, ast.ClassDef) and _is_task_class(mod, n.name))]
+            data = "\n".join(kept).encode()
+        else:
+            data = path.read_bytes()
+        _FILE_HASH[name] = hashlib.sha256(data).hexdigest()
+    return _FILE_HASH[name]
+
+
 _STAGE_SRC: dict[type, str] = {}
 
 
@@ -117,7 +384,6 @@ def stage_source(cls: type) -> str:
     """
     if cls in _STAGE_SRC:
         return _STAGE_SRC[cls]
-    import ast
 
     mod = sys.modules[cls.__module__]
     src = Path(inspect.getfile(mod)).read_text()
@@ -237,15 +503,26 @@ class Stage(luigi.Task):
     def get_params_dict(self) -> dict[str, luigi.Parameter]:
         return dict(self.get_params())
 
-    def code_modules(self) -> list[ModuleType]:
-        return list(self.code)
+    def code_closure(self) -> tuple[tuple[str, ...], tuple[str, ...]]:
+        """(project modules, third-party import names) this stage's code reaches."""
+        return code_closure(type(self))
 
     def code_fp(self) -> str:
         """The stage's own source (its class and the module-level code around it, not the
-        other stages defined in the same module) plus the ``code`` library modules."""
-        h = hashlib.sha256(stage_source(type(self)).encode())
-        h.update(code_fingerprint(self.code_modules()).encode())
-        return h.hexdigest()
+        other stages defined in the same module), every project module in its import closure,
+        the Python version and the installed versions of the third-party packages it reaches."""
+        fp = self.__dict__.get("_code_fp")
+        if fp is None:
+            mods, third = self.code_closure()
+            doc = {
+                "source": hashlib.sha256(stage_source(type(self)).encode()).hexdigest(),
+                "modules": {m: module_file_hash(m) for m in mods},
+                "python": sys.version.split()[0],
+                "packages": package_versions(third, _closure_runtime_packages(mods + (type(self).__module__,))),
+            }
+            fp = hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()
+            self.__dict__["_code_fp"] = fp
+        return fp
 
     def fingerprint(self) -> str:
         fp = self.__dict__.get("_fp")
