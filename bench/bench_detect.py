@@ -178,7 +178,7 @@ def bench_quality(h5s, vocab, cls_map, args):
     st = train_detector(samples, vocab, cfg, out_path=args.save, seed=0)
     L = np.asarray(st["losses"])
     marks = np.linspace(0, len(L) - 1, 6).astype(int) if len(L) else []
-    print(f"trained {st['iterations']} iterations x batch {cfg.batch_size} (stopped by {st['stopped_by']}) in "
+    print(f"trained {st['iterations']} iterations x batch {cfg.batch_size} (over the time budget: {st['over_time_budget']}) in "
           f"{st['seconds']:.0f} s wall / {st['cpu_seconds']:.0f} s CPU: {st['iters_per_s']:.2f} it/s, "
           f"{st['images_per_s']:.1f} images/s wall; {st['iterations'] / st['cpu_seconds']:.2f} it/s, "
           f"{st['iterations'] * cfg.batch_size / st['cpu_seconds']:.1f} images/s per CPU second ({load()})")

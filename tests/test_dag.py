@@ -60,7 +60,6 @@ def test_failing_stage_exits_nonzero_and_names_the_input(tmp_path):
 TINY_BUDGET = TINY_WORLD + """
 [TrainDetector]
 iterations = 4
-time_budget_s = 20
 max_views = 40
 [TrainSpeaker]
 iterations = 8

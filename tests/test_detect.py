@@ -284,7 +284,7 @@ def test_short_training_lowers_loss_and_saves(samples, vocab, tmp_path):
     out = tmp_path / "det.pt"
     seen = []
     st = train_detector(samples, vocab, cfg, out, progress=lambda i, n: seen.append((i, n)), seed=0)
-    assert st["iterations"] == 16 and seen[-1] == (16, 16) and st["stopped_by"] == "iterations"
+    assert st["iterations"] == 16 and seen[-1] == (16, 16) and not st["over_time_budget"]
     assert st["loss_last"] < 0.8 * st["loss_first"], st["losses"]
     model, info = load_detector(out, vocab)
     assert info["training"]["iterations"] == 16 and info["training"]["config"]["lr"] == 2e-3

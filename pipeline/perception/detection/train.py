@@ -5,10 +5,12 @@ weight init and torchvision's proposal/ROI samplers from ``torch.manual_seed(see
 two runs on the same machine with the same thread count give the same losses and
 weights. What torch cannot promise on CPU: bit-identical results across thread counts
 (parallel reductions change the summation order) or across CPUs/builds (oneDNN picks
-kernels by instruction set); a run stopped by ``time_budget_s`` also depends on speed.
+kernels by instruction set). Training always runs ``iterations``: ``time_budget_s`` only
+warns when a run takes longer, so the boxes never depend on machine load.
 """
 from __future__ import annotations
 
+import logging
 import math
 import os
 import time
@@ -20,6 +22,8 @@ import torch
 
 from pipeline.perception.detection.model import build_detector, build_kwargs, save_detector
 from pipeline.errors import InputError
+
+log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -33,7 +37,7 @@ class TrainConfig:
     representation_size: int | None = None  # None: the arch's default (tiny 256, torchvision 1024)
     model_kwargs: dict = field(default_factory=dict)  # any other build_detector kwargs
     iterations: int = 300
-    time_budget_s: float | None = None  # stop early when this many seconds have passed
+    time_budget_s: float | None = None  # warn (never stop) when training takes longer than this
     # 4 images x 1600 iterations learned a little more than 8 x 800 for the same CPU time
     batch_size: int = 4
     # AdamW learned ~5x more per iteration than SGD from random weights on the renders
@@ -106,8 +110,8 @@ def train_detector(samples: Sequence, class_names: Sequence[str], cfg: TrainConf
                    seed: int = 0) -> dict:
     """Train a randomly initialised detector on ``samples`` ((rgb, boxes, labels) from
     :func:`samples_from_renders`) and save it to ``out_path`` (atomically; skipped when
-    None). Stops after ``cfg.iterations`` or ``cfg.time_budget_s`` seconds, whichever
-    comes first; the learning-rate schedule follows whichever is further along.
+    None). Runs exactly ``cfg.iterations``; past ``cfg.time_budget_s`` seconds it logs one
+    warning and goes on (a wall-clock stop would make the result depend on machine load).
 
     Returns stats: iterations, seconds, iters_per_s, images_per_s, stopped_by, loss_first
     and loss_last (mean total loss over the first/last 10 % of iterations, at least 5),
@@ -146,13 +150,14 @@ def train_detector(samples: Sequence, class_names: Sequence[str], cfg: TrainConf
         order, pos = rng.permutation(n), 0
         losses, comps = [], []
         t0, c0 = time.perf_counter(), time.process_time()
-        it, stopped_by = 0, "iterations"
+        it, over_budget = 0, False
         while it < cfg.iterations:
-            elapsed = time.perf_counter() - t0
-            if cfg.time_budget_s is not None and elapsed >= cfg.time_budget_s:
-                stopped_by = "time_budget"
-                break
-            frac = max(it / cfg.iterations, elapsed / cfg.time_budget_s if cfg.time_budget_s else 0.0)
+            if cfg.time_budget_s and not over_budget and time.perf_counter() - t0 > cfg.time_budget_s:
+                over_budget = True
+                log.warning("detector training passed its time budget of %.0f s at iteration %d of %d; "
+                            "it runs all iterations (the result does not depend on speed)",
+                            cfg.time_budget_s, it, cfg.iterations)
+            frac = it / cfg.iterations
             for g in opt.param_groups:
                 g["lr"] = cfg.lr * _lr_factor(cfg, it, frac)
             idx = []
@@ -185,7 +190,7 @@ def train_detector(samples: Sequence, class_names: Sequence[str], cfg: TrainConf
     win = max(5, len(losses) // 10)
     stats = {
         "iterations": it, "seconds": seconds, "cpu_seconds": cpu_seconds, "iters_per_s": it / seconds if seconds > 0 else 0.0,
-        "images_per_s": it * min(cfg.batch_size, n) / seconds if seconds > 0 else 0.0, "stopped_by": stopped_by,
+        "images_per_s": it * min(cfg.batch_size, n) / seconds if seconds > 0 else 0.0, "over_time_budget": over_budget,
         "loss_first": float(np.mean(losses[:win])) if losses else float("nan"),
         "loss_last": float(np.mean(losses[-win:])) if losses else float("nan"),
         "losses": losses,
