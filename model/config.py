@@ -85,7 +85,7 @@ class SpeakerConfig:
     pano_norm: bool = True            # LayerNorm on the panoramic context c before the tanh gate g_t
                                       # (False: the paper's formula as printed; see speaker.py)
     temporal_values: str = "action"   # values of the step attention alpha_w: "action" = c_w = alpha_w h^a (the
-                                      # paper as printed); "panoramic" = alpha_w h^v (our earlier reading)
+                                      # paper as printed); "panoramic" = alpha_w h^v (another reading)
     va_input: str = "fused"           # BiLSTM_VA input: "fused" = h~ (which holds c_w; 14.36M parameters at
                                       # the paper size, the count of the published code); "concat" = [c_w ; h~]
                                       # (a literal reading of BiLSTM_VA(c_w, h~), +1.05M parameters)

@@ -31,11 +31,11 @@ Reading of the paper where it is loose:
 * The paper's values ``V = F_v(h^X)`` would come from the query side; we take the values
   from the vision-action context ``F_v(h^va)`` (the keys are ``h^va`` itself, as written).
 * ``c_w = sum alpha_w h^a`` as printed: the step attention's values are the action states
-  (``temporal_values="action"``). Sessions 1-4 took the values from h^v ("panoramic", what
-  checkpoints of then load with). That cut the actions off the decoder: they reached it only
-  through the tanh gate g_t, where the normalised panoramic context outweighs them, and SAS
-  named the first turn of a val_unseen path correctly 40 % of the time against
-  Speaker-Follower's 80 % (embedded world, greedy; 69-82 % with the printed values).
+  (``temporal_values="action"``). Values from h^v (``"panoramic"``) cut the actions off the
+  decoder: they reach it only through the tanh gate g_t, where the normalised panoramic
+  context outweighs them, and SAS named the first turn of a val_unseen path correctly 40 %
+  of the time against Speaker-Follower's 80 % (embedded world, greedy; 69-82 % with the
+  printed values).
 * ``BiLSTM_VA(c_w, h~)`` is fed h~ (which holds c_w): ``va_input="fused"``, 14.36M parameters
   at the paper size, the published code's count; ``"concat"`` feeds [c_w ; h~] (+1.05M) and
   measured the same (val_unseen loss 1.246 vs 1.245, one seed).
@@ -51,8 +51,7 @@ Reading of the paper where it is loose:
   (std), so nothing of the views, objects or rooms reached the decoder. With the norm g_t
   varies (std 0.3-0.65 over our runs) and the view attention sharpens (mean largest weight
   0.44-0.95 vs 0.1-0.5). ``SASEncoder.diagnostics`` logs both at every validation.
-  ``pano_norm=False`` is the formula as printed; checkpoints from before the switch load
-  with it off.
+  ``pano_norm=False`` is the formula as printed (the paper profile).
 * ``decoder_objects`` (default on for SAS; our addition, off in the paper profile): the paper's
   decoder attends over the trajectory steps h^va only, so an object's identity reaches a word
   through pooling over a view's objects, the 3x3 view affinity, the gate, LSTM_v, the fusion
@@ -311,7 +310,7 @@ class PanoramicRoomObjectAttention(nn.Module):
         """Room encodings (B,T,S), zero where the provider has none; in training a whole
         item's rooms are dropped with ``room_dropout``: on R2R no val_unseen viewpoint has a
         room label, and a SAS that always had them in training stops talking sense without
-        them (session 5: pano_g_std 0.76 on val_seen vs 0.11 on val_unseen)."""
+        them (measured on R2R: pano_g_std 0.76 on val_seen vs 0.11 on val_unseen)."""
         m = b["room_sem_mask"]
         p = self.cfg.room_dropout
         if self.training and p > 0:
