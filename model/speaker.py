@@ -389,7 +389,8 @@ class SASEncoder(nn.Module):
             x = torch.cat([x, ang.gather(1, view.unsqueeze(-1).expand(B, n, ang.shape[-1]))], -1)
         # Plain dropout on every object's features (each object its own mask). EnvDrop-style
         # channel dropout shared by an item's objects (feat_dropout 0.3) was measured worse on
-        # unseen houses: landmark precision 84 % vs 96 %, recall 13.5 vs 29.7 (seed 0; README).
+        # unseen houses: landmark precision 84 % vs 96 %, recall 13.5 vs 29.7 (seed 0;
+        # docs/DECISIONS.md "Dropout on the decoder's objects").
         return dropout(x, self.cfg.dropout, self.training), step, om.gather(1, order)
 
     @torch.no_grad()
