@@ -13,16 +13,20 @@ the best checkpoint by ``cfg.best_metric`` and writes ``out_dir/``:
 
 All writes are atomic (temp file + ``os.replace``). Calling ``train_speaker`` again with
 the same ``out_dir`` resumes from ``last.pt`` and, on CPU with the same seed, reaches
-bit-for-bit the parameters of an uninterrupted run. Resuming with another vocabulary,
-model config, train config (apart from :data:`RESUME_SAFE_FIELDS` such as ``iterations``;
-note that a linear/cosine schedule then stretches to the new length), validation sets or
-training set size raises ``InputError`` naming the checkpoint and the field.
+bit-for-bit the parameters of an uninterrupted run; a ``last.pt`` that cannot be read (cut
+short by a kill during a save without atomic rename) is logged and the run resumes from
+``best.pt``, or starts over when that cannot be read either (:func:`resume_point`).
+Resuming with another vocabulary, model config, train config (apart from
+:data:`RESUME_SAFE_FIELDS` such as ``iterations``; note that a linear/cosine schedule then
+stretches to the new length), validation sets or training set size raises ``InputError``
+naming the checkpoint and the field.
 
 The scores here are for model selection only; the reported metrics come from the scoring
 stage (pycocoevalcap).
 """
 from __future__ import annotations
 
+import logging
 import math
 import os
 import random
@@ -48,6 +52,7 @@ from model.speaker import Speaker
 from model.instruction_vocab import Vocab
 
 CKPT_FORMAT = "sas-speaker-checkpoint/1"
+_log = logging.getLogger(__name__)
 VAL_METRICS = ("loss", "tal", "bleu4", "cider")
 
 
@@ -264,6 +269,45 @@ def check_checkpoint(ckpt: dict, path, vocab: Vocab | None = None, model_cfg: Sp
                          ckpt["data_order"]["n"])
 
 
+def resume_point(last_path: Path, fallback: Path, check: Callable[[dict, Path], None]
+                 ) -> tuple[Path | None, dict | None]:
+    """(path, checkpoint) a run resumes from, or (None, None) to start over; logs which.
+
+    ``last.pt`` is written atomically, but a kill during a save on a filesystem without atomic
+    rename (some network filesystems), or a disk error, can leave it cut short. An unreadable
+    ``last.pt`` is reported and the run resumes from ``fallback`` (``best.pt``: the same format
+    and full state, from the best validation, so possibly older), or starts over when that
+    cannot be read either. ``check(ckpt, path)`` raises when a checkpoint belongs to another
+    run; such a file, or one of another format, is an error, not damage: nothing falls back.
+    """
+    if not last_path.exists():
+        return None, None
+    try:
+        ckpt = load_checkpoint(last_path)
+    except InputError as e:
+        if e.field is not None:  # readable, but another format: the wrong file, not a damaged one
+            raise
+        damage = str(e.got)[:160]
+    else:
+        check(ckpt, last_path)
+        return last_path, ckpt
+    ckpt = None
+    if fallback.exists():
+        try:
+            ckpt = load_checkpoint(fallback)
+        except InputError as e:
+            if e.field is not None:
+                raise
+    if ckpt is None:
+        _log.warning("%s is unreadable (%s) and %s cannot be read: training starts over from iteration 0",
+                     last_path, damage, fallback)
+        return None, None
+    check(ckpt, fallback)
+    _log.warning("%s is unreadable (%s): resuming from %s at iteration %d", last_path, damage, fallback,
+                 int(ckpt["iteration"]))
+    return fallback, ckpt
+
+
 def load_speaker(path: str | Path, vocab: Vocab | None = None, model_cfg: SpeakerConfig | None = None
                  ) -> tuple[Speaker, Vocab, SpeakerConfig]:
     """A trained speaker from a checkpoint, in eval mode -> (model, vocab, config).
@@ -450,16 +494,16 @@ def train_speaker(cfg: TrainConfig, model_cfg: SpeakerConfig, train_ds: SpeakerD
     last_path, best_path, curve_path = out_dir / "last.pt", out_dir / "best.pt", out_dir / "learning_curve.png"
 
     start = 0
-    if last_path.exists():
-        ckpt = load_checkpoint(last_path)
-        check_checkpoint(ckpt, last_path, vocab, model_cfg, cfg, len(train_ds))
+    ckpt_path, ckpt = resume_point(last_path, best_path,
+                                   lambda c, p: check_checkpoint(c, p, vocab, model_cfg, cfg, len(train_ds)))
+    if ckpt is not None:
         model.load_state_dict(ckpt["model"])
         opt.load_state_dict(ckpt["optimizer"])
         sched.load_state_dict(ckpt["scheduler"])
         sampler.load_state_dict(ckpt["data_order"])
         _set_rng_states(ckpt["rng"], train_rng)
         if ckpt["best"].get("metric") != metric and ckpt["best"].get("value") is not None:
-            raise InputError(last_path, None, "best.metric", f"model selection on {metric!r} (val sets "
+            raise InputError(ckpt_path, None, "best.metric", f"model selection on {metric!r} (val sets "
                              f"{list(sets)})", ckpt["best"].get("metric"))
         log, best, start = list(ckpt["log"]), dict(ckpt["best"]), int(ckpt["iteration"])
         del ckpt
