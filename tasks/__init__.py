@@ -19,7 +19,8 @@ from dag.stage import Stage, dataset  # noqa: E402,F401
 from tasks.world import BuildWorld, RenderViews, RenderViewsScan  # noqa: E402,F401
 from tasks.dataset import ImportDataset  # noqa: E402,F401
 from tasks.perception import (  # noqa: E402,F401
-    LiftBoxes, LiftBoxesScan, PrecomputeBoxes, PrecomputeBoxesScan, TrainDetector, ViewFeatures, ViewFeaturesScan,
+    LiftBoxes, LiftBoxesScan, PrecomputeBoxes, PrecomputeBoxesScan, ReverieBoxesScan, ReverieLiftScan, TrainDetector,
+    ViewFeatures, ViewFeaturesScan,
 )
 from tasks.language import AlignSubInstructions, ParseActions  # noqa: E402,F401
 from tasks.derived_paths import DeriveR4R, MixPaths  # noqa: E402,F401

@@ -175,11 +175,11 @@ def speaker_requires(with_pm: bool = True) -> dict:
             "triples": KnowledgeTriples(), "r4r": DeriveR4R()}
     if with_pm:
         reqs["mix"] = MixPaths()
-    if dataset().name == "synthetic":
-        from tasks.perception import LiftBoxes, PrecomputeBoxes
+    from tasks.perception import LiftBoxes, PrecomputeBoxes
 
-        reqs["objects"] = LiftBoxes()
-        reqs["boxes"] = PrecomputeBoxes()
+    # objects: lifted detections on the embedded world, REVERIE's objects on real R2R
+    reqs["objects"] = LiftBoxes()
+    reqs["boxes"] = PrecomputeBoxes()
     return reqs
 
 

@@ -18,15 +18,30 @@ values are chosen for room-scale objects and documented here, not tuned):
 - ``left of`` / ``right of``: A's x range lies left/right of B's by > ``MARGIN`` and their depths
   differ by < ``SAME_DEPTH`` = 1.0 (side by side as seen from the viewpoint).
 A pair may hold several relations; ``on top of``/``under`` win over the rest.
+
+Objects whose size is only estimated (``size_estimated``, REVERIE's objects on real R2R: a
+published centre, no extent) get relations from their 3-D **centres** alone, in the view's
+frame (thresholds in metres, chosen for room-scale objects, not tuned):
+- ``above``   A's centre is more than ``C_VERT`` = 0.3 higher than B's and their horizontal
+  centre distance is below ``C_STACK`` = 0.75 (a picture over a sofa, a lamp on a table); the
+  inverse pair gets ``below``.
+- ``left of`` / ``right of``: A's centre lies more than ``C_SIDE`` = 0.3 left/right of B's across
+  the view, their depths along the view differ by less than ``SAME_DEPTH`` = 1.0, and neither is
+  above the other.
+- ``near``    none of those holds and the centres are less than ``C_NEAR`` = 1.0 apart.
+Their weight is the pair's confidence over (1 + centre distance): the closest pair of a view
+is the one selected, where the relation is best defined.
 ConceptNet relations (AtLocation, LocatedNear, UsedFor, PartOf, HasA, RelatedTo) join any two
-detected classes of a view that the knowledge table relates.
+detected classes of a view that the knowledge table relates; a class the table does not
+name is looked up by its head noun (the last word: 'dining chair' -> 'chair', 'kitchen
+cabinet' -> 'cabinet'), as real Matterport categories are often compounds.
 
 Weight = detection confidence of the pair (product of scores; for ConceptNet also times the
 normalised edge weight). As in the paper, the triple of highest weight per view is the one
 encoded (``selected``); all triples stay in the table for inspection.
 Room triples: the viewpoint's room label (where known) with the most confident valid object
 at the viewpoint that ConceptNet places AtLocation that room type, else the most confident
-object overall; view = -1.
+object overall (ties: the nearest); view = -1.
 """
 from __future__ import annotations
 
@@ -36,9 +51,11 @@ import numpy as np
 import pandas as pd
 
 TOUCH, NEAR, MARGIN, SAME_DEPTH = 0.15, 0.6, 0.2, 1.0
+C_VERT, C_STACK, C_SIDE, C_NEAR = 0.3, 0.75, 0.3, 1.0
 KEY = ["scan", "viewpoint", "view"]
 COLUMNS = ["scan", "viewpoint", "view", "k", "subj", "rel", "obj", "source", "weight", "selected"]
 GEOMETRY_RELATIONS = ("on top of", "under", "next to", "in front of", "behind", "left of", "right of")
+CENTRE_RELATIONS = ("above", "below", "left of", "right of", "near")
 
 
 def to_view_frame(objects: pd.DataFrame) -> pd.DataFrame:
@@ -61,7 +78,45 @@ def _pairs(objects: pd.DataFrame) -> pd.DataFrame:
     return p[p["det_a"] != p["det_b"]].reset_index(drop=True)
 
 
+def _estimated(objects: pd.DataFrame) -> np.ndarray:
+    if "size_estimated" not in objects.columns:
+        return np.zeros(len(objects), bool)
+    return objects["size_estimated"].fillna(False).to_numpy(bool)
+
+
 def geometry_triples(objects: pd.DataFrame) -> pd.DataFrame:
+    """Box relations for measured objects, centre relations for estimated ones (module docstring)."""
+    est = _estimated(objects)
+    if est.any():
+        return _finish([t for t in (_box_triples(objects[~est]), centre_triples(objects[est])) if len(t)])
+    return _box_triples(objects)
+
+
+def centre_triples(objects: pd.DataFrame) -> pd.DataFrame:
+    """above / below / left of / right of / near from the 3-D centres, in each view's frame."""
+    p = _pairs(objects)
+    if p.empty:
+        return _empty()
+    dx = p["pos_x_a"].to_numpy() - p["pos_x_b"].to_numpy()
+    dy = p["pos_y_a"].to_numpy() - p["pos_y_b"].to_numpy()
+    dz = p["pos_z_a"].to_numpy() - p["pos_z_b"].to_numpy()
+    horiz = np.hypot(dx, dy)
+    dist = np.sqrt(horiz ** 2 + dz ** 2)
+    above = (dz > C_VERT) & (horiz < C_STACK)
+    below = (dz < -C_VERT) & (horiz < C_STACK)
+    side = ~(above | below) & (np.abs(dy) < SAME_DEPTH)
+    left, right = side & (dx < -C_SIDE), side & (dx > C_SIDE)
+    near = ~(above | below | left | right) & (dist < C_NEAR)
+    weight = p["score_a"].to_numpy() * p["score_b"].to_numpy() / (1.0 + dist)
+    frames = []
+    for rel, mask in zip(CENTRE_RELATIONS, (above, below, left, right, near)):
+        if mask.any():
+            q = p.loc[mask, KEY + ["class_name_a", "class_name_b"]]
+            frames.append(q.assign(rel=rel, weight=weight[mask], source="geometry"))
+    return _finish(frames)
+
+
+def _box_triples(objects: pd.DataFrame) -> pd.DataFrame:
     p = _pairs(objects)
     if p.empty:
         return _empty()
@@ -97,27 +152,43 @@ def conceptnet_triples(objects: pd.DataFrame, knowledge: pd.DataFrame) -> pd.Dat
     if p.empty or knowledge.empty:
         return _empty()
     k = knowledge.assign(kw=knowledge["weight"] / knowledge["weight"].max())
-    m = p[KEY + ["class_name_a", "class_name_b", "score_a", "score_b"]].merge(
-        k.rename(columns={"subj": "class_name_a", "obj": "class_name_b"})[["class_name_a", "class_name_b", "rel", "kw"]],
-        on=["class_name_a", "class_name_b"])
+    concepts = set(k["subj"]) | set(k["obj"])
+    p = p.assign(concept_a=knowledge_names(p["class_name_a"], concepts),
+                 concept_b=knowledge_names(p["class_name_b"], concepts))
+    m = p[KEY + ["class_name_a", "class_name_b", "concept_a", "concept_b", "score_a", "score_b"]].merge(
+        k.rename(columns={"subj": "concept_a", "obj": "concept_b"})[["concept_a", "concept_b", "rel", "kw"]],
+        on=["concept_a", "concept_b"])
     if m.empty:
         return _empty()
     m = m.assign(weight=m["score_a"] * m["score_b"] * m["kw"], source="conceptnet")
     return _finish([m[KEY + ["class_name_a", "class_name_b", "rel", "weight", "source"]]])
 
 
+def knowledge_names(names: pd.Series, concepts: set[str]) -> np.ndarray:
+    """The knowledge concept of each class name: itself when the table names it, else its head
+    noun (last word) when that is named, else itself (no match)."""
+    uniq = pd.unique(names.astype(str))
+    look = {n: n if n in concepts or n.split(" ")[-1] not in concepts else n.split(" ")[-1] for n in uniq}
+    return names.astype(str).map(look).to_numpy(dtype=object)
+
+
 def room_triples(objects: pd.DataFrame, rooms: pd.DataFrame, knowledge: pd.DataFrame) -> pd.DataFrame:
     """One obj-in-room triple per viewpoint with a known room. rooms: (scan, viewpoint, room)."""
-    o = objects[objects["valid"]][["scan", "viewpoint", "class_name", "score"]]
+    cols = ["scan", "viewpoint", "class_name", "score"] + (["distance"] if "distance" in objects.columns else [])
+    o = objects[objects["valid"]][cols]
+    if "distance" not in o.columns:
+        o = o.assign(distance=0.0)
     r = rooms.dropna(subset=["room"])[["scan", "viewpoint", "room"]]
     m = o.merge(r, on=["scan", "viewpoint"])
     if m.empty:
         return _empty()
     at = knowledge[knowledge["rel"] == "AtLocation"][["subj", "obj"]].drop_duplicates()
-    at = at.rename(columns={"subj": "class_name", "obj": "room"}).assign(prior=1.0)
-    m = m.merge(at, on=["class_name", "room"], how="left").fillna({"prior": 0.0})
-    # rank: ConceptNet-consistent objects first, then by confidence
-    m = m.sort_values(["scan", "viewpoint", "prior", "score"], ascending=[True, True, False, False])
+    at = at.rename(columns={"subj": "concept", "obj": "room"}).assign(prior=1.0)
+    m = m.assign(concept=knowledge_names(m["class_name"], set(at["concept"])))
+    m = m.merge(at, on=["concept", "room"], how="left").fillna({"prior": 0.0})
+    # rank: ConceptNet-consistent objects first, then by confidence, then the nearest
+    m = m.sort_values(["scan", "viewpoint", "prior", "score", "distance", "class_name"],
+                      ascending=[True, True, False, False, True, True], kind="stable")
     m = m.drop_duplicates(["scan", "viewpoint"])
     out = pd.DataFrame({"scan": m["scan"], "viewpoint": m["viewpoint"], "view": -1, "k": 0,
                         "subj": m["class_name"], "rel": "in", "obj": m["room"], "source": "room",
