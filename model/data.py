@@ -405,8 +405,9 @@ class SpeakerDataset(torch.utils.data.Dataset):
         scan = self._scan[p]
         steps = [self._features(scan, vp) for vp in self._vps[p]]
         item = to_agent_frame(steps, self._headings[p], self.angle_dim)
-        item.update(actions=self._actions[p], heading=self._headings[p], tokens=self._tokens[i], tal_span=self._spans[i],
-                    instr_id=self.items["instr_id"].iat[i], path_id=self.items["path_id"].iat[i],
+        item.update(actions=self._actions[p], heading=self._headings[p], tokens=self._tokens[i],
+                    tal_span=self._spans[i], instr_id=self.items["instr_id"].iat[i],
+                    path_id=self.items["path_id"].iat[i],
                     synthetic=self.items["split"].iat[i] in SYNTHETIC_SPLITS)
         return item
 
