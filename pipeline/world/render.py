@@ -218,11 +218,23 @@ class HouseRenderer:
         Viewpoint). Returns dict(rgb=(36,H,W,3) uint8, depth=(36,H,W) float32,
         instance=(36,H,W) int32)."""
         v = self._viewpoint(vp)
+        out = self.cast(self._origin(v), self.view_directions(width, height, vfov_deg))
+        del out["t"]
+        return out
+
+    def _origin(self, v: Viewpoint) -> np.ndarray:
         origin = np.array([v.x, v.y, v.z], dtype=np.float32)
         if not np.isfinite(origin).all():
             raise RenderError(f"house {self.house.scan}", f"viewpoint {v.viewpoint}", "x/y/z", "finite numbers",
                               (v.x, v.y, v.z))
-        dirs = self.view_directions(width, height, vfov_deg)
+        return origin
+
+    def cast(self, origin: np.ndarray, dirs: np.ndarray) -> dict:
+        """Cast rays ``origin + t * dirs`` (dirs (..., 3) float32, any length) and shade the hits.
+        Returns dict(rgb (..., 3) uint8, depth (...) float32 = t of the hit in units of the ray
+        length, 0 for a miss, instance (...) int32, t = the same as depth)."""
+        origin = np.asarray(origin, dtype=np.float32)
+        dirs = np.asarray(dirs, dtype=np.float32)
         rays = np.empty(dirs.shape[:-1] + (6,), dtype=np.float32)
         rays[..., :3] = origin
         rays[..., 3:] = dirs
@@ -245,8 +257,43 @@ class HouseRenderer:
         if not hit.all():
             rgb[~hit] = 0
             instance = np.where(hit, instance, np.int32(-1))
-        return {"rgb": rgb.reshape(shape + (3,)), "depth": depth.astype(np.float32).reshape(shape),
-                "instance": instance.reshape(shape)}
+        depth = depth.astype(np.float32).reshape(shape)
+        return {"rgb": rgb.reshape(shape + (3,)), "depth": depth, "instance": instance.reshape(shape), "t": depth}
+
+    def render_skybox(self, vp: int | str | Viewpoint, rotation: np.ndarray, face_size: int,
+                      depth_size: int | None = None, supersample: int = 1) -> dict:
+        """The viewpoint's Matterport-style skybox in the pose frame of ``rotation`` (3x3,
+        skybox frame -> world; see :mod:`pipeline.perception.skybox`).
+
+        Returns dict(faces=(6, N, N, 3) uint8 in face order, depth=(Nd, 6 Nd) uint16 strip of
+        Euclidean range in 0.25 mm, 0 = miss, clipped at 65535 = 16.4 m). ``supersample`` s
+        averages s x s rays per face pixel (a camera's pixels integrate light; the point-sampled
+        faces would alias); depth is always the ray through the pixel centre, as a depth
+        camera's nearest warp gives.
+        """
+        from pipeline.perception import skybox as sb  # noqa: PLC0415 - geometry shared with the reader
+
+        v = self._viewpoint(vp)
+        origin = self._origin(v)
+        R = np.asarray(rotation, dtype=np.float64)
+        if R.shape != (3, 3):
+            raise ValueError(f"rotation must be 3x3, got {R.shape}")
+        n, s = int(face_size), int(supersample)
+        if n < 1 or s < 1:
+            raise ValueError(f"face_size and supersample must be >= 1, got {face_size}, {supersample}")
+        fine = sb.face_rays(n * s)  # (6, ns, ns, 3), pose frame
+        shaded = self.cast(origin, np.einsum("ij,krcj->krci", R, fine).astype(np.float32))
+        faces = shaded["rgb"].reshape(6, n, s, n, s, 3).mean(axis=(2, 4)) if s > 1 else shaded["rgb"]
+        faces = np.clip(np.rint(faces), 0, 255).astype(np.uint8)
+        nd = int(depth_size or n)
+        rays_d = sb.face_rays(nd)
+        if nd == n and s == 1:
+            t = shaded["t"]
+        else:
+            t = self.cast(origin, np.einsum("ij,krcj->krci", R, rays_d).astype(np.float32))["t"]
+        rng = t * np.linalg.norm(rays_d, axis=-1)  # t is in units of the (unnormalised) ray
+        units = np.clip(np.rint(rng * sb.DEPTH_UNITS_PER_M), 0, 65535).astype(np.uint16)
+        return {"faces": faces, "depth": np.concatenate(list(units), axis=1)}
 
 
 # -- HDF5 ------------------------------------------------------------------------
@@ -259,6 +306,79 @@ def _check_ids(house: House) -> None:
     for i, vid in enumerate(ids):
         if not isinstance(vid, str) or not vid or "/" in vid:
             raise RenderError(f"house {house.scan}", f"viewpoints[{i}]", "viewpoint", "a non-empty id without '/'", vid)
+
+
+class ViewsWriter:
+    """Writes the per-scan views HDF5 (the layout :func:`render_house` documents) atomically:
+    into a temporary file beside the target, ``os.replace``-d on a clean exit, deleted on an
+    error, so a failure never leaves a file that looks complete. Used by the direct renderer
+    and by the skybox importer (:mod:`pipeline.perception.skybox`), so both write the same file.
+
+    ``attrs`` are extra root attributes (e.g. ``source``). ``rows`` is the manifest (one row per
+    dataset: scan, viewpoint, dataset, key, shape, dtype)."""
+
+    def __init__(self, h5_path: str | os.PathLike, scan: str, width: int, height: int,
+                 vfov_deg: float = camera.VFOV_DEG, compression: str = "gzip",
+                 compression_opts: int | None = 1, attrs: dict | None = None):
+        if compression not in ("gzip", "lzf", "none"):
+            raise ValueError(f"compression must be 'gzip', 'lzf' or 'none', got {compression!r}")
+        self.comp = None if compression == "none" else compression
+        self.opts = compression_opts if compression == "gzip" else None
+        self.h5_path = Path(h5_path)
+        self.scan, self.width, self.height, self.vfov_deg = scan, int(width), int(height), float(vfov_deg)
+        self.attrs = dict(attrs or {})
+        self.tmp = self.h5_path.with_name(f".{self.h5_path.name}.tmp-{os.getpid()}")
+        self.rows: list[tuple] = []
+        self._f = None
+
+    def __enter__(self) -> "ViewsWriter":
+        import h5py  # noqa: PLC0415 - only the writer needs it
+
+        self.h5_path.parent.mkdir(parents=True, exist_ok=True)
+        # track_times=False (below) and no libver timestamps: identical input -> identical bytes.
+        f = self._f = h5py.File(self.tmp, "w")
+        f.attrs["scan"] = self.scan
+        f.attrs["format_version"] = FORMAT_VERSION
+        f.attrs["width"] = self.width
+        f.attrs["height"] = self.height
+        f.attrs["vfov_deg"] = self.vfov_deg
+        f.attrs["n_views"] = camera.N_VIEWS
+        f.attrs["K"] = camera.intrinsics(self.width, self.height, self.vfov_deg)
+        for k, val in camera.CONVENTIONS.items():
+            f.attrs[f"convention_{k}"] = val
+        f.attrs["instance_ids"] = "Obj.object_id of the hit object; 0 = floor/ceiling/walls; -1 = miss"
+        for k, val in self.attrs.items():
+            f.attrs[k] = val
+        return self
+
+    def add(self, viewpoint: str, views: dict, attrs: dict) -> None:
+        """One viewpoint: ``views`` rgb (36,H,W,3) uint8, depth (36,H,W) float32, instance
+        (36,H,W) int32; ``attrs`` x, y, z, room_id, ..."""
+        want = (camera.N_VIEWS, self.height, self.width)
+        g = self._f.create_group(viewpoint, track_order=False)
+        for k, val in attrs.items():
+            g.attrs[k] = val
+        for name, dtype in (("rgb", np.uint8), ("depth", np.float32), ("instance", np.int32)):
+            arr = views[name]
+            if arr.shape[:3] != want or arr.dtype != dtype:
+                raise ValueError(f"{name} of viewpoint {viewpoint}: expected {want} {np.dtype(dtype)}, "
+                                 f"got {arr.shape} {arr.dtype}")
+            g.create_dataset(name, data=arr, chunks=(1,) + arr.shape[1:], compression=self.comp,
+                             compression_opts=self.opts, shuffle=self.comp is not None, track_times=False)
+            self.rows.append((self.scan, viewpoint, name, f"{viewpoint}/{name}", list(arr.shape), str(arr.dtype)))
+
+    def __exit__(self, exc_type, exc, tb) -> bool:
+        try:
+            self._f.close()
+        finally:
+            if exc_type is None:
+                os.replace(self.tmp, self.h5_path)
+            else:
+                self.tmp.unlink(missing_ok=True)
+        return False
+
+    def manifest(self) -> pd.DataFrame:
+        return pd.DataFrame(self.rows, columns=["scan", "viewpoint", "dataset", "key", "shape", "dtype"])
 
 
 def render_house(house: House, h5_path: str | os.PathLike, width: int = DEFAULT_WIDTH,
@@ -275,50 +395,18 @@ def render_house(house: House, h5_path: str | os.PathLike, width: int = DEFAULT_
     called after each viewpoint. Returns the manifest (one row per dataset): scan,
     viewpoint, dataset, key (HDF5 path), shape (list), dtype.
     """
-    import h5py  # noqa: PLC0415 - only the writer needs it
-
     _check_ids(house)
-    if compression not in ("gzip", "lzf", "none"):
-        raise ValueError(f"compression must be 'gzip', 'lzf' or 'none', got {compression!r}")
-    comp = None if compression == "none" else compression
-    opts = compression_opts if compression == "gzip" else None
+    writer = ViewsWriter(h5_path, house.scan, width, height, vfov_deg, compression, compression_opts)
     renderer = HouseRenderer(house)
-    h5_path = Path(h5_path)
-    h5_path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = h5_path.with_name(f".{h5_path.name}.tmp-{os.getpid()}")
-    K = camera.intrinsics(width, height, vfov_deg)
-    rows = []
     total = len(house.viewpoints)
-    try:
-        # track_times=False (below) and no libver timestamps: identical input -> identical bytes.
-        with h5py.File(tmp, "w") as f:
-            f.attrs["scan"] = house.scan
-            f.attrs["format_version"] = FORMAT_VERSION
-            f.attrs["width"] = width
-            f.attrs["height"] = height
-            f.attrs["vfov_deg"] = float(vfov_deg)
-            f.attrs["n_views"] = camera.N_VIEWS
-            f.attrs["K"] = K
-            for k, val in camera.CONVENTIONS.items():
-                f.attrs[f"convention_{k}"] = val
-            f.attrs["instance_ids"] = "Obj.object_id of the hit object; 0 = floor/ceiling/walls; -1 = miss"
-            for i, v in enumerate(house.viewpoints):
-                views = renderer.render_viewpoint(v, width, height, vfov_deg)
-                g = f.create_group(v.viewpoint, track_order=False)
-                g.attrs["x"], g.attrs["y"], g.attrs["z"] = float(v.x), float(v.y), float(v.z)
-                g.attrs["room_id"] = int(v.room_id)
-                for name in ("rgb", "depth", "instance"):
-                    arr = views[name]
-                    g.create_dataset(name, data=arr, chunks=(1,) + arr.shape[1:], compression=comp,
-                                     compression_opts=opts, shuffle=comp is not None, track_times=False)
-                    rows.append((house.scan, v.viewpoint, name, f"{v.viewpoint}/{name}", list(arr.shape), str(arr.dtype)))
-                if progress is not None:
-                    progress(i + 1, total)
-        os.replace(tmp, h5_path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    return pd.DataFrame(rows, columns=["scan", "viewpoint", "dataset", "key", "shape", "dtype"])
+    with writer:
+        for i, v in enumerate(house.viewpoints):
+            views = renderer.render_viewpoint(v, width, height, vfov_deg)
+            writer.add(v.viewpoint, views, {"x": float(v.x), "y": float(v.y), "z": float(v.z),
+                                            "room_id": int(v.room_id)})
+            if progress is not None:
+                progress(i + 1, total)
+    return writer.manifest()
 
 
 def _py(v):

@@ -29,6 +29,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 from tqdm import tqdm
 
+from pipeline.perception import camera
 from pipeline.world.generate import (SPLITS, Obstacles, WorldConfig, generate_house, house_rng, random_scan_id,
                        sample_paths, segments_blocked)
 from pipeline.world.house import House, house_from_dict, house_to_dict
@@ -64,9 +65,26 @@ def _parquet_bytes(table: pa.Table) -> bytes:
     return buf.getvalue()
 
 
+def skybox_rotation(yaw, tilt_axis, tilt) -> np.ndarray:
+    """(..., 3, 3) pose rotations the way Matterport3D's are built: a camera frame (x right,
+    y down, z forward = the centre of skybox face 3) looking level at heading ``yaw`` (clockwise
+    from +y), then leaned by ``tilt`` radians about the horizontal axis at angle ``tilt_axis``
+    from +x. Columns = the skybox frame's axes in world coordinates."""
+    level = camera.camera_rotation(yaw, np.zeros_like(np.asarray(yaw, dtype=float)))
+    a, t = np.broadcast_arrays(np.asarray(tilt_axis, dtype=float), np.asarray(tilt, dtype=float))
+    k = np.stack([np.cos(a), np.sin(a), np.zeros_like(a)], axis=-1)  # unit horizontal axis
+    kx = np.zeros(a.shape + (3, 3))
+    kx[..., 0, 1], kx[..., 0, 2], kx[..., 1, 2] = -k[..., 2], k[..., 1], -k[..., 0]
+    kx = kx - np.swapaxes(kx, -1, -2)
+    s, c = np.sin(t)[..., None, None], np.cos(t)[..., None, None]
+    lean = np.eye(3) + s * kx + (1 - c) * (kx @ kx)  # Rodrigues
+    return lean @ level
+
+
 def connectivity_records(house: House, rng: np.random.Generator) -> list[dict]:
     """Matterport3D connectivity entries: pose (4x4 row-major, camera position in the last
-    column), included, visible, unobstructed (symmetric, = the house's edges), height.
+    column, rotation = :func:`skybox_rotation`, the frame the skyboxes are rendered in),
+    included, visible, unobstructed (symmetric, = the house's edges), height.
 
     visible = unobstructed plus every viewpoint seen over the furniture (walls and objects
     taller than the camera block the view).
@@ -82,12 +100,18 @@ def connectivity_records(house: House, rng: np.random.Generator) -> list[dict]:
     vis = unob.copy()
     vis[i[seen], j[seen]] = True
     vis[j[seen], i[seen]] = True
-    yaw = rng.uniform(0, 2 * math.pi, n)  # camera rotation about z, as real panoramas have one
+    yaw = rng.uniform(0, 2 * math.pi, n)  # heading of skybox face 3, as real panoramas have one
+    # real poses lean by up to ~1.5 deg; a tilt about a random horizontal axis makes the skybox
+    # path exercise a full 3-D rotation, not just a turn about z
+    tilt_axis = rng.uniform(0, 2 * math.pi, n)
+    tilt = np.deg2rad(rng.uniform(0.0, 2.0, n))
+    rot = skybox_rotation(yaw, tilt_axis, tilt)
     out = []
     for k, v in enumerate(house.viewpoints):
-        c, s = math.cos(yaw[k]), math.sin(yaw[k])
-        pose = [c, -s, 0.0, v.x, s, c, 0.0, v.y, 0.0, 0.0, 1.0, v.z, 0.0, 0.0, 0.0, 1.0]
-        out.append({"image_id": v.viewpoint, "pose": [round(float(p), 6) + 0.0 for p in pose],
+        pose = np.eye(4)
+        pose[:3, :3] = rot[k]
+        pose[:3, 3] = (v.x, v.y, v.z)
+        out.append({"image_id": v.viewpoint, "pose": [round(float(p), 6) + 0.0 for p in pose.reshape(-1)],
                     "included": True, "visible": vis[k].tolist(), "unobstructed": unob[k].tolist(),
                     "height": round(float(v.z), 6)})
     return out
@@ -238,6 +262,56 @@ def write_world(config: WorldConfig, out_dir: Path, progress: Callable[[int, int
     }
     _atomic_write(out_dir / "world.json", _json_bytes(summary, indent=2))
     return summary
+
+
+def _jpeg_bytes(rgb: np.ndarray, quality: int) -> bytes:
+    from PIL import Image  # noqa: PLC0415
+
+    buf = io.BytesIO()
+    Image.fromarray(rgb, "RGB").save(buf, "JPEG", quality=int(quality))
+    return buf.getvalue()
+
+
+def _png16_bytes(a: np.ndarray) -> bytes:
+    from PIL import Image  # noqa: PLC0415
+
+    buf = io.BytesIO()
+    Image.fromarray(np.ascontiguousarray(a, dtype=np.uint16)).save(buf, "PNG")  # mode I;16: 16-bit grey
+    return buf.getvalue()
+
+
+def write_skyboxes(house: House, poses: dict[str, np.ndarray], skybox_dir: Path, face_size: int = 256,
+                   depth_size: int | None = None, quality: int = 95, supersample: int = 2, small: bool = False,
+                   progress: Callable[[int, int], None] | None = None) -> list[Path]:
+    """Write every viewpoint's skybox in Matterport3D's layout and encodings:
+    ``<skybox_dir>/<scan>/matterport_skybox_images/<pano>_skybox<k>_sami.jpg`` (k = 0..5, JPEG
+    faces of ``face_size``) and ``<pano>_skybox_depth_small.png`` (uint16 range in 0.25 mm,
+    six ``depth_size`` faces side by side, MatterSim's name); ``small`` also writes MatterSim's
+    ``<pano>_skybox_small.jpg`` strip. ``poses``: image_id -> 4x4 pose (the connectivity file's),
+    whose rotation is the frame the faces are rendered in. Each file is written atomically.
+    Returns the files written, relative to ``skybox_dir``."""
+    from pipeline.perception import skybox as sb  # noqa: PLC0415
+    from pipeline.world.render import HouseRenderer  # noqa: PLC0415 - open3d only when skyboxes are made
+
+    renderer = HouseRenderer(house)
+    out: list[Path] = []
+    root = Path(skybox_dir)
+    for i, v in enumerate(house.viewpoints):
+        if v.viewpoint not in poses:
+            raise WorldFileError(f"house {house.scan}: viewpoint {v.viewpoint}: expected a pose, got none")
+        sky = renderer.render_skybox(v, np.asarray(poses[v.viewpoint])[:3, :3], face_size, depth_size, supersample)
+        files = {sb.FACE_FILE.format(pano=v.viewpoint, k=k): _jpeg_bytes(sky["faces"][k], quality)
+                 for k in range(sb.N_FACES)}
+        if small:
+            files[sb.SMALL_FILE.format(pano=v.viewpoint)] = _jpeg_bytes(np.concatenate(list(sky["faces"]), 1), quality)
+        files[sb.DEPTH_FILE.format(pano=v.viewpoint)] = _png16_bytes(sky["depth"])
+        for name, data in files.items():
+            rel = Path(house.scan) / sb.SKYBOX_SUBDIR / name
+            _atomic_write(root / rel, data)
+            out.append(rel)
+        if progress is not None:
+            progress(i + 1, len(house.viewpoints))
+    return out
 
 
 def load_house(world_dir: Path, scan: str) -> House:
