@@ -12,46 +12,68 @@ gives the two alternating updates implemented here:
   default). R is the sigmoid score of :mod:`model.reward`, which bounds it and so keeps the
   reward from running off (the role of AREL's regularisation). Options: ``"hinge"``
   ``mean relu(margin - R(human) + R(sampled))`` per path, ``"bce"`` (GAN-style logistic
-  loss), an L2 penalty on the logits (``reward_logit_l2``, default 0.01: without it the
-  logits run to the saturated ends of the sigmoid, some held-out human instructions score
-  near 0 and the policy's reward loses its spread), and mismatched negatives (a
-  human instruction paired with another path of the batch, ``mismatch_weight``) which
-  force the model to use the trajectory.
+  loss), an L2 penalty on the logits (``reward_logit_l2``: without it the logits run to the
+  saturated ends of the sigmoid and the policy's reward loses its spread), and mismatched
+  negatives (a human instruction paired with another path of the batch,
+  ``mismatch_weight``) which force the model to use the trajectory.
 * **Policy step** (beta): REINFORCE on *free-running* samples (multinomial sampling from the
   speaker, <PAD>/<UNK>/<BOS> banned, up to ``sample_max_len`` tokens or <EOS>):
-  ``L_pg = -sum_t (R(X) - b_t) log p(x_t | x_<t) / #tokens``, where b_t is a learned
-  baseline: a value head (two-layer MLP) on the decoder LSTM state that chose x_t,
-  trained with ``MSE(b_t, R(X))`` on *detached* states (so the baseline never shapes the
-  speaker) and detached in the advantage (so it reduces variance without bias). The
-  speaker's own objective is mixed in: ``L = pg_weight L_pg + tf_weight L_TF +
-  value_weight L_value - entropy_weight H``, with L_TF the checkpoint's TF objective
-  (LM + ULS + TAL with its lambdas, ``tf_objective="speaker"``) or LM alone (``"lm"``).
-  The KL form also carries the policy's entropy; with R in (0, 1) the sequence entropy
-  (tens of nats) would swamp the reward, so it is an optional token-level bonus
-  (``entropy_weight``, default 0).
+  ``L_pg = -sum_t A_t log p(x_t | x_<t) / #tokens`` with the advantage A_t = R(X) - b_t,
+  b_t a learned baseline (a value head, two-layer MLP, on the decoder LSTM state that chose
+  x_t), normalised over the batch's tokens to mean 0 and std 1 (``advantage_norm``). The
+  speaker's own objective is mixed in: ``L = pg_weight L_pg + tf_weight L_TF -
+  entropy_weight H``, with L_TF the checkpoint's TF objective (LM + ULS + TAL with its
+  lambdas, ``tf_objective="speaker"``) or LM alone (``"lm"``).
 
-Alternation: iterations are counted together; iteration i (0-based) trains the
-``first_phase`` model when ``(i // alternate_every)`` is even, else the other (the paper:
-alternately every 100 iterations). The default starts with the reward model, since it starts
-untrained while the policy starts from the TF checkpoint.
+What keeps the adversarial term from vanishing into TF fine-tuning:
 
-Both steps sample with the speaker in training mode (dropout on), so the reward model sees
-exactly the distribution the policy gradient optimises; the reward used by the policy comes
-from the reward model in eval mode. Validation decodes greedily (eval mode).
+* **The reward model is trained first.** Before the first policy phase, up to
+  ``reward_pretrain`` reward-only iterations run until the *held-out* accuracy (human
+  reference vs a policy sample of the same path, on the selection set val_seen, one pair
+  per path) reaches ``reward_pretrain_target`` (checked every ``reward_eval_every``
+  iterations; logged as ``heldout_reward_acc``, phase ``"pretrain"``). A reward at chance
+  pays noise.
+* **No free shortcuts.** Human positives have their ``<UNK>`` tokens dropped (samples can
+  never contain one) and samples may run to the training set's longest target
+  (``sample_max_len=None``), so neither a token nor a length cap tells them apart.
+* **Scales are logged.** Each policy iteration logs the gradient norms of the PG and the TF
+  terms (``grad_norm_pg``, ``grad_norm_tf``) and their ratio ``grad_ratio`` (after the
+  weights, before clipping): with raw per-token advantages of ~0.05 the PG gradient was ~2 %
+  of the TF one; normalised advantages make it comparable.
+* **The value head starts trained.** Its output layer starts at zero, and it is fitted in
+  every iteration (pre-training and reward phases included) on the samples of that
+  iteration, scored by the reward model in eval mode, on *detached* decoder states (it never
+  shapes the speaker).
+
+Data: batches come from the training pool with the TF stage's path-mixing share
+(``model.train.make_sampler`` with the checkpoint's ``pm_share``). Only human texts are
+"human" positives of the reward model (path-mixing texts are machine-made); samples are
+always drawn without the synthetic-data tag, as generation decodes, while the TF term keeps
+it on path-mixing items as the TF stage trained them.
+
+Alternation: after the pre-training, alternating iteration j (0-based) trains the
+``first_phase`` model when ``(j // alternate_every)`` is even, else the other (the paper:
+alternately every 100 iterations). Log iterations count all iterations, pre-training
+included.
+
+Model selection: on val_seen (never val_unseen: it is the reported split); the selection
+set's held-out reward accuracy and rewards are logged at every validation. The reward step
+samples with the speaker in training mode (dropout on), so the reward model sees the
+distribution the policy gradient optimises; the policy is paid by the reward model in eval
+mode; validation decodes greedily (eval mode).
 
 Outputs of :func:`train_arl` in ``out_dir``: ``last.pt`` (full ARL state, for resume),
 ``best.pt`` (ARL state at the best validation), ``speaker_best.pt`` (that speaker in the
 TrainSpeaker checkpoint format: ``model.train.load_speaker`` reads it), ``arl_log.parquet``
 and ``arl_curve.png``. Resume after a kill reaches bit-for-bit the result of an
-uninterrupted run (CPU, same seed): model, value head, reward model, both optimisers, RNG
-states (python, numpy, torch, the loop's Generator), data order and iteration are saved.
+uninterrupted run (CPU, same seed): model, value head, reward model, the three optimisers,
+RNG states (python, numpy, torch, the loop's Generator), data order, pre-training state and
+iteration are saved. Checkpoints of another format version are refused.
 """
 from __future__ import annotations
 
 import dataclasses
 import hashlib
-import os
-import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -65,24 +87,28 @@ import torch.nn.functional as F
 
 from pipeline.errors import InputError
 
+from model.checkpoint import (atomic_parquet, atomic_savefig, atomic_torch_save, check_checkpoint, load_format,
+                              rng_states, seed_all, set_rng_states)
 from model.config import SpeakerConfig, TrainConfig
 from model.data import SpeakerDataset, collate
 from model.decode import greedy_decode
 from model.losses import eval_mode, lm_loss, speaker_loss
 from model.reward import (RewardConfig, RewardModel, pairwise_accuracy, trajectory_visual, visual_dim,
-                     words_of_samples, words_of_targets)
+                          words_of_samples, words_of_targets)
 from model.speaker import Encoded, Speaker
-from model.train import (CKPT_FORMAT, EpochSampler, _atomic_torch_save, _checked_val_sets, _rng_states, _seed_all,
-                    _selection, _set_rng_states, check_checkpoint, evaluate, load_checkpoint)
+from model.train import CKPT_FORMAT, checked_val_sets, evaluate, load_checkpoint, make_sampler, selection_metric
 from model.instruction_vocab import Vocab
 
-ARL_FORMAT = "sas-arl-checkpoint/1"
+ARL_FORMAT = "sas-arl-checkpoint/2"
 # A finite "minus infinity" for banned tokens: exp() is exactly 0, and 0 * logp stays 0
 # (with -inf the entropy and masked log-probs would produce NaN gradients).
 BANNED_LOGIT = -1e9
 # Validation metrics a run may select its best checkpoint on (the rewards are not: the
 # reward model moves during training, so they are not comparable across iterations).
 SELECT_METRICS = ("loss", "tal", "bleu4", "cider")
+# The split model selection and the held-out reward accuracy use; the reported split
+# (val_unseen) is never looked at for a choice.
+SELECTION_SET, REPORTED_SET = "val_seen", "val_unseen"
 
 # ARLConfig fields that may change between a checkpoint and the run resuming it.
 ARL_RESUME_SAFE = frozenset({"iterations", "val_every", "ckpt_every", "log_every", "progress_bar",
@@ -94,13 +120,18 @@ class ARLConfig:
     """ARL fine-tuning settings. Defaults: a small CPU run; :meth:`paper` the paper's scale."""
 
     reward: RewardConfig = field(default_factory=RewardConfig)
-    iterations: int = 1000
+    iterations: int = 1000            # alternating iterations, after the reward pre-training
     alternate_every: int = 100        # N: switch between policy and reward training every N iterations
     first_phase: str = "reward"       # "reward" | "policy"
     batch_size: int = 8
+    # --- reward pre-training: before the first policy phase ---
+    reward_pretrain: int = 400        # at most this many reward-only iterations (0: none)
+    reward_pretrain_min: int = 50     # and at least this many
+    reward_pretrain_target: float = 0.75   # stop once the held-out accuracy reaches it
+    reward_eval_every: int = 50       # held-out accuracy every N pre-training iterations
     # --- optimisers (AdamW) ---
     policy_lr: float = 1e-4           # the speaker (fine-tuning: below TF's 5e-4)
-    value_lr: float = 1e-3            # value head (same optimiser, own param group)
+    value_lr: float = 1e-3            # value head (own optimiser)
     reward_lr: float = 5e-4
     weight_decay: float = 0.01
     reward_weight_decay: float = 0.01
@@ -110,11 +141,11 @@ class ARLConfig:
     pg_weight: float = 1.0
     tf_weight: float = 1.0            # weight of the teacher-forcing objective
     tf_objective: str = "speaker"     # "speaker" (checkpoint's LM+ULS+TAL) | "lm"
-    value_weight: float = 1.0
+    advantage_norm: bool = True       # advantages to mean 0, std 1 over the batch's sampled tokens
     value_hidden: int = 64
     entropy_weight: float = 0.0
     n_samples: int = 1                # free-running samples per trajectory
-    sample_max_len: int = 60
+    sample_max_len: int | None = None  # None: the training set's longest target (words + <EOS>)
     temperature: float = 1.0
     # --- reward objective ---
     reward_loss: str = "boltzmann"    # "boltzmann" | "hinge" | "bce"
@@ -127,10 +158,10 @@ class ARLConfig:
     val_at_start: bool = True         # validate the initial (TF) speaker as iteration 0
     val_max_paths: int | None = None
     val_max_instructions: int | None = None
-    val_reward_paths: int | None = 64  # paths whose human / greedy rewards are logged per val set
+    val_reward_paths: int | None = 64  # held-out paths of the reward accuracy / rewards (None: all)
     val_batch_size: int = 32
     decode_max_len: int = 80
-    best_metric: str = "bleu4"        # as TrainConfig.best_metric
+    best_metric: str = "bleu4"        # as TrainConfig.best_metric, on val_seen
     ckpt_every: int = 200
     log_every: int = 10
     progress_bar: bool = True
@@ -142,20 +173,27 @@ class ARLConfig:
             raise ValueError(f"ARLConfig.tf_objective: expected 'speaker' or 'lm', got {self.tf_objective!r}")
         if self.reward_loss not in ("boltzmann", "hinge", "bce"):
             raise ValueError(f"ARLConfig.reward_loss: expected boltzmann/hinge/bce, got {self.reward_loss!r}")
-        if self.alternate_every < 1 or self.n_samples < 1 or self.sample_max_len < 1 or self.batch_size < 1:
-            raise ValueError("ARLConfig: alternate_every, n_samples, sample_max_len, batch_size must be >= 1")
-        if self.iterations < 0 or self.temperature <= 0:
-            raise ValueError("ARLConfig: iterations must be >= 0 and temperature > 0")
+        if self.alternate_every < 1 or self.n_samples < 1 or self.batch_size < 1 or self.reward_eval_every < 1:
+            raise ValueError("ARLConfig: alternate_every, n_samples, batch_size, reward_eval_every must be >= 1")
+        if self.sample_max_len is not None and self.sample_max_len < 1:
+            raise ValueError(f"ARLConfig.sample_max_len: expected >= 1 or None, got {self.sample_max_len}")
+        if self.iterations < 0 or self.temperature <= 0 or self.reward_pretrain < 0:
+            raise ValueError("ARLConfig: iterations and reward_pretrain must be >= 0 and temperature > 0")
+        if not 0 <= self.reward_pretrain_min <= max(self.reward_pretrain, 0) and self.reward_pretrain:
+            raise ValueError(f"ARLConfig.reward_pretrain_min: expected 0..reward_pretrain "
+                             f"({self.reward_pretrain}), got {self.reward_pretrain_min}")
         if isinstance(self.reward, dict):  # tolerate a dict (JSON) for the nested config
             object.__setattr__(self, "reward", RewardConfig.from_dict(self.reward))
 
     @classmethod
     def paper(cls, arch: str = "gru", **overrides) -> "ARLConfig":
-        """Paper scale: batch 8, alternation every 100 iterations, AdamW, 80-token samples.
-        The paper gives no ARL iteration count or learning rates; 20k iterations and the
+        """Paper scale: batch 8, alternation every 100 iterations, AdamW, samples up to the
+        longest target (R2R: 80 tokens). The paper gives no ARL iteration count, learning
+        rates or pre-training; 20k iterations, 2k pre-training iterations at most and the
         defaults' rates are our choice."""
         kw = dict(reward=RewardConfig.paper(arch), iterations=20_000, alternate_every=100, batch_size=8,
-                  sample_max_len=80, val_every=1000, ckpt_every=1000, log_every=50)
+                  reward_pretrain=2000, reward_pretrain_min=200, reward_eval_every=200,
+                  val_every=1000, ckpt_every=1000, log_every=50)
         kw.update(overrides)
         return cls(**kw)
 
@@ -183,18 +221,21 @@ class ARLConfig:
 
 
 def phase_of(iteration: int, cfg: ARLConfig) -> str:
-    """Which model 0-based ``iteration`` trains: "reward" or "policy"."""
+    """Which model 0-based alternating ``iteration`` trains: "reward" or "policy"."""
     other = "policy" if cfg.first_phase == "reward" else "reward"
     return cfg.first_phase if (iteration // cfg.alternate_every) % 2 == 0 else other
 
 
 # ---------------------------------------------------------------------------- sampling
 class ValueHead(nn.Module):
-    """Learned baseline b_t = MLP(decoder state h_t) -> (B, L)."""
+    """Learned baseline b_t = MLP(decoder state h_t) -> (B, L). The output layer starts at
+    zero, so an untrained head predicts 0 rather than a random offset per state."""
 
     def __init__(self, hidden: int, value_hidden: int = 64):
         super().__init__()
         self.net = nn.Sequential(nn.Linear(hidden, value_hidden), nn.ReLU(), nn.Linear(value_hidden, 1))
+        nn.init.zeros_(self.net[-1].weight)
+        nn.init.zeros_(self.net[-1].bias)
 
     def forward(self, h: torch.Tensor) -> torch.Tensor:
         return self.net(h).squeeze(-1)
@@ -219,11 +260,13 @@ class Samples:
 
 
 def sample_instructions(model: Speaker, enc: Encoded, max_len: int, temperature: float = 1.0,
-                        greedy: bool = False, need_entropy: bool = False) -> Samples:
+                        greedy: bool = False, need_entropy: bool = False,
+                        generator: torch.Generator | None = None) -> Samples:
     """Sample instructions token by token from ``enc`` (grad flows when grad is enabled).
 
     Uses the model's public ``step``; runs in whatever mode (train/eval) the model is in.
-    Stops early once every row has produced <EOS>.
+    Stops early once every row has produced <EOS>. ``generator``: the multinomial draws'
+    RNG (default: torch's global one).
     """
     cfg = model.cfg
     B, dev = enc.ctx.shape[0], enc.ctx.device
@@ -235,7 +278,8 @@ def sample_instructions(model: Speaker, enc: Encoded, max_len: int, temperature:
         logits, _, state = model.step(tok, enc, state)
         logp = torch.log_softmax(logits.index_fill(-1, banned, BANNED_LOGIT) / temperature, -1)
         with torch.no_grad():
-            nxt = logp.argmax(-1) if greedy else torch.multinomial(logp.detach().exp(), 1).squeeze(1)
+            nxt = (logp.argmax(-1) if greedy else
+                   torch.multinomial(logp.detach().exp(), 1, generator=generator).squeeze(1))
         lps.append(logp.gather(1, nxt.unsqueeze(1)).squeeze(1))
         if need_entropy:
             ents.append(-(logp.exp() * logp).sum(-1))
@@ -250,20 +294,43 @@ def sample_instructions(model: Speaker, enc: Encoded, max_len: int, temperature:
                    torch.stack(ents, 1) if need_entropy else None)
 
 
-def reinforce_loss(samples: Samples, reward: torch.Tensor, values: torch.Tensor
-                   ) -> tuple[torch.Tensor, torch.Tensor, dict]:
+def untagged(enc: Encoded) -> Encoded:
+    """``enc`` without the synthetic-data tag: samples are drawn as generation decodes."""
+    return enc if enc.tag is None else dataclasses.replace(enc, tag=None)
+
+
+def human_rows(batch: dict) -> torch.Tensor:
+    """(B,) bool: items whose instruction a person wrote (not path mixing)."""
+    syn = batch.get("synthetic")
+    n = batch["targets"].shape[0]
+    return torch.ones(n, dtype=torch.bool) if syn is None else ~syn.bool()
+
+
+def human_words(batch: dict, cfg: SpeakerConfig) -> tuple[torch.Tensor, torch.Tensor]:
+    """Reward-model words of the batch's reference instructions (<UNK> dropped)."""
+    return words_of_targets(batch["targets"], cfg.pad_id, cfg.eos_id, cfg.unk_id)
+
+
+def reinforce_loss(samples: Samples, reward: torch.Tensor, values: torch.Tensor, normalise: bool = True,
+                   eps: float = 1e-6) -> tuple[torch.Tensor, torch.Tensor, dict]:
     """REINFORCE with a per-token baseline -> (policy loss, baseline MSE, stats).
 
-    reward (B,) is a constant (no grad); values (B,L) from the value head. Both losses are
-    means over the valid tokens of the batch.
+    reward (B,) is a constant (no grad); values (B,L) from the value head. The advantage
+    ``R - b_t`` (baseline detached) is normalised to mean 0 and std 1 over the batch's valid
+    tokens when ``normalise``. Both losses are means over the valid tokens of the batch.
     """
     m = samples.valid.to(samples.logp.dtype)
     n = m.sum().clamp(min=1.0)
     r = reward.detach().to(samples.logp.dtype).unsqueeze(1)
-    adv = r - values.detach()
+    adv = (r - values.detach()) * m
+    mean = adv.sum() / n
+    std = (((adv - mean) ** 2 * m).sum() / n).sqrt()
+    stats = {"advantage": float(mean), "advantage_abs": float(adv.abs().sum() / n), "advantage_std": float(std)}
+    if normalise:
+        adv = (adv - mean) / (std + eps) * m
     pg = -(adv * samples.logp * m).sum() / n
     vl = ((values - r) ** 2 * m).sum() / n
-    return pg, vl, {"advantage": float((adv * m).sum() / n), "advantage_abs": float((adv.abs() * m).sum() / n)}
+    return pg, vl, stats
 
 
 RewardFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
@@ -289,53 +356,71 @@ def _tf_objective(model: Speaker, batch: dict, enc: Encoded, cfg: ARLConfig, tf_
     return loss, {"lm": loss.item()}
 
 
-def policy_step(model: Speaker, value_head: ValueHead, batch: dict, reward_fn: RewardFn, cfg: ARLConfig,
-                tf_cfg: TrainConfig | None = None, rng: np.random.Generator | None = None, iteration: int = 0
-                ) -> tuple[torch.Tensor, dict]:
-    """The policy objective of one batch -> (loss to minimise, stats). No optimiser step."""
+def policy_terms(model: Speaker, value_head: ValueHead, batch: dict, reward_fn: RewardFn, cfg: ARLConfig,
+                 tf_cfg: TrainConfig | None = None, rng: np.random.Generator | None = None, iteration: int = 0,
+                 max_len: int | None = None) -> tuple[dict[str, torch.Tensor], dict]:
+    """The weighted terms of the policy objective of one batch -> ({"pg", "tf", "value"}, stats).
+
+    "pg" is ``pg_weight * L_pg - entropy_weight * H`` (the speaker's adversarial part), "tf"
+    ``tf_weight * L_TF`` (absent when the weight is 0), "value" the baseline MSE (only the
+    value head's parameters). ``max_len``: the sample length limit (default
+    ``cfg.sample_max_len``, else the batch's longest target)."""
     enc = model.encode(batch)
     B = enc.ctx.shape[0]
+    L = max_len or cfg.sample_max_len or int(batch["targets"].shape[1])
     idx = torch.arange(B, device=enc.ctx.device).repeat_interleave(cfg.n_samples)
-    encs = enc if cfg.n_samples == 1 else enc.index_select(idx)
-    s = sample_instructions(model, encs, cfg.sample_max_len, cfg.temperature, need_entropy=cfg.entropy_weight > 0)
+    encs = untagged(enc if cfg.n_samples == 1 else enc.index_select(idx))
+    s = sample_instructions(model, encs, L, cfg.temperature, need_entropy=cfg.entropy_weight > 0)
     words, lengths = words_of_samples(s.tokens, s.valid, model.cfg.pad_id, model.cfg.eos_id)
     r = reward_fn(words, lengths, idx).detach()
     values = value_head(s.hidden.detach())
-    pg, vl, st = reinforce_loss(s, r, values)
-    total = cfg.pg_weight * pg + cfg.value_weight * vl
+    pg, vl, st = reinforce_loss(s, r, values, cfg.advantage_norm)
+    terms = {"pg": cfg.pg_weight * pg, "value": vl}
     stats = {"policy_loss": pg.item(), "baseline_loss": vl.item(), "reward_sampled": float(r.mean()),
              "sample_len": float(lengths.float().mean()), **st}
     if s.entropy is not None:
         m = s.valid.to(s.entropy.dtype)
         ent = (s.entropy * m).sum() / m.sum().clamp(min=1.0)
-        total = total - cfg.entropy_weight * ent
+        terms["pg"] = terms["pg"] - cfg.entropy_weight * ent
         stats["entropy"] = ent.item()
     if cfg.tf_weight > 0:
         if tf_cfg is None and cfg.tf_objective == "speaker":
             raise ValueError("policy_step: tf_objective='speaker' needs the speaker's TrainConfig (tf_cfg)")
         tf, tst = _tf_objective(model, batch, enc, cfg, tf_cfg, rng if rng is not None else
                                 np.random.default_rng(iteration), iteration)
-        total = total + cfg.tf_weight * tf
+        terms["tf"] = cfg.tf_weight * tf
         stats["tf_loss"] = tf.item()
         stats.update(tst)
-    return total, stats
+    return terms, stats
+
+
+def policy_step(model: Speaker, value_head: ValueHead, batch: dict, reward_fn: RewardFn, cfg: ARLConfig,
+                tf_cfg: TrainConfig | None = None, rng: np.random.Generator | None = None, iteration: int = 0,
+                max_len: int | None = None) -> tuple[torch.Tensor, dict]:
+    """The policy objective of one batch -> (sum of :func:`policy_terms`, stats). No optimiser step."""
+    terms, stats = policy_terms(model, value_head, batch, reward_fn, cfg, tf_cfg, rng, iteration, max_len)
+    return sum(terms.values()), stats
 
 
 def reward_model_loss(z_h: torch.Tensor, z_s: torch.Tensor, reward_model: RewardModel, cfg: ARLConfig,
-                      z_m: torch.Tensor | None = None) -> torch.Tensor:
-    """Reward-model loss from logits of human (B,), sampled (B*n,) and optional mismatched
-    (M,) pairs; human scores are repeated per sample for the paired hinge."""
+                      z_m: torch.Tensor | None = None, z_x: torch.Tensor | None = None) -> torch.Tensor:
+    """Reward-model loss from logits of human (B,), their sampled (B*n,) and optional
+    mismatched (M,) pairs; human scores are repeated per sample for the paired hinge.
+    ``z_x``: logits of further samples without a human partner (path-mixing items), negatives
+    of the unpaired losses (boltzmann, bce); the hinge has no pair for them."""
     act = (torch.sigmoid if reward_model.cfg.activation == "sigmoid" else (lambda z: z))
     n = z_s.shape[0] // max(z_h.shape[0], 1)
+    zneg = z_s if z_x is None or not z_x.numel() else torch.cat([z_s, z_x])
+    mean = (lambda t: t.mean() if t.numel() else t.sum())  # an empty side adds nothing
     if cfg.reward_loss == "boltzmann":
-        loss = -act(z_h).mean() + act(z_s).mean()
+        loss = -mean(act(z_h)) + mean(act(zneg))
         neg = (lambda z: act(z).mean())
     elif cfg.reward_loss == "hinge":
-        loss = F.relu(cfg.reward_margin - act(z_h).repeat_interleave(n) + act(z_s)).mean()
+        loss = mean(F.relu(cfg.reward_margin - act(z_h).repeat_interleave(n) + act(z_s)))
         neg = None
     else:
-        loss = (F.binary_cross_entropy_with_logits(z_h, torch.ones_like(z_h))
-                + F.binary_cross_entropy_with_logits(z_s, torch.zeros_like(z_s)))
+        loss = (mean(F.binary_cross_entropy_with_logits(z_h, torch.ones_like(z_h), reduction="none"))
+                + mean(F.binary_cross_entropy_with_logits(zneg, torch.zeros_like(zneg), reduction="none")))
         neg = (lambda z: F.binary_cross_entropy_with_logits(z, torch.zeros_like(z)))
     if z_m is not None and z_m.numel() and cfg.mismatch_weight > 0:
         if neg is None:  # hinge against the mean human score of the batch
@@ -344,42 +429,59 @@ def reward_model_loss(z_h: torch.Tensor, z_s: torch.Tensor, reward_model: Reward
             m = neg(z_m)
         loss = loss + cfg.mismatch_weight * m
     if cfg.reward_logit_l2 > 0:
-        zs = torch.cat([z_h, z_s] + ([z_m] if z_m is not None else []))
+        zs = torch.cat([z_h, zneg] + ([z_m] if z_m is not None else []))
         loss = loss + cfg.reward_logit_l2 * (zs ** 2).mean()
     return loss
 
 
-def reward_step(model: Speaker, reward_model: RewardModel, batch: dict, cfg: ARLConfig
-                ) -> tuple[torch.Tensor, dict]:
-    """The reward-model objective of one batch (samples drawn without grad) -> (loss, stats)."""
+def reward_step(model: Speaker, reward_model: RewardModel, batch: dict, cfg: ARLConfig,
+                value_head: ValueHead | None = None, max_len: int | None = None) -> tuple[torch.Tensor, dict]:
+    """The reward-model objective of one batch (samples drawn without grad) -> (loss, stats).
+
+    Positives are the human (non path-mixing) instructions, <UNK> dropped; negatives the
+    policy's samples of every item. With ``value_head`` the loss also holds the value head's
+    MSE to the samples' rewards (reward model in eval mode, before this step's update):
+    disjoint parameters, so one backward serves both optimisers."""
     pad, eos = model.cfg.pad_id, model.cfg.eos_id
+    L = max_len or cfg.sample_max_len or int(batch["targets"].shape[1])
     with torch.no_grad():
         enc = model.encode(batch)
         B, dev = enc.ctx.shape[0], enc.ctx.device
         idx = torch.arange(B, device=dev).repeat_interleave(cfg.n_samples)
-        s = sample_instructions(model, enc if cfg.n_samples == 1 else enc.index_select(idx), cfg.sample_max_len,
+        s = sample_instructions(model, untagged(enc if cfg.n_samples == 1 else enc.index_select(idx)), L,
                                 cfg.temperature)
     ws, ls = words_of_samples(s.tokens, s.valid, pad, eos)
-    wh, lh = words_of_targets(batch["targets"], pad, eos)
+    human = human_rows(batch).to(dev)
+    wh, lh = human_words(batch, model.cfg)
     vis = trajectory_visual(batch)
-    z_h = reward_model.logits(wh, lh, vis)
-    z_s = reward_model.logits(ws, ls, vis[idx])
+    paired = human[idx]                               # samples whose path has a human text here
+    z_h = reward_model.logits(wh[human], lh[human], vis[human])
+    z_all = reward_model.logits(ws, ls, vis[idx])
+    z_s, z_x = z_all[paired], z_all[~paired]
     z_m = None
-    if cfg.mismatch_weight > 0 and B > 1:
-        other = torch.roll(torch.arange(B, device=dev), 1)
+    if cfg.mismatch_weight > 0 and int(human.sum()) > 1:
+        hidx = human.nonzero().squeeze(1)
+        other = torch.roll(hidx, 1)
         pid = list(batch["path_id"])
-        keep = torch.tensor([pid[i] != pid[int(j)] for i, j in enumerate(other.tolist())], device=dev)
+        keep = torch.tensor([pid[int(i)] != pid[int(j)] for i, j in zip(hidx, other)], device=dev)
         if bool(keep.any()):
-            z_m = reward_model.logits(wh[keep], lh[keep], vis[other][keep])
-    loss = reward_model_loss(z_h, z_s, reward_model, cfg, z_m)
+            z_m = reward_model.logits(wh[hidx][keep], lh[hidx][keep], vis[other][keep])
+    loss = reward_model_loss(z_h, z_s, reward_model, cfg, z_m, z_x)
     act = torch.sigmoid if reward_model.cfg.activation == "sigmoid" else (lambda z: z)
     with torch.no_grad():
-        r_h, r_s = act(z_h), act(z_s)
-        stats = {"reward_loss": loss.item(), "reward_human": float(r_h.mean()), "reward_sampled": float(r_s.mean()),
-                 "reward_acc": pairwise_accuracy(r_h.repeat_interleave(cfg.n_samples), r_s),
-                 "sample_len": float(ls.float().mean())}
+        r_h, r_s = act(z_h), act(z_all)
+        stats = {"reward_loss": loss.item(), "reward_human": float(r_h.mean()) if r_h.numel() else float("nan"),
+                 "reward_sampled": float(r_s.mean()), "sample_len": float(ls.float().mean()),
+                 "reward_acc": (pairwise_accuracy(r_h.repeat_interleave(cfg.n_samples), act(z_s))
+                                if z_h.numel() else float("nan"))}
         if z_m is not None:
             stats["reward_mismatched"] = float(act(z_m).mean())
+    if value_head is not None:
+        with torch.no_grad(), eval_mode(reward_model):
+            target = reward_model(ws, ls, vis[idx])
+        _, vl, _ = reinforce_loss(s, target, value_head(s.hidden.detach()), normalise=False)
+        loss = loss + vl
+        stats["baseline_loss"] = vl.item()
     return loss, stats
 
 
@@ -396,17 +498,7 @@ def state_fingerprint(state: Mapping[str, torch.Tensor]) -> str:
 
 
 def load_arl_checkpoint(path: str | Path) -> dict:
-    path = Path(path)
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except FileNotFoundError:
-        raise
-    except Exception as e:
-        raise InputError(path, None, None, f"an ARL checkpoint ({ARL_FORMAT})", f"unreadable: {e}") from e
-    if not isinstance(ckpt, dict) or ckpt.get("format") != ARL_FORMAT:
-        raise InputError(path, None, "format", ARL_FORMAT,
-                         ckpt.get("format") if isinstance(ckpt, dict) else type(ckpt).__name__)
-    return ckpt
+    return load_format(path, ARL_FORMAT, "an ARL checkpoint")
 
 
 def _flat(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
@@ -457,92 +549,108 @@ def _pad(rows: Sequence[Sequence[int]], pad: int = 0) -> tuple[torch.Tensor, tor
     return out, torch.tensor([len(r) for r in rows], dtype=torch.long)
 
 
+def _spread(n: int, cap: int | None) -> np.ndarray:
+    if cap is None or cap >= n:
+        return np.arange(n)
+    return np.unique(np.linspace(0, n - 1, cap).round().astype(int))
+
+
 @torch.no_grad()
 def evaluate_rewards(model: Speaker, reward_model: RewardModel, ds: SpeakerDataset, max_paths: int | None,
-                     batch_size: int = 32, max_len: int = 80) -> dict[str, float]:
-    """Mean reward of the human instruction and of the greedy decoding, one per path."""
+                     batch_size: int = 32, max_len: int = 80, temperature: float = 1.0, seed: int = 0,
+                     greedy: bool = True) -> dict[str, float]:
+    """Held-out reward figures, one pair per path (the path's first instruction):
+
+    ``reward_acc`` the share of paths whose human instruction (<UNK> dropped) scores above a
+    policy sample of the same path (multinomial at ``temperature``, eval mode, drawn from a
+    Generator seeded with ``seed``, so the figure does not touch the training RNG streams);
+    ``reward_human`` / ``reward_sampled`` their mean rewards; with ``greedy`` also
+    ``reward_greedy`` and ``reward_acc_greedy`` against the greedy decoding."""
     idx = ds.first_item_per_path()
-    if max_paths is not None:
-        idx = idx[:max_paths]
-    r_h, r_g = [], []
-    with eval_mode(reward_model):
+    idx = idx[_spread(len(idx), max_paths)]
+    if not len(idx):
+        return {}
+    gen = torch.Generator().manual_seed(int(seed))
+    cfg = model.cfg
+    r_h, r_s, r_g = [], [], []
+    with eval_mode(model), eval_mode(reward_model):
         for s in range(0, len(idx), batch_size):
             b = collate([ds[int(i)] for i in idx[s:s + batch_size]])
-            ids, _ = greedy_decode(model, b, max_len)
-            wg, lg = _pad(ids, model.cfg.pad_id)
-            wh, lh = words_of_targets(b["targets"], model.cfg.pad_id, model.cfg.eos_id)
             vis = trajectory_visual(b)
+            wh, lh = human_words(b, cfg)
             r_h.append(reward_model(wh, lh, vis))
-            r_g.append(reward_model(wg, lg, vis))
-    if not r_h:
-        return {}
-    return {"reward_human": float(torch.cat(r_h).mean()), "reward_greedy": float(torch.cat(r_g).mean())}
+            enc = model.encode(b)
+            smp = sample_instructions(model, untagged(enc), max_len, temperature, generator=gen)
+            r_s.append(reward_model(*words_of_samples(smp.tokens, smp.valid, cfg.pad_id, cfg.eos_id), vis))
+            if greedy:
+                ids, _ = greedy_decode(model, b, max_len, enc=untagged(enc))
+                r_g.append(reward_model(*_pad(ids, cfg.pad_id), vis))
+    h, sm = torch.cat(r_h), torch.cat(r_s)
+    out = {"reward_acc": pairwise_accuracy(h, sm), "reward_human": float(h.mean()), "reward_sampled": float(sm.mean())}
+    if greedy:
+        g = torch.cat(r_g)
+        out.update(reward_greedy=float(g.mean()), reward_acc_greedy=pairwise_accuracy(h, g))
+    return out
 
 
 # ---------------------------------------------------------------------------- plot
 def plot_arl(log_df: pd.DataFrame, png_path: str | Path, title: str = "") -> Path:
-    """Rewards (human vs sampled, train and val), losses, and validation scores over
-    iterations, like the paper's "rewards and scores over training" figure."""
+    """Rewards (human vs sampled, train and val) with the held-out reward accuracy, losses,
+    the PG / TF gradient ratio, and validation scores over iterations."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     png_path = Path(png_path)
     log = log_df.sort_values("iteration") if len(log_df) else log_df
-    fig, axes = plt.subplots(1, 3, figsize=(15, 4))
+    fig, axes = plt.subplots(1, 4, figsize=(20, 4))
 
     def smooth(col):
         d = log[["iteration", col]].dropna()
         w = max(1, len(d) // 30)
         return d["iteration"], d[col].rolling(w, min_periods=1).mean()
 
-    a, b, c = axes
+    def has(col):
+        return col in log and log[col].notna().any()
+
+    a, b, c, d = axes
     for col, lab in (("reward_human", "human (train)"), ("reward_sampled", "sampled (train)")):
-        if col in log and log[col].notna().any():
+        if has(col):
             a.plot(*smooth(col), label=lab)
-    for col in [k for k in log.columns if k.endswith(("_reward_human", "_reward_greedy"))]:
-        d = log[["iteration", col]].dropna()
-        a.plot(d["iteration"], d[col], marker="o", ls="--", label=col)
-    a.set_title("reward"), a.set_xlabel("iteration")
+    for col in [k for k in log.columns if k.endswith(("_reward_human", "_reward_sampled", "_reward_acc"))
+                or k == "heldout_reward_acc"]:
+        dd = log[["iteration", col]].dropna()
+        a.plot(dd["iteration"], dd[col], marker="o", ls="--", label=col)
+    a.axhline(0.5, color="grey", lw=0.8, ls=":")
+    a.set_title("reward, held-out accuracy (0.5 = chance)"), a.set_xlabel("iteration")
     for col in ("policy_loss", "baseline_loss", "reward_loss"):
-        if col in log and log[col].notna().any():
+        if has(col):
             b.plot(*smooth(col), label=col)
-    if "tf_loss" in log and log["tf_loss"].notna().any():  # larger scale: own axis
+    if has("tf_loss"):  # larger scale: own axis
         b2 = b.twinx()
         b2.plot(*smooth("tf_loss"), color="tab:red", alpha=0.6, label="tf_loss (right)")
         b2.set_ylabel("tf_loss")
         b2.legend(fontsize=8, loc="lower right")
     b.set_title("losses"), b.set_xlabel("iteration")
+    if has("grad_ratio"):
+        c.plot(*smooth("grad_ratio"), label="|grad PG| / |grad TF|")
+        c.set_yscale("log")
+    c.set_title("gradient ratio (policy iterations)"), c.set_xlabel("iteration")
     for col in [k for k in log.columns if k.endswith(("_bleu4", "_cider"))]:
-        d = log[["iteration", col]].dropna()
-        c.plot(d["iteration"], d[col], marker="o", label=col)
-    c.set_title("validation scores"), c.set_xlabel("iteration")
+        dd = log[["iteration", col]].dropna()
+        d.plot(dd["iteration"], dd[col], marker="o", label=col)
+    d.set_title("validation scores"), d.set_xlabel("iteration")
     for ax in axes:
         ax.grid(alpha=0.3)
         if ax.get_legend_handles_labels()[0]:
             ax.legend(fontsize=8)
     fig.suptitle(title)
     fig.tight_layout()
-    fd, tmp = tempfile.mkstemp(dir=png_path.parent, prefix=f".{png_path.name}.", suffix=".png")
-    os.close(fd)
     try:
-        fig.savefig(tmp, dpi=100)
-        os.replace(tmp, png_path)
+        atomic_savefig(fig, png_path)
     finally:
         plt.close(fig)
-        Path(tmp).unlink(missing_ok=True)
     return png_path
-
-
-def _atomic_parquet(df: pd.DataFrame, path: Path) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        df.to_parquet(tmp, index=False)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 # ---------------------------------------------------------------------------- training
@@ -565,24 +673,56 @@ def _init_speaker(path: Path, train_ds: SpeakerDataset) -> tuple[dict, SpeakerCo
     return init, model_cfg, TrainConfig.from_dict(init["train_config"])
 
 
+def selection_set(sets: Sequence[str]) -> str | None:
+    """The val set ARL chooses on: val_seen when present, else the first that is not the
+    reported val_unseen (None: no such set)."""
+    if SELECTION_SET in sets:
+        return SELECTION_SET
+    return next((s for s in sets if s != REPORTED_SET), None)
+
+
+def _arl_selection(cfg: ARLConfig, sets: Mapping) -> tuple[str | None, bool]:
+    names = list(sets)
+    if cfg.best_metric.startswith(f"{REPORTED_SET}_"):
+        raise ValueError(f"ARLConfig.best_metric: model selection is on {SELECTION_SET}, never on the reported "
+                         f"{REPORTED_SET}; got {cfg.best_metric!r}")
+    sel = selection_set(names)
+    if sel is None:
+        if names:
+            raise ValueError(f"ARL: no val set to select on besides {REPORTED_SET} (val sets {names}); "
+                             f"give {SELECTION_SET}")
+        return None, False
+    metric = cfg.best_metric if any(cfg.best_metric.startswith(f"{s}_") for s in names) else f"{sel}_{cfg.best_metric}"
+    return selection_metric(metric, sets, SELECT_METRICS, "ARLConfig")
+
+
+def _grad_norm(grads) -> float:
+    sq = [g.detach().float().pow(2).sum() for g in grads if g is not None]
+    return float(torch.stack(sq).sum().sqrt()) if sq else 0.0
+
+
 def train_arl(cfg: ARLConfig, speaker_checkpoint: str | Path, train_ds: SpeakerDataset,
               val_ds: SpeakerDataset | Mapping[str, SpeakerDataset] | Sequence[SpeakerDataset] | None,
               out_dir: str | Path, progress: Callable[[int, int, dict], None] | None = None) -> dict:
     """ARL fine-tuning from a TrainSpeaker checkpoint (or resume from ``out_dir/last.pt``).
 
-    ``progress(iteration, total, record)`` is called after every iteration. Returns a dict:
-    ``model`` (Speaker after the last iteration), ``reward_model``, ``value_head``, ``vocab``,
-    ``model_cfg``, ``config``, ``log`` (DataFrame: iteration, phase, reward_human,
-    reward_sampled, reward_loss, reward_acc, policy_loss, baseline_loss, tf_loss, lm, tal,
-    uls, sample_len, advantage, grad_norm, sec_per_it and ``<val>_{loss,tal,bleu4,cider,
-    reward_human,reward_greedy}``), ``best_metric``, ``best_value``, ``best_iteration``,
-    ``last_checkpoint``, ``best_checkpoint``, ``speaker_checkpoint`` (speaker format),
-    ``log_path``, ``plot``, ``resumed_from``, ``glove_hits``.
+    ``progress(iteration, total, record)`` is called after every iteration (``total`` counts
+    the pre-training budget until the pre-training ends). Returns a dict: ``model`` (Speaker
+    after the last iteration), ``reward_model``, ``value_head``, ``vocab``, ``model_cfg``,
+    ``config``, ``log`` (DataFrame: iteration, phase ("init" | "pretrain" | "reward" |
+    "policy"), reward_human, reward_sampled, reward_loss, reward_acc, heldout_reward_acc,
+    policy_loss, baseline_loss, tf_loss, lm, tal, uls, grad_norm_pg, grad_norm_tf,
+    grad_ratio, sample_len, advantage, advantage_std, grad_norm, sec_per_it and
+    ``<val>_{loss,tal,bleu4,cider}``, ``<selection set>_reward_{acc,human,sampled,greedy,acc_greedy}``),
+    ``best_metric``, ``best_value``, ``best_iteration``, ``pretrain`` ({iterations, done,
+    heldout_reward_acc, chance_interval}), ``last_checkpoint``, ``best_checkpoint``,
+    ``speaker_checkpoint`` (speaker format), ``log_path``, ``plot``, ``resumed_from``,
+    ``glove_hits``, ``sample_max_len``.
 
-    Log rows: one per ``log_every`` iterations and at every validation; iteration 0 (phase
-    "init") holds the validation of the initial speaker when ``val_at_start``. In policy
-    rows the rewards come from the reward model in eval mode (what the policy is paid); in
-    reward rows from the model being trained (train mode, dropout on).
+    Log rows: one per ``log_every`` iterations, at every validation and every held-out
+    accuracy check; iteration 0 (phase "init") holds the validation of the initial speaker
+    when ``val_at_start``. In policy rows the rewards come from the reward model in eval mode
+    (what the policy is paid); in reward rows from the model being trained (train mode).
     """
     from tqdm.auto import tqdm
 
@@ -594,9 +734,13 @@ def train_arl(cfg: ARLConfig, speaker_checkpoint: str | Path, train_ds: SpeakerD
     # evaluate() reads its limits from a TrainConfig: the ARL run's own limits.
     tf_val_cfg = tf_train_cfg.replace(val_max_paths=cfg.val_max_paths, val_max_instructions=cfg.val_max_instructions,
                                       val_batch_size=cfg.val_batch_size, decode_max_len=cfg.decode_max_len)
-    sets = _checked_val_sets(val_ds, train_ds)
-    metric, minimise = _selection(cfg.best_metric, sets, SELECT_METRICS, "ARLConfig")
-    _seed_all(cfg.seed)
+    sets = checked_val_sets(val_ds, train_ds)
+    metric, minimise = _arl_selection(cfg, sets)
+    held_name = selection_set(list(sets))
+    held = sets.get(held_name) if held_name else None
+    # samples may be as long as the longest human text (words + <EOS>): a shorter cap is a tell
+    max_len = cfg.sample_max_len or int(train_ds.items["n_tokens"].max())
+    seed_all(cfg.seed)
     model = Speaker(model_cfg)
     model.load_state_dict(init["model"])
     init_fp = state_fingerprint(init["model"])
@@ -606,7 +750,6 @@ def train_arl(cfg: ARLConfig, speaker_checkpoint: str | Path, train_ds: SpeakerD
     last_path, best_path = out_dir / "last.pt", out_dir / "best.pt"
     spk_path, log_path, plot_path = out_dir / "speaker_best.pt", out_dir / "arl_log.parquet", out_dir / "arl_curve.png"
     ckpt = None
-    glove_hits = None
     if last_path.exists():
         ckpt = load_arl_checkpoint(last_path)
         check_arl_checkpoint(ckpt, last_path, vocab, model_cfg, cfg, len(train_ds), init_fp)
@@ -616,39 +759,45 @@ def train_arl(cfg: ARLConfig, speaker_checkpoint: str | Path, train_ds: SpeakerD
         reward_model, info = RewardModel.build(cfg.reward, vocab, visual_dim(model_cfg.view_dim, model_cfg.action_dim),
                                                seed=cfg.seed)
         glove_hits = info["glove_hits"]
-    opt_policy = _adamw([{"params": list(model.parameters()), "lr": cfg.policy_lr, "weight_decay": cfg.weight_decay},
-                         {"params": list(value_head.parameters()), "lr": cfg.value_lr, "weight_decay": 0.0}],
-                        cfg.policy_lr, cfg.betas, cfg.weight_decay)
-    opt_reward = _adamw([p for p in reward_model.parameters() if p.requires_grad], cfg.reward_lr, cfg.betas,
-                        cfg.reward_weight_decay)
-    sampler = EpochSampler(len(train_ds), cfg.seed)
+    opt_policy = _adamw(list(model.parameters()), cfg.policy_lr, cfg.betas, cfg.weight_decay)
+    opt_value = _adamw(list(value_head.parameters()), cfg.value_lr, cfg.betas, 0.0)
+    reward_params = [p for p in reward_model.parameters() if p.requires_grad]
+    opt_reward = _adamw(reward_params, cfg.reward_lr, cfg.betas, cfg.reward_weight_decay)
+    # the TF stage's data mix: path-mixing items at its pm_share of every batch
+    sampler = make_sampler(train_ds, tf_train_cfg.replace(seed=cfg.seed))
     train_rng = np.random.default_rng([cfg.seed, 2])
     log: list[dict] = []
     best: dict = {"value": None, "iteration": None}
+    pre = {"iterations": 0, "done": cfg.reward_pretrain == 0, "heldout_reward_acc": None}
     start = 0
     if ckpt is not None:
         model.load_state_dict(ckpt["model"])
         value_head.load_state_dict(ckpt["value_head"])
         reward_model.load_state_dict(ckpt["reward_model"])
         opt_policy.load_state_dict(ckpt["opt_policy"])
+        opt_value.load_state_dict(ckpt["opt_value"])
         opt_reward.load_state_dict(ckpt["opt_reward"])
         sampler.load_state_dict(ckpt["data_order"])
-        _set_rng_states(ckpt["rng"], train_rng)
+        set_rng_states(ckpt["rng"], train_rng)
         if ckpt["best"].get("metric") != metric and ckpt["best"].get("value") is not None:
             raise InputError(last_path, None, "best.metric", f"model selection on {metric!r} (val sets "
                              f"{list(sets)})", ckpt["best"].get("metric"))
-        log, best, start = list(ckpt["log"]), dict(ckpt["best"]), int(ckpt["iteration"])
+        log, best, start, pre = list(ckpt["log"]), dict(ckpt["best"]), int(ckpt["iteration"]), dict(ckpt["pretrain"])
         best.pop("metric", None)
         ckpt = None
+
+    def total() -> int:
+        return (pre["iterations"] if pre["done"] else cfg.reward_pretrain) + cfg.iterations
 
     def snapshot(it: int) -> dict:
         return {"format": ARL_FORMAT, "iteration": it, "model": model.state_dict(),
                 "value_head": value_head.state_dict(), "reward_model": reward_model.state_dict(),
                 "reward_spec": dict(reward_model.spec), "opt_policy": opt_policy.state_dict(),
-                "opt_reward": opt_reward.state_dict(), "rng": _rng_states(train_rng),
-                "data_order": sampler.state_dict(), "vocab": vocab.to_json(), "model_config": model_cfg.to_dict(),
-                "train_config": tf_train_cfg.to_dict(), "arl_config": cfg.to_dict(), "init": dict(init_info),
-                "glove_hits": glove_hits, "log": log, "best": dict(best, metric=metric)}
+                "opt_value": opt_value.state_dict(), "opt_reward": opt_reward.state_dict(),
+                "rng": rng_states(train_rng), "data_order": sampler.state_dict(), "vocab": vocab.to_json(),
+                "model_config": model_cfg.to_dict(), "train_config": tf_train_cfg.to_dict(),
+                "arl_config": cfg.to_dict(), "init": dict(init_info), "glove_hits": glove_hits, "log": log,
+                "best": dict(best, metric=metric), "pretrain": dict(pre)}
 
     def speaker_snapshot(it: int) -> dict:
         # TrainSpeaker format, so Generate / load_speaker take the ARL speaker as any other.
@@ -657,26 +806,32 @@ def train_arl(cfg: ARLConfig, speaker_checkpoint: str | Path, train_ds: SpeakerD
                 "data_order": sampler.state_dict(), "log": [], "best": dict(best, metric=metric),
                 "source": "arl", "arl_config": cfg.to_dict(), "init": dict(init_info)}
 
+    def heldout(rec: dict, greedy: bool) -> None:
+        if held is None or cfg.val_reward_paths == 0:
+            return
+        r = evaluate_rewards(model, reward_model, held, cfg.val_reward_paths, cfg.val_batch_size, max_len,
+                             cfg.temperature, cfg.seed, greedy=greedy)
+        rec.update({f"{held_name}_{k}": v for k, v in r.items()})
+        if "reward_acc" in r:
+            rec["heldout_reward_acc"] = r["reward_acc"]
+
     def validate(rec: dict) -> None:
         for name, d in sets.items():
             rec.update({f"{name}_{k}": v for k, v in evaluate(model, d, tf_val_cfg).items()})
-            if cfg.val_reward_paths is None or cfg.val_reward_paths > 0:
-                r = evaluate_rewards(model, reward_model, d, cfg.val_reward_paths, cfg.val_batch_size,
-                                     cfg.decode_max_len)
-                rec.update({f"{name}_{k}": v for k, v in r.items()})
+        heldout(rec, greedy=True)
 
     def consider_best(rec: dict, it: int) -> None:
         nonlocal best
         value = rec[metric]
         if best["value"] is None or (value < best["value"] if minimise else value > best["value"]):
             best = {"value": value, "iteration": it}
-            _atomic_torch_save(snapshot(it), best_path)
-            _atomic_torch_save(speaker_snapshot(it), spk_path)
+            atomic_torch_save(snapshot(it), best_path)
+            atomic_torch_save(speaker_snapshot(it), spk_path)
 
     def write_outputs(it: int) -> None:
-        _atomic_torch_save(snapshot(it), last_path)
+        atomic_torch_save(snapshot(it), last_path)
         df = pd.DataFrame(log)
-        _atomic_parquet(df, log_path)
+        atomic_parquet(df, log_path)
         plot_arl(df, plot_path, f"ARL ({cfg.reward.arch} reward), {model_cfg.arch} speaker")
 
     if start == 0 and sets and cfg.val_at_start and not log:
@@ -685,60 +840,99 @@ def train_arl(cfg: ARLConfig, speaker_checkpoint: str | Path, train_ds: SpeakerD
         log.append(rec)
         consider_best(rec, 0)
 
-    bar = tqdm(total=cfg.iterations, initial=start, disable=not cfg.progress_bar,
-               desc=f"ARL {cfg.reward.arch}")
+    policy_params = list(model.parameters())
+    bar = tqdm(total=total(), initial=start, disable=not cfg.progress_bar, desc=f"ARL {cfg.reward.arch}")
     it = start
     try:
-        while it < cfg.iterations:
+        while it < total():
             t0 = time.perf_counter()
             batch = collate([train_ds[int(i)] for i in sampler.next(cfg.batch_size)])
-            phase = phase_of(it, cfg)
+            phase = "pretrain" if not pre["done"] else phase_of(it - pre["iterations"], cfg)
             model.train()
             value_head.train()
+            opt_policy.zero_grad(set_to_none=True)
+            opt_value.zero_grad(set_to_none=True)
+            opt_reward.zero_grad(set_to_none=True)
             if phase == "policy":
-                loss, stats = policy_step(model, value_head, batch, model_reward_fn(reward_model, batch), cfg,
-                                          tf_train_cfg, train_rng, it)
+                terms, stats = policy_terms(model, value_head, batch, model_reward_fn(reward_model, batch), cfg,
+                                            tf_train_cfg, train_rng, it, max_len)
                 with torch.no_grad(), eval_mode(reward_model):
-                    wh, lh = words_of_targets(batch["targets"], model_cfg.pad_id, model_cfg.eos_id)
-                    stats["reward_human"] = float(reward_model(wh, lh, trajectory_visual(batch)).mean())
-                opt, params = opt_policy, list(model.parameters()) + list(value_head.parameters())
+                    h = human_rows(batch)
+                    if bool(h.any()):
+                        wh, lh = human_words(batch, model_cfg)
+                        stats["reward_human"] = float(reward_model(wh[h], lh[h], trajectory_visual(batch)[h]).mean())
+                # the PG and TF gradients apart, to log their norms, then summed
+                tf = terms.get("tf")
+                g_pg = torch.autograd.grad(terms["pg"], policy_params, retain_graph=tf is not None, allow_unused=True)
+                if tf is not None:
+                    tf.backward()
+                stats["grad_norm_pg"] = _grad_norm(g_pg)
+                if tf is not None:
+                    stats["grad_norm_tf"] = _grad_norm([p.grad for p in policy_params])
+                    stats["grad_ratio"] = stats["grad_norm_pg"] / max(stats["grad_norm_tf"], 1e-12)
+                for p, g in zip(policy_params, g_pg):
+                    if g is not None:
+                        p.grad = g if p.grad is None else p.grad + g
+                terms["value"].backward()
+                opts = [(opt_policy, policy_params), (opt_value, list(value_head.parameters()))]
             else:
                 reward_model.train()
-                loss, stats = reward_step(model, reward_model, batch, cfg)
-                opt, params = opt_reward, [p for p in reward_model.parameters() if p.requires_grad]
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            if cfg.grad_clip > 0:
-                stats["grad_norm"] = float(torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip))
-            opt.step()
+                loss, stats = reward_step(model, reward_model, batch, cfg, value_head, max_len)
+                loss.backward()
+                opts = [(opt_reward, reward_params), (opt_value, list(value_head.parameters()))]
+            for opt, params in opts:
+                if cfg.grad_clip > 0:
+                    n = float(torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip))
+                    if opt is not opt_value:
+                        stats["grad_norm"] = n
+                opt.step()
             it += 1
             rec = {"iteration": it, "phase": phase, **stats, "sec_per_it": time.perf_counter() - t0}
-            validated = bool(sets) and (it % cfg.val_every == 0 or it == cfg.iterations)
+            checked = False
+            if phase == "pretrain":
+                pre["iterations"] += 1
+                n_pre = pre["iterations"]
+                if n_pre % cfg.reward_eval_every == 0 or n_pre == cfg.reward_pretrain:
+                    heldout(rec, greedy=False)
+                    checked = True
+                    acc = rec.get("heldout_reward_acc")
+                    pre["heldout_reward_acc"] = acc
+                    reached = acc is not None and acc >= cfg.reward_pretrain_target
+                    if n_pre == cfg.reward_pretrain or (reached and n_pre >= cfg.reward_pretrain_min):
+                        pre["done"] = True
+                        bar.total = total()
+                        bar.refresh()
+            validated = bool(sets) and pre["done"] and phase != "pretrain" and (
+                it % cfg.val_every == 0 or it == total())
             if validated:
                 validate(rec)
-            if validated or it % cfg.log_every == 0 or it == 1 or it == cfg.iterations:
+            if validated or checked or it % cfg.log_every == 0 or it == 1 or it == total():
                 log.append(rec)
             if validated:
                 consider_best(rec, it)
-            if it % cfg.ckpt_every == 0 or it == cfg.iterations:
+            if it % cfg.ckpt_every == 0 or it == total():
                 write_outputs(it)
             bar.update(1)
             bar.set_postfix(phase=phase[0], r_h=f"{stats.get('reward_human', float('nan')):.2f}",
                             r_s=f"{stats['reward_sampled']:.2f}")
             if progress is not None:
-                progress(it, cfg.iterations, rec)
+                progress(it, total(), rec)
     finally:
         bar.close()
     if not last_path.exists() or not log_path.exists() or not plot_path.exists():
         write_outputs(it)
     if not sets and (not best_path.exists() or start < it):  # no val set: best = final
         best = {"value": None, "iteration": it}
-        _atomic_torch_save(snapshot(it), best_path)
-        _atomic_torch_save(speaker_snapshot(it), spk_path)
+        atomic_torch_save(snapshot(it), best_path)
+        atomic_torch_save(speaker_snapshot(it), spk_path)
     model.eval()
     reward_model.eval()
+    n = len(held.first_item_per_path()) if held is not None else 0
+    n = min(n, cfg.val_reward_paths) if cfg.val_reward_paths else n
+    chance = (0.5 - 1.96 * 0.5 / np.sqrt(n), 0.5 + 1.96 * 0.5 / np.sqrt(n)) if n else None
     return {"model": model, "reward_model": reward_model, "value_head": value_head, "vocab": vocab,
             "model_cfg": model_cfg, "config": cfg, "log": pd.DataFrame(log), "best_metric": metric,
-            "best_value": best["value"], "best_iteration": best["iteration"], "last_checkpoint": last_path,
+            "best_value": best["value"], "best_iteration": best["iteration"],
+            "pretrain": {**pre, "heldout_paths": n, "chance_interval": chance}, "last_checkpoint": last_path,
             "best_checkpoint": best_path, "speaker_checkpoint": spk_path, "log_path": log_path,
-            "plot": plot_path, "resumed_from": start, "glove_hits": glove_hits}
+            "plot": plot_path, "resumed_from": start, "glove_hits": glove_hits, "sample_max_len": max_len}

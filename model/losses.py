@@ -147,9 +147,64 @@ def uls_loss(model: Speaker, enc: Encoded, tokens_in: torch.Tensor, state_k, k: 
     return unlikelihood(logits, cont, cand, n_tok), stats
 
 
+def student_forced(model: Speaker, enc: Encoded, tokens_in: torch.Tensor, mode: str = "sample", share: float = 1.0,
+                   generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor, dict]:
+    """Decode over the positions of ``tokens_in`` (B,L) feeding the model's own previous token
+    (sampled or argmax, <PAD>/<UNK>/<BOS> banned) -> logits (B,L,V), attention (B,L,T), stats.
+
+    ``share``: the probability, per row and position, that the input is the model's token
+    rather than the reference one (scheduled sampling, Bengio et al. 2015): 1 is student
+    forcing, 0 gives teacher forcing's logits. The targets stay the reference tokens at every
+    position, so once a row's inputs leave the reference its later targets no longer follow
+    from its prefix. Stats: ``sf_agree`` the share of the real inputs after <BOS> that equal
+    the reference token, ``sf_prefix`` the mean share of a row's inputs before its first
+    disagreement."""
+    cfg = model.cfg
+    B, L = tokens_in.shape
+    banned = torch.tensor([cfg.pad_id, cfg.unk_id, cfg.bos_id], device=tokens_in.device)
+    tok, state = tokens_in[:, 0], enc.state
+    logits_all, attn_all, fed = [], [], [tok]
+    for t in range(L):
+        logits, attn, state = model.step(tok, enc, state)
+        logits_all.append(logits)
+        attn_all.append(attn)
+        if t + 1 == L:
+            break
+        with torch.no_grad():
+            masked = logits.detach().index_fill(-1, banned, NEG_INF)
+            if mode == "sample":
+                own = torch.multinomial(torch.softmax(masked, -1), 1, generator=generator).squeeze(1)
+            else:
+                own = masked.argmax(-1)
+            if share >= 1.0:
+                tok = own
+            elif share <= 0.0:
+                tok = tokens_in[:, t + 1]
+            else:
+                use = torch.rand(B, generator=generator, device=tokens_in.device) < share
+                tok = torch.where(use, own, tokens_in[:, t + 1])
+        fed.append(tok)
+    with torch.no_grad():
+        real = tokens_in[:, 1:] != PAD
+        same = (torch.stack(fed, 1)[:, 1:] == tokens_in[:, 1:]) & real
+        n = real.sum().clamp(min=1)
+        prefix = (same | ~real).long().cumprod(1).logical_and(real).sum(1).float() / real.sum(1).clamp(min=1)
+        stats = {"sf_agree": float(same.sum() / n), "sf_prefix": float(prefix.mean())}
+    return torch.stack(logits_all, 1), torch.stack(attn_all, 1), stats
+
+
+def student_share(cfg: TrainConfig, iteration: int) -> float:
+    """Probability that student forcing feeds the model's own token at ``iteration``."""
+    return 1.0
+
+
 def speaker_loss(model: Speaker, batch: dict, cfg: TrainConfig, rng: np.random.Generator | None = None,
-                 iteration: int = 0, generator: torch.Generator | None = None) -> tuple[torch.Tensor, dict]:
-    """Total objective of one batch -> (loss, {"lm", "uls", "tal", ...} floats)."""
+                 iteration: int = 0, generator: torch.Generator | None = None, share: float | None = None
+                 ) -> tuple[torch.Tensor, dict]:
+    """Total objective of one batch -> (loss, {"lm", "uls", "tal", ...} floats).
+
+    ``share``: student forcing's probability of feeding the model's token (default
+    :func:`student_share`)."""
     enc = model.encode(batch)
     tokens_in, targets = batch["tokens_in"], batch["targets"]
     n_words = (targets != PAD).sum(1) - 1                     # words per item (the <EOS> target excluded)
@@ -170,11 +225,12 @@ def speaker_loss(model: Speaker, batch: dict, cfg: TrainConfig, rng: np.random.G
             logits, attn = torch.cat([l1, l2], 1), torch.cat([a1, a2], 1)
             uls = uls_loss(model, enc, tokens_in, state_k, k, cfg.uls_ngram, cfg.uls_len)
     else:
-        logits, attn = model.forward_student(batch, cfg.student_mode, generator=generator, enc=enc)
+        logits, attn, sf_stats = student_forced(model, enc, tokens_in, cfg.student_mode,
+                                                student_share(cfg, iteration) if share is None else share, generator)
         if k is not None:
             _, _, state_k = model.decode(tokens_in[:, :k], enc)
             uls = uls_loss(model, enc, tokens_in, state_k, k, cfg.uls_ngram, cfg.uls_len)
-    stats: dict[str, float] = {}
+    stats: dict[str, float] = {} if cfg.forcing == "teacher" else dict(sf_stats)
     l_lm = lm_loss(logits, targets, model.cfg.pad_id)
     total = cfg.lambda_lm * l_lm
     stats["lm"] = l_lm.item()

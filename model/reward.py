@@ -237,10 +237,20 @@ class RewardModel(nn.Module):
         return sum(p.numel() for p in self.parameters())
 
 
-def words_of_targets(targets: torch.Tensor, pad_id: int = 0, eos_id: int = 3) -> tuple[torch.Tensor, torch.Tensor]:
-    """Human instruction words from collate's ``targets`` [w_1..w_n <EOS> <PAD>..] -> (words, lengths)."""
-    words = targets.masked_fill(targets == eos_id, pad_id)
-    return words, (words != pad_id).sum(1)
+def words_of_targets(targets: torch.Tensor, pad_id: int = 0, eos_id: int = 3, unk_id: int | None = 1
+                     ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Human instruction words from collate's ``targets`` [w_1..w_n <EOS> <PAD>..] -> (words, lengths).
+
+    ``<UNK>`` tokens (``unk_id``; None keeps them) are dropped and the remaining words moved
+    left: samples never contain ``<UNK>`` (decoding bans it), so a human text holding one
+    would be told apart by that token alone (14 % of R2R train instructions have one)."""
+    keep = (targets != pad_id) & (targets != eos_id)
+    if unk_id is not None:
+        keep &= targets != unk_id
+    # stable sort puts the kept words first, in their order; the rest becomes <PAD>
+    order = (~keep).to(torch.int8).argsort(dim=1, stable=True)
+    words = targets.gather(1, order).masked_fill(~keep.gather(1, order), pad_id)
+    return words, keep.sum(1)
 
 
 def words_of_samples(tokens: torch.Tensor, valid: torch.Tensor, pad_id: int = 0, eos_id: int = 3

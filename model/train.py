@@ -28,9 +28,6 @@ from __future__ import annotations
 
 import logging
 import math
-import os
-import random
-import tempfile
 import time
 from collections import Counter
 from dataclasses import dataclass
@@ -44,7 +41,9 @@ import torch
 from pipeline.errors import InputError
 from pipeline.evaluation.scoring.bootstrap import bleu_from_statistics, bleu_statistics
 
-from model.config import RESUME_SAFE_FIELDS, SpeakerConfig, TrainConfig
+from model.checkpoint import (atomic_savefig, atomic_torch_save, check_checkpoint, load_format, rng_states, seed_all,
+                              set_rng_states)
+from model.config import SpeakerConfig, TrainConfig
 from model.data import SpeakerDataset, collate
 from model.decode import greedy_decode
 from model.losses import eval_mode, lm_loss, speaker_loss, tal_loss
@@ -199,74 +198,9 @@ def lr_lambda(cfg: TrainConfig) -> Callable[[int], float]:
 
 
 # ---------------------------------------------------------------------------- checkpoints
-def _atomic_torch_save(obj: Any, path: Path) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        torch.save(obj, tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
-def _rng_states(train_rng: np.random.Generator) -> dict:
-    np_state = np.random.get_state()
-    py_state = random.getstate()
-    return {"torch": torch.get_rng_state(),
-            "numpy_global": [np_state[0], torch.from_numpy(np_state[1].astype(np.int64)), *np_state[2:]],
-            "python": [py_state[0], list(py_state[1]), py_state[2]],
-            "train_rng": train_rng.bit_generator.state}
-
-
-def _set_rng_states(d: dict, train_rng: np.random.Generator) -> None:
-    torch.set_rng_state(d["torch"])
-    g = d["numpy_global"]
-    np.random.set_state((g[0], g[1].numpy().astype(np.uint32), *g[2:]))
-    p = d["python"]
-    random.setstate((p[0], tuple(p[1]), p[2]))
-    train_rng.bit_generator.state = d["train_rng"]
-
-
 def load_checkpoint(path: str | Path) -> dict:
-    path = Path(path)
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except FileNotFoundError:
-        raise
-    except Exception as e:  # truncated / foreign file
-        raise InputError(path, None, None, f"a speaker checkpoint ({CKPT_FORMAT})", f"unreadable: {e}") from e
-    if not isinstance(ckpt, dict) or ckpt.get("format") != CKPT_FORMAT:
-        raise InputError(path, None, "format", CKPT_FORMAT,
-                         ckpt.get("format") if isinstance(ckpt, dict) else type(ckpt).__name__)
-    return ckpt
-
-
-def check_checkpoint(ckpt: dict, path, vocab: Vocab | None = None, model_cfg: SpeakerConfig | None = None,
-                     train_cfg: TrainConfig | None = None, n_train: int | None = None) -> None:
-    """Raise InputError when a checkpoint does not belong to this vocabulary / config / data."""
-    if vocab is not None:
-        theirs = Vocab.from_json(ckpt["vocab"])
-        if theirs != vocab:
-            diff = next((i for i, (a, b) in enumerate(zip(theirs.itos, vocab.itos)) if a != b),
-                        min(len(theirs), len(vocab)))
-            raise InputError(path, None, "vocab", f"the vocabulary of this run ({len(vocab)} entries, "
-                             f"fingerprint {vocab.fingerprint()[:8]})",
-                             f"{len(theirs)} entries, fingerprint {theirs.fingerprint()[:8]}, first "
-                             f"difference at id {diff}")
-    if model_cfg is not None:
-        mine, theirs = model_cfg.to_dict(), ckpt["model_config"]
-        for k in sorted(set(mine) | set(theirs)):
-            if mine.get(k) != theirs.get(k):
-                raise InputError(path, None, f"model_config.{k}", repr(mine.get(k)), theirs.get(k))
-    if train_cfg is not None:
-        mine, theirs = train_cfg.to_dict(), ckpt["train_config"]
-        for k in sorted(set(mine) | set(theirs)):
-            if k not in RESUME_SAFE_FIELDS and mine.get(k) != theirs.get(k):
-                raise InputError(path, None, f"train_config.{k}", repr(mine.get(k)), theirs.get(k))
-    if n_train is not None and ckpt["data_order"]["n"] != n_train:
-        raise InputError(path, None, "data_order.n", f"a training set of {n_train} items",
-                         ckpt["data_order"]["n"])
+    """A speaker checkpoint (format :data:`CKPT_FORMAT`); InputError for any other file."""
+    return load_format(path, CKPT_FORMAT, "a speaker checkpoint")
 
 
 def resume_point(last_path: Path, fallback: Path, check: Callable[[dict, Path], None]
@@ -373,7 +307,7 @@ def _val_sets(val_ds) -> dict[str, SpeakerDataset]:
     return {d.name: d for d in val_ds}
 
 
-def _checked_val_sets(val_ds, train_ds: SpeakerDataset) -> dict[str, SpeakerDataset]:
+def checked_val_sets(val_ds, train_ds: SpeakerDataset) -> dict[str, SpeakerDataset]:
     """Named val sets, each with the training set's vocabulary and feature dims."""
     sets = _val_sets(val_ds)
     for name, d in sets.items():
@@ -383,19 +317,13 @@ def _checked_val_sets(val_ds, train_ds: SpeakerDataset) -> dict[str, SpeakerData
     return sets
 
 
-def _selection(best_metric: str, sets: Mapping, allowed: Sequence[str], owner: str) -> tuple[str | None, bool]:
+def selection_metric(best_metric: str, sets: Mapping, allowed: Sequence[str], owner: str) -> tuple[str | None, bool]:
     """(resolved selection metric, whether lower is better) for ``<owner>.best_metric``."""
     metric = _resolve_metric(best_metric, list(sets))
     if metric is not None and not metric.endswith(tuple(f"_{m}" for m in allowed)):
         raise ValueError(f"{owner}.best_metric: expected one of {allowed} (optionally "
                          f"'<val set>_' first, val sets {list(sets)}), got {best_metric!r}")
     return metric, metric is not None and metric.endswith(("_loss", "_tal"))
-
-
-def _seed_all(seed: int) -> None:
-    torch.manual_seed(seed)
-    np.random.seed(seed % 2**32)
-    random.seed(seed)
 
 
 def _resolve_metric(name: str, sets: Sequence[str]) -> str | None:
@@ -436,14 +364,10 @@ def plot_learning_curve(log: pd.DataFrame, path: Path, title: str = "") -> None:
         b.legend()
     fig.suptitle(title)
     fig.tight_layout()
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".png")
-    os.close(fd)
     try:
-        fig.savefig(tmp, dpi=100)
-        os.replace(tmp, path)
+        atomic_savefig(fig, path)
     finally:
         plt.close(fig)
-        Path(tmp).unlink(missing_ok=True)
 
 
 # ---------------------------------------------------------------------------- training
@@ -477,9 +401,9 @@ def train_speaker(cfg: TrainConfig, model_cfg: SpeakerConfig, train_ds: SpeakerD
     out_dir.mkdir(parents=True, exist_ok=True)
     vocab = train_ds.vocab
     model_cfg = model_cfg.with_dims(train_ds.dims).replace(vocab_size=len(vocab))
-    sets = _checked_val_sets(val_ds, train_ds)
-    metric, minimise = _selection(cfg.best_metric, sets, VAL_METRICS, "TrainConfig")
-    _seed_all(cfg.seed)
+    sets = checked_val_sets(val_ds, train_ds)
+    metric, minimise = selection_metric(cfg.best_metric, sets, VAL_METRICS, "TrainConfig")
+    seed_all(cfg.seed)
     model = Speaker(model_cfg)
     try:
         opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, betas=tuple(cfg.betas),
@@ -501,7 +425,7 @@ def train_speaker(cfg: TrainConfig, model_cfg: SpeakerConfig, train_ds: SpeakerD
         opt.load_state_dict(ckpt["optimizer"])
         sched.load_state_dict(ckpt["scheduler"])
         sampler.load_state_dict(ckpt["data_order"])
-        _set_rng_states(ckpt["rng"], train_rng)
+        set_rng_states(ckpt["rng"], train_rng)
         if ckpt["best"].get("metric") != metric and ckpt["best"].get("value") is not None:
             raise InputError(ckpt_path, None, "best.metric", f"model selection on {metric!r} (val sets "
                              f"{list(sets)})", ckpt["best"].get("metric"))
@@ -510,7 +434,7 @@ def train_speaker(cfg: TrainConfig, model_cfg: SpeakerConfig, train_ds: SpeakerD
 
     def snapshot(it: int) -> dict:
         return {"format": CKPT_FORMAT, "iteration": it, "model": model.state_dict(),
-                "optimizer": opt.state_dict(), "scheduler": sched.state_dict(), "rng": _rng_states(train_rng),
+                "optimizer": opt.state_dict(), "scheduler": sched.state_dict(), "rng": rng_states(train_rng),
                 "data_order": sampler.state_dict(), "vocab": vocab.to_json(),
                 "model_config": model_cfg.to_dict(), "train_config": cfg.to_dict(), "log": log,
                 "best": dict(best, metric=metric)}
@@ -542,9 +466,9 @@ def train_speaker(cfg: TrainConfig, model_cfg: SpeakerConfig, train_ds: SpeakerD
                 value = rec[metric]
                 if best["value"] is None or (value < best["value"] if minimise else value > best["value"]):
                     best = {"value": value, "iteration": it}
-                    _atomic_torch_save(snapshot(it), best_path)
+                    atomic_torch_save(snapshot(it), best_path)
             if it % cfg.ckpt_every == 0 or it == cfg.iterations:
-                _atomic_torch_save(snapshot(it), last_path)
+                atomic_torch_save(snapshot(it), last_path)
                 plot_learning_curve(pd.DataFrame(log), curve_path, f"{model_cfg.arch} speaker")
             bar.update(1)
             bar.set_postfix(loss=f"{stats['loss']:.3f}")
@@ -553,11 +477,11 @@ def train_speaker(cfg: TrainConfig, model_cfg: SpeakerConfig, train_ds: SpeakerD
     finally:
         bar.close()
     if not last_path.exists():  # iterations == 0
-        _atomic_torch_save(snapshot(it), last_path)
+        atomic_torch_save(snapshot(it), last_path)
     if not curve_path.exists():
         plot_learning_curve(pd.DataFrame(log), curve_path, f"{model_cfg.arch} speaker")
     if not sets and (not best_path.exists() or start < it):  # no val set: best = final
-        _atomic_torch_save(snapshot(it), best_path)
+        atomic_torch_save(snapshot(it), best_path)
     train_log = pd.DataFrame(log)
     return TrainResult(model=model, vocab=vocab, model_cfg=model_cfg, train_log=train_log, best_metric=metric,
                        best_value=best["value"], best_iteration=best["iteration"], last_checkpoint=last_path,

@@ -8,7 +8,6 @@ losses, validation metrics), ``arl_curve.png``, ``summary.json``. Checkpoints li
 """
 from __future__ import annotations
 
-import dataclasses
 import shutil
 
 import luigi
@@ -20,21 +19,34 @@ from tasks.speaker import (VARIANTS, SpeakerData, TrainSpeaker, set_torch_thread
                            torch_threads_param)
 
 
+# the CPU profile: sized for the embedded DAG on 2 cores (the paper profile: ARLConfig.paper)
+CPU_ARL = dict(iterations=400, alternate_every=100, batch_size=8, policy_lr=1e-4, reward_lr=5e-4, tf_weight=1.0,
+               reward_pretrain=300, reward_pretrain_min=50, reward_eval_every=50, val_every=200, val_max_paths=120)
+# ARLConfig fields a user may set for this stage; unset (None) takes the profile's value
+TUNABLE = {"iterations": int, "alternate_every": int, "batch_size": int, "policy_lr": float, "reward_lr": float,
+           "pg_weight": float, "tf_weight": float, "reward_pretrain": int, "reward_pretrain_target": float,
+           "val_every": int, "val_max_paths": int, "seed": int}
+_OPTIONAL = {int: luigi.OptionalIntParameter, float: luigi.OptionalFloatParameter}
+_HELP = {"alternate_every": "switch policy/reward training every N iterations",
+         "pg_weight": "weight of the policy-gradient (adversarial) term",
+         "tf_weight": "weight of the teacher-forcing loss mixed in",
+         "reward_pretrain": "at most this many reward-only iterations before the first policy phase",
+         "reward_pretrain_target": "the pre-training stops once the held-out (val_seen) reward accuracy reaches this"}
+
+
 class TrainARL(Stage):
+    """ARL fine-tuning of a TrainSpeaker variant with a CNN or GRU reward model.
+
+    ``profile`` picks the defaults (``cpu``: sized for the embedded DAG; ``paper``:
+    :meth:`model.arl.ARLConfig.paper`); every other parameter, when set, overrides the
+    profile's value under either profile, and unset takes it."""
+
     stage = "arl"
     code = (model_arl, model_reward)
     reward = luigi.ChoiceParameter(choices=["cnn", "gru"], default="cnn")
     base = luigi.Parameter(default="sas", description="TrainSpeaker variant to fine-tune")
     profile = luigi.ChoiceParameter(choices=["cpu", "paper"], default="cpu")
-    iterations = luigi.IntParameter(default=400)
-    alternate_every = luigi.IntParameter(default=100, description="switch policy/reward training every N iterations")
-    batch_size = luigi.IntParameter(default=8)
-    policy_lr = luigi.FloatParameter(default=1e-4)
-    reward_lr = luigi.FloatParameter(default=5e-4)
-    tf_weight = luigi.FloatParameter(default=1.0, description="weight of the teacher-forcing loss mixed in")
-    val_every = luigi.IntParameter(default=200)
-    val_max_paths = luigi.IntParameter(default=120)
-    seed = luigi.IntParameter(default=0)
+    locals().update({k: _OPTIONAL[t](default=None, description=_HELP.get(k, "")) for k, t in TUNABLE.items()})
     threads = torch_threads_param()
 
     def stage_dir(self):
@@ -45,12 +57,11 @@ class TrainARL(Stage):
                 "speaker": TrainSpeaker(variant=self.base)}
 
     def config(self) -> model_arl.ARLConfig:
-        base = model_arl.ARLConfig.paper(arch=self.reward) if self.profile == "paper" else model_arl.ARLConfig(
-            reward=model_reward.RewardConfig(arch=self.reward))
-        kw = dict(iterations=self.iterations, alternate_every=self.alternate_every, batch_size=self.batch_size,
-                  policy_lr=self.policy_lr, reward_lr=self.reward_lr, tf_weight=self.tf_weight,
-                  val_every=self.val_every, val_max_paths=self.val_max_paths, seed=self.seed)
-        return base.replace(**({} if self.profile == "paper" else kw))
+        if self.profile == "paper":
+            base = model_arl.ARLConfig.paper(arch=self.reward)
+        else:
+            base = model_arl.ARLConfig(reward=model_reward.RewardConfig(arch=self.reward), **CPU_ARL)
+        return base.replace(**{k: getattr(self, k) for k in TUNABLE if getattr(self, k) is not None})
 
     def work_dir(self):
         return dataset().dataset_dir() / ".work" / f"arl_{self.reward}-{self.fingerprint()[:16]}"
@@ -75,10 +86,11 @@ class TrainARL(Stage):
         if res.get("plot"):
             shutil.copy2(res["plot"], out.path("arl_curve.png"))
         out.write_parquet("arl_log.parquet", res["log"])
-        out.write_json("summary.json", {"reward": self.reward, "base": self.base, "config": dataclasses.asdict(self.config()),
-                                        "best_metric": res["best_metric"], "best_value": res["best_value"],
-                                        "best_iteration": res["best_iteration"], "resumed_from": res["resumed_from"],
-                                        "glove_hits": res.get("glove_hits")})
+        out.write_json("summary.json", {"reward": self.reward, "base": self.base, "profile": self.profile,
+                                        "config": self.config().to_dict(), "best_metric": res["best_metric"],
+                                        "best_value": res["best_value"], "best_iteration": res["best_iteration"],
+                                        "pretrain": res["pretrain"], "sample_max_len": res["sample_max_len"],
+                                        "resumed_from": res["resumed_from"], "glove_hits": res.get("glove_hits")})
 
     def run(self):
         super().run()

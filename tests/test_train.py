@@ -207,3 +207,55 @@ def test_resume_rejects_other_vocab_or_config(data, tmp_path):
 def test_student_forcing_training_runs(data, tmp_path):
     r = train_speaker(tcfg(iterations=3, forcing="student", use_uls=False), MODEL, data["train"], None, tmp_path)
     assert np.isfinite(r.train_log["loss"]).all() and "uls" not in r.train_log
+
+
+def test_student_forcing_matches_teacher_forcing_at_share_0_and_feeds_own_tokens_at_1():
+    from model.data import random_batch
+    from model.losses import student_forced
+    from model.speaker import Speaker
+
+    torch.manual_seed(0)
+    cfg = SpeakerConfig(vocab_size=30, view_dim=16, angle_dim=4, obj_dim=6, obj_geo_dim=2, max_objects=2, sem_dim=6,
+                        hidden=24, enc_hidden=24, qkv=16, word_emb=16, action_emb=8)
+    model = Speaker(cfg).eval()
+    b = random_batch(cfg, batch_size=4, n_steps=3, n_tokens=7, seed=0, ragged=True)
+    enc = model.encode(b)
+    tf_logits, tf_attn, _ = model.decode(b["tokens_in"], enc)
+    lg, at, st = student_forced(model, enc, b["tokens_in"], share=0.0)
+    torch.testing.assert_close(lg, tf_logits, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(at, tf_attn, rtol=1e-5, atol=1e-5)
+    assert st["sf_agree"] == 1.0 and st["sf_prefix"] == 1.0
+    # share 1: the same draws as the speaker's own student-forcing loop
+    lg1, _, st1 = student_forced(model, enc, b["tokens_in"], "sample", 1.0, torch.Generator().manual_seed(3))
+    ref, _ = model.forward_student(b, "sample", generator=torch.Generator().manual_seed(3), enc=enc)
+    torch.testing.assert_close(lg1, ref)
+    assert st1["sf_agree"] < 0.3                               # an untrained model rarely guesses the reference
+    # argmax: the input after each step is that step's best non-banned token
+    lg2, _, _ = student_forced(model, enc, b["tokens_in"], "argmax", 1.0)
+    _, _, s0 = model.decode(b["tokens_in"][:, :1], enc)
+    first = lg2[:, 0].index_fill(-1, torch.tensor([0, 1, 2]), -1e9).argmax(-1)
+    step1, _, _ = model.step(first, enc, s0)
+    torch.testing.assert_close(lg2[:, 1], step1, rtol=1e-5, atol=1e-5)
+
+
+def test_student_forcing_training_lowers_the_loss_on_a_tiny_case():
+    from model.data import random_batch
+    from model.losses import speaker_loss
+    from model.speaker import Speaker
+
+    torch.manual_seed(0)
+    cfg = SpeakerConfig(vocab_size=12, view_dim=16, angle_dim=4, obj_dim=6, obj_geo_dim=2, max_objects=2, sem_dim=6,
+                        hidden=32, enc_hidden=32, qkv=16, word_emb=16, action_emb=8, dropout=0.0, feat_dropout=0.0)
+    model = Speaker(cfg)
+    b = random_batch(cfg, batch_size=8, n_steps=3, n_tokens=6, seed=1)
+    tc = TrainConfig(forcing="student", use_uls=False, use_tal=False)
+    opt = torch.optim.Adam(model.parameters(), lr=1e-2)
+    losses = []
+    for it in range(60):
+        loss, st = speaker_loss(model, b, tc, iteration=it)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(st["lm"])
+    assert np.mean(losses[-5:]) < 0.5 * np.mean(losses[:5]), (losses[:5], losses[-5:])
+    assert "sf_agree" in st and 0.0 <= st["sf_agree"] <= 1.0

@@ -1,0 +1,130 @@
+"""The checkpoint scaffold of speaker training (:mod:`model.train`) and ARL (:mod:`model.arl`).
+
+One place for what both loops need to stop and resume exactly: atomic writes (temp file in
+the target's folder + ``os.replace``, so a kill never leaves a half-written file), the RNG
+states (python, numpy global, torch, the loop's numpy Generator), seeding, reading a
+checkpoint of a given format, and checking that a checkpoint belongs to this run
+(vocabulary, model config, train config, training set size).
+
+Checkpoint formats are versioned strings (``"sas-speaker-checkpoint/1"``). A file of another
+format, or another version of the same format, is refused with an ``InputError`` naming the
+file and both formats: no conversion of old layouts is attempted (retrain, or rerun the
+stage, which writes the current format).
+"""
+from __future__ import annotations
+
+import os
+import random
+import tempfile
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import torch
+
+from pipeline.errors import InputError
+
+from model.config import RESUME_SAFE_FIELDS, SpeakerConfig, TrainConfig
+from model.instruction_vocab import Vocab
+
+
+# ---------------------------------------------------------------------------- atomic writes
+def atomic_write(path: str | Path, write: Callable[[str], Any]) -> Path:
+    """``write(tmp)`` into a temp file beside ``path``, then ``os.replace`` it onto ``path``."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    os.close(fd)
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def atomic_torch_save(obj: Any, path: str | Path) -> Path:
+    return atomic_write(path, lambda tmp: torch.save(obj, tmp))
+
+
+def atomic_parquet(df, path: str | Path) -> Path:
+    return atomic_write(path, lambda tmp: df.to_parquet(tmp, index=False))
+
+
+def atomic_savefig(fig, path: str | Path, dpi: int = 100) -> Path:
+    # matplotlib picks the format from the name: keep the target's suffix on the temp file
+    return atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=dpi, format=Path(path).suffix.lstrip(".") or "png"))
+
+
+# ---------------------------------------------------------------------------- RNG state
+def seed_all(seed: int) -> None:
+    torch.manual_seed(seed)
+    np.random.seed(seed % 2**32)
+    random.seed(seed)
+
+
+def rng_states(train_rng: np.random.Generator) -> dict:
+    """Every RNG a training iteration draws from, in a form ``torch.load(weights_only=True)`` reads."""
+    np_state = np.random.get_state()
+    py_state = random.getstate()
+    return {"torch": torch.get_rng_state(),
+            "numpy_global": [np_state[0], torch.from_numpy(np_state[1].astype(np.int64)), *np_state[2:]],
+            "python": [py_state[0], list(py_state[1]), py_state[2]],
+            "train_rng": train_rng.bit_generator.state}
+
+
+def set_rng_states(d: dict, train_rng: np.random.Generator) -> None:
+    torch.set_rng_state(d["torch"])
+    g = d["numpy_global"]
+    np.random.set_state((g[0], g[1].numpy().astype(np.uint32), *g[2:]))
+    p = d["python"]
+    random.setstate((p[0], tuple(p[1]), p[2]))
+    train_rng.bit_generator.state = d["train_rng"]
+
+
+# ---------------------------------------------------------------------------- reading and checking
+def load_format(path: str | Path, fmt: str, what: str) -> dict:
+    """The checkpoint dict at ``path`` if its ``format`` is ``fmt``; else InputError.
+
+    ``what`` names the kind of file in the message ("a speaker checkpoint")."""
+    path = Path(path)
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except FileNotFoundError:
+        raise
+    except Exception as e:  # truncated / foreign file
+        raise InputError(path, None, None, f"{what} ({fmt})", f"unreadable: {e}") from e
+    got = ckpt.get("format") if isinstance(ckpt, dict) else type(ckpt).__name__
+    if got != fmt:
+        family = fmt.rsplit("/", 1)[0]
+        if isinstance(got, str) and got.rsplit("/", 1)[0] == family:
+            got = f"{got} (another version of this format: not read; retrain or rerun the stage)"
+        raise InputError(path, None, "format", f"{what} ({fmt})", got)
+    return ckpt
+
+
+def check_checkpoint(ckpt: dict, path, vocab: Vocab | None = None, model_cfg: SpeakerConfig | None = None,
+                     train_cfg: TrainConfig | None = None, n_train: int | None = None) -> None:
+    """Raise InputError when a checkpoint does not belong to this vocabulary / config / data."""
+    if vocab is not None:
+        theirs = Vocab.from_json(ckpt["vocab"])
+        if theirs != vocab:
+            diff = next((i for i, (a, b) in enumerate(zip(theirs.itos, vocab.itos)) if a != b),
+                        min(len(theirs), len(vocab)))
+            raise InputError(path, None, "vocab", f"the vocabulary of this run ({len(vocab)} entries, "
+                             f"fingerprint {vocab.fingerprint()[:8]})",
+                             f"{len(theirs)} entries, fingerprint {theirs.fingerprint()[:8]}, first "
+                             f"difference at id {diff}")
+    if model_cfg is not None:
+        mine, theirs = model_cfg.to_dict(), ckpt["model_config"]
+        for k in sorted(set(mine) | set(theirs)):
+            if mine.get(k) != theirs.get(k):
+                raise InputError(path, None, f"model_config.{k}", repr(mine.get(k)), theirs.get(k))
+    if train_cfg is not None:
+        mine, theirs = train_cfg.to_dict(), ckpt["train_config"]
+        for k in sorted(set(mine) | set(theirs)):
+            if k not in RESUME_SAFE_FIELDS and mine.get(k) != theirs.get(k):
+                raise InputError(path, None, f"train_config.{k}", repr(mine.get(k)), theirs.get(k))
+    if n_train is not None and ckpt["data_order"]["n"] != n_train:
+        raise InputError(path, None, "data_order.n", f"a training set of {n_train} items",
+                         ckpt["data_order"]["n"])
