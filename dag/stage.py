@@ -129,6 +129,7 @@ def code_fingerprint(modules: Iterable[ModuleType]) -> str:
 _FILE_INFO: dict[Path, tuple[ast.Module, str]] = {}
 _DEPS: dict[tuple[str, type | None], tuple[set[str], set[str]]] = {}
 _MODFILE: dict[tuple[Path, str], Path | None] = {}
+_EXTRA_FILES: dict[str, Path] = {}
 _CLOSURE: dict[type, tuple[tuple[str, ...], tuple[str, ...]]] = {}
 _DIST_VERSIONS: dict[str, str | None] = {}
 _PKG_DISTS: dict[str, list[str]] | None = None
@@ -142,9 +143,11 @@ def _parsed(path: Path) -> tuple[ast.Module, str]:
 
 
 def _module_file(name: str) -> Path | None:
-    """File of a project module (``a.b`` -> a/b.py or a/b/__init__.py), None if not one."""
+    """File of a project module (``a.b`` -> a/b.py or a/b/__init__.py), None if not one.
+    Modules outside the project packages count when a stage lives in one or names one in
+    ``code`` (``_EXTRA_FILES``: e.g. a user's own stage module)."""
     if name.split(".")[0] not in PROJECT_PACKAGES:
-        return None
+        return _EXTRA_FILES.get(name)
     key = (REPO_ROOT, name)
     if key not in _MODFILE:
         base = REPO_ROOT.joinpath(*name.split("."))
@@ -235,7 +238,7 @@ def _module_deps_uncached(name: str, keep_task: type | None) -> tuple[set[str], 
     path = _module_file(name)
     tree, _ = _parsed(path)
     is_pkg = path.name == "__init__.py"
-    if name.split(".")[0] != "tasks":
+    if not _defines_tasks(name):
         targets = [t for n in _imports_in(tree.body) for t in _import_targets(n, name, is_pkg).values()]
         return _split_targets(targets)
     mod = sys.modules.get(name)
@@ -267,14 +270,26 @@ def _module_deps_uncached(name: str, keep_task: type | None) -> tuple[set[str], 
 
 def _names_task_class(target: str) -> bool:
     mod, _, attr = target.rpartition(".")
-    return bool(mod) and mod.split(".")[0] == "tasks" and _is_task_class(sys.modules.get(mod), attr)
+    return bool(mod) and _defines_tasks(mod) and _is_task_class(sys.modules.get(mod), attr)
+
+
+def _defines_tasks(name: str) -> bool:
+    """A module that defines stages (``tasks.*``, a user's stage module): counted in part."""
+    mod = sys.modules.get(name)
+    return name.split(".")[0] == "tasks" or (mod is not None and any(
+        isinstance(o, type) and issubclass(o, luigi.Task) and o.__module__ == name for o in vars(mod).values()))
+
+
+def _register_file(mod: ModuleType) -> None:
+    if mod.__name__.split(".")[0] not in PROJECT_PACKAGES and getattr(mod, "__file__", None):
+        _EXTRA_FILES[mod.__name__] = Path(mod.__file__).resolve()
 
 
 def _split_targets(targets: Iterable[str]) -> tuple[set[str], set[str]]:
     proj, third = set(), set()
     for t in targets:
         top = t.split(".")[0]
-        if top in PROJECT_PACKAGES:
+        if top in PROJECT_PACKAGES or top in _EXTRA_FILES:
             proj.update(_as_modules(t))
         elif top and top != "dag" and top not in sys.stdlib_module_names and top != "__future__":
             third.add(top)
@@ -289,9 +304,13 @@ def code_closure(cls: type) -> tuple[tuple[str, ...], tuple[str, ...]]:
     if cls in _CLOSURE:
         return _CLOSURE[cls]
     own = cls.__module__
-    proj, third = _module_deps(own, keep_task=cls)
+    _register_file(sys.modules[own])
     declared = cls.__dict__.get("code", ())
-    for m in declared if isinstance(declared, (tuple, list)) else ():
+    declared = list(declared) if isinstance(declared, (tuple, list)) else []
+    for m in declared:
+        _register_file(m)
+    proj, third = _module_deps(own, keep_task=cls)
+    for m in declared:
         proj.update(_as_modules(m.__name__))
     seen: set[str] = set()
     todo = sorted(proj - {own})
@@ -358,7 +377,7 @@ def module_file_hash(name: str) -> str:
     module-level code without its stage classes (those are stages of their own)."""
     if name not in _FILE_HASH:
         path = _module_file(name)
-        if name.split(".")[0] == "tasks":
+        if _defines_tasks(name):
             tree, src = _parsed(path)
             mod = sys.modules.get(name)
             lines = src.splitlines()

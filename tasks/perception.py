@@ -180,11 +180,10 @@ class TrainDetector(Stage):
                                  default="fasterrcnn_tiny",
                                  description="fasterrcnn_tiny (default) is a small backbone for the 160x120 "
                                              "renders; the torchvision FPN archs are for real images.")
-    iterations = luigi.IntParameter(default=2000, description="training iterations (the run is deterministic when "
-                                                             "it stops here, before time_budget_s)")
-    time_budget_s = luigi.FloatParameter(default=240.0, description="stop training after this many seconds (a "
-                                                                    "cap for slow or shared CPUs; 0 = no cap, "
-                                                                    "deterministic)")
+    iterations = luigi.IntParameter(default=2000, description="training iterations, always all of them (the "
+                                                             "boxes never depend on machine speed)")
+    time_budget_s = luigi.FloatParameter(default=0.0, description="warn when training takes longer than this many "
+                                                                  "seconds (0 = no warning); never stops it")
     batch_size = luigi.IntParameter(default=4)
     optimizer = luigi.ChoiceParameter(choices=["adamw", "sgd"], default="adamw")
     lr = luigi.FloatParameter(default=1e-3)

@@ -38,29 +38,34 @@ from model import instruction_vocab as model_vocab
 from dag.stage import Stage, dataset
 
 # variant -> overrides of TrainConfig / SpeakerConfig fields, plus "use_pm" (train on path-mixing pairs)
+def _sas(**kw) -> dict:
+    """A SAS-architecture variant: the paper's decoder unless it says otherwise."""
+    return {"arch": "sas", "decoder_objects": False, **kw}
+
+
 VARIANTS: dict[str, dict] = {
-    # SAS_TF: teacher forcing, LM + ULS + TAL, path-mixing data (ablation #5)
-    "sas": {"arch": "sas", "use_pm": True, "use_tal": True, "use_uls": True},
+    # SAS_TF, the paper's model: teacher forcing, LM + ULS + TAL, path-mixing data (ablation #5)
+    "sas": _sas(use_pm=True, use_tal=True, use_uls=True),
+    # our extension: the decoder also attends over the path's single objects (docs/DECISIONS.md)
+    "sas_objattn": _sas(use_pm=True, use_tal=True, use_uls=True, decoder_objects=True),
     # baselines (views + actions only), trained with the LM loss on R2R-style data
     "speaker_follower": {"arch": "speaker_follower", "use_pm": False, "use_tal": False, "use_uls": False},
     "envdrop": {"arch": "envdrop", "use_pm": False, "use_tal": False, "use_uls": False},
     # the paper's ablation table (#6/#7 are ARL fine-tunes of #5 = "sas")
-    "abl1_sf": {"arch": "sas", "forcing": "student", "use_pm": False, "use_tal": False},
-    "abl2_tf": {"arch": "sas", "use_pm": False, "use_tal": False},
-    "abl3_pm": {"arch": "sas", "use_pm": True, "use_tal": False},
-    "abl4_tal": {"arch": "sas", "use_pm": False, "use_tal": True},
+    "abl1_sf": _sas(forcing="student", use_pm=False, use_tal=False),
+    "abl2_tf": _sas(use_pm=False, use_tal=False),
+    "abl3_pm": _sas(use_pm=True, use_tal=False),
+    "abl4_tal": _sas(use_pm=False, use_tal=True),
     # input ablations of SAS
-    "sas_no_structural": {"arch": "sas", "use_pm": True, "use_structural": False},
-    "sas_no_semantic": {"arch": "sas", "use_pm": True, "use_semantic": False},
-    "sas_no_room": {"arch": "sas", "use_pm": True, "use_room": False},
+    "sas_no_structural": _sas(use_pm=True, use_structural=False),
+    "sas_no_semantic": _sas(use_pm=True, use_semantic=False),
+    "sas_no_room": _sas(use_pm=True, use_room=False),
     # rooms dropped for half of the training items: for data whose test houses have no room labels
-    "sas_room_drop": {"arch": "sas", "use_pm": True, "room_dropout": 0.5},
-    # the paper's decoder: attention over the trajectory steps only (no object-level attention)
-    "sas_paper_decoder": {"arch": "sas", "use_pm": True, "decoder_objects": False},
+    "sas_room_drop": _sas(use_pm=True, room_dropout=0.5),
     # objective ablations of SAS (the paper's table has no row without ULS)
-    "sas_no_uls": {"arch": "sas", "use_pm": True, "use_tal": True, "use_uls": False},
+    "sas_no_uls": _sas(use_pm=True, use_tal=True, use_uls=False),
     # the SAS encoder with the baselines' objective and data: isolates the architecture
-    "sas_lm_only": {"arch": "sas", "use_pm": False, "use_tal": False, "use_uls": False},
+    "sas_lm_only": _sas(use_pm=False, use_tal=False, use_uls=False),
 }
 ABLATION = {"#1": "abl1_sf", "#2": "abl2_tf", "#3": "abl3_pm", "#4": "abl4_tal", "#5": "sas"}
 
@@ -94,7 +99,8 @@ def _config_params() -> dict:
     params = {}
     for cls in (model_config.TrainConfig, model_config.SpeakerConfig):
         for f in dataclasses.fields(cls):
-            if f.name in _DIM_FIELDS or f.name in params or f.name == "betas":
+            # seed is a stage parameter of its own (a DAG dimension: one stage per seed)
+            if f.name in _DIM_FIELDS or f.name in params or f.name in ("betas", "seed"):
                 continue
             typ = type(f.default) if f.default is not None else int
             params[f.name] = _OPTIONAL.get(typ, luigi.OptionalParameter)(default=None)
@@ -192,11 +198,13 @@ class TrainSpeaker(Stage):
     variant = luigi.ChoiceParameter(choices=list(VARIANTS), default="sas")
     profile = luigi.ChoiceParameter(choices=["cpu", "paper"], default="cpu")
     min_word_count = luigi.IntParameter(default=5, description="R2R vocabulary: words seen >= 5 times in train")
+    seed = luigi.IntParameter(default=0, description="training seed (initial weights, batch order, dropout); "
+                                                     "Score trains one speaker per seed of its `seeds`")
     threads = torch_threads_param()
     locals().update(_config_params())
 
     def stage_dir(self):
-        return dataset().dataset_dir() / f"train_{self.variant}"
+        return dataset().dataset_dir() / f"train_{self.variant}_seed{self.seed}"
 
     def overrides(self) -> dict:
         return VARIANTS[self.variant]
@@ -221,12 +229,13 @@ class TrainSpeaker(Stage):
                  if hasattr(self, f.name) and getattr(self, f.name) is not None}
         # the variant's own entry wins over a [TrainSpeaker] setting of the same field: it is
         # what the variant is (sas_no_room has no rooms whatever the profile says)
-        tc = tc.replace(**{**set_t, **{k: v for k, v in ov.items() if k in {f.name for f in dataclasses.fields(tc)}}})
+        tc = tc.replace(**{**set_t, **{k: v for k, v in ov.items() if k in {f.name for f in dataclasses.fields(tc)}},
+                           "seed": self.seed})
         mc = mc.replace(**{**set_m, **{k: v for k, v in ov.items() if k in {f.name for f in dataclasses.fields(mc)}}})
         return tc, mc
 
     def work_dir(self):
-        return dataset().dataset_dir() / ".work" / f"train_{self.variant}-{self.fingerprint()[:16]}"
+        return dataset().dataset_dir() / ".work" / f"train_{self.variant}_seed{self.seed}-{self.fingerprint()[:16]}"
 
     def build(self, out):
         set_torch_threads(self.threads)
@@ -264,6 +273,8 @@ class Generate(Stage):
     source_exclude = ("VARIANTS", "ABLATION")  # the variant's overrides reach it via TrainSpeaker's fingerprint
     code = (model_decode, model_data, model_artifacts, model_speaker)
     variant = luigi.Parameter(default="sas", description="a TrainSpeaker variant, or 'arl_cnn' / 'arl_gru'")
+    seed = luigi.IntParameter(default=0, description="the TrainSpeaker seed to decode with (ARL variants: 0 only, "
+                                                     "the fine-tune of the seed-0 speaker)")
     decoding = luigi.ChoiceParameter(choices=["greedy", "beam"], default="greedy")
     beam_width = luigi.IntParameter(default=5)
     length_penalty = luigi.FloatParameter(default=1.0, description="beam score = logp / length^penalty")
@@ -272,14 +283,17 @@ class Generate(Stage):
     threads = torch_threads_param()
 
     def stage_dir(self):
-        return dataset().dataset_dir() / f"generate_{self.variant}"
+        return dataset().dataset_dir() / f"generate_{self.variant}_seed{self.seed}"
 
     def model_task(self):
         if self.variant.startswith("arl_"):
             from tasks.arl import TrainARL
 
+            if self.seed != 0:
+                raise ValueError(f"[Generate] variant {self.variant!r} with seed {self.seed}: ARL fine-tunes the "
+                                 f"seed-0 speaker only (docs/DECISIONS.md, seeds)")
             return TrainARL(reward=self.variant[4:])
-        return TrainSpeaker(variant=self.variant)
+        return TrainSpeaker(variant=self.variant, seed=self.seed)
 
     def requires(self):
         return {**speaker_requires(with_pm=False), "model": self.model_task()}
@@ -296,9 +310,9 @@ class Generate(Stage):
             ds = data.dataset([split], vocab, split)
             g = model_decode.generate(model, ds, vocab, self.decoding, self.batch_size, self.max_len,
                                       self.beam_width, self.length_penalty)
-            frames.append(g.assign(model=self.variant, split=split))
+            frames.append(g.assign(model=self.variant, seed=self.seed, split=split))
             self.progress(n + 1, len(splits), f"decoded {split}")
-        gen = pd.concat(frames, ignore_index=True)[["model", "split", "path_id", "instr_id", "decoding", "text"]]
+        gen = pd.concat(frames, ignore_index=True)[["model", "seed", "split", "path_id", "instr_id", "decoding", "text"]]
         out.write_parquet("generations.parquet", gen)
         out.write_json("summary.json", {"checkpoint": str(ckpt), "splits": {s: int((gen.split == s).sum()) for s in splits},
                                         "empty": int((gen.text.str.len() == 0).sum())})
