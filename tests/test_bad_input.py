@@ -63,7 +63,42 @@ def room_files() -> dict[str, str]:
             "train_room_pano_label.txt": "6\n6\n8\n12\n"}
 
 
-def write_dataset(root: Path, r2r=None, fgr2r=None, conn=None, rooms=None, scans_txt: str | None = None) -> Path:
+def bbox_objects() -> dict:
+    """REVERIE BBox content of viewpoint vp0: a bed seen in views 0 and 1, a lamp in view 12."""
+    return {"vp0": {"5": {"name": "bed", "visible_pos": [0, 1], "bbox2d": [[100, 200, 120, 80], [0, 210, 60, 70]]},
+                    "7": {"name": "table#lamp", "visible_pos": [12], "bbox2d": [[300, 100, 40, 60]]}}}
+
+
+def objpos() -> dict:
+    return {SCAN: {"5": [0.5, 1.2, 0.6], "7": [-0.4, 1.0, 1.1]}}
+
+
+MAPPING_HEADER = "index\traw_category\tcategory\tcount\tmpcat40index\tmpcat40\n"
+MAPPING_ROWS = ["1\tbed\tbed\t10\t11\tbed", "2\ttable lamp\tlamp\t4\t28\tlighting"]
+
+
+def write_reverie(data: Path, bbox=None, pos=None, mapping=None) -> Path:
+    """REVERIE's layout under a data directory (``REVERIE/BBox``, ``REVERIE/objpos.json``) and
+    Matterport3D's ``matterport/category_mapping.tsv``; each argument mutates one file."""
+    (data / "REVERIE" / "BBox").mkdir(parents=True, exist_ok=True)
+    (data / "matterport").mkdir(exist_ok=True)
+    objs = bbox_objects()
+    text = bbox(objs) if bbox else None
+    name = text[0] if isinstance(text, tuple) else f"{SCAN}_vp0.json"
+    body = text[1] if isinstance(text, tuple) else text if isinstance(text, str) else json.dumps(objs)
+    (data / "REVERIE" / "BBox" / name).write_text(body)
+    obj = objpos()
+    text = pos(obj) if pos else None
+    (data / "REVERIE" / "objpos.json").write_text(text if isinstance(text, str) else json.dumps(obj))
+    rows = list(MAPPING_ROWS)
+    text = mapping(rows) if mapping else None
+    (data / "matterport" / "category_mapping.tsv").write_text(
+        text if isinstance(text, str) else MAPPING_HEADER + "\n".join(rows) + "\n")
+    return data
+
+
+def write_dataset(root: Path, r2r=None, fgr2r=None, conn=None, rooms=None, scans_txt: str | None = None,
+                  reverie: dict | None = None) -> Path:
     """A data directory in the real R2R layout; each argument mutates one file's content
     (a function of the default records / lines) or, for fgr2r and rooms, adds that file."""
     data = root / "data"
@@ -88,6 +123,8 @@ def write_dataset(root: Path, r2r=None, fgr2r=None, conn=None, rooms=None, scans
         rooms(files)
         for name, body in files.items():
             (data / "rooms" / name).write_text(body)
+    if reverie is not None:
+        write_reverie(data, **reverie)
     return data
 
 
@@ -103,8 +140,8 @@ def _set(path: str, value):
         *head, last = path.split(".")
         obj = recs
         for k in head:
-            obj = obj[int(k)] if k.isdigit() else obj[k]
-        obj[int(last) if last.isdigit() else last] = value
+            obj = obj[int(k)] if isinstance(obj, list) else obj[k]
+        obj[int(last) if isinstance(obj, list) else last] = value
     return f
 
 
@@ -191,6 +228,68 @@ def _feats(n=N_VIEWS, d=DIM, nan=False):
     if nan:
         a[3, 7] = np.nan
     return a
+
+
+def reverie_case(part: str, **mut):
+    """Read one scan's REVERIE files the way the reverie backend does."""
+    def run(tmp: Path, ctx):
+        from pipeline.perception import reverie
+
+        data = write_dataset(tmp, reverie=mut)
+        vps = import_tiny(tmp)["viewpoints"]
+        if part == "bbox":
+            reverie.read_scan_boxes(data / "REVERIE" / "BBox", SCAN, vps)
+        elif part == "objpos":
+            reverie.read_objpos(data / "REVERIE" / "objpos.json", [SCAN])
+        else:
+            reverie.read_category_mapping(data / "matterport" / "category_mapping.tsv")
+    return run
+
+
+SKY_FACE = 8
+
+
+def write_skyboxes(sky: Path, faces=6, face_size=None, face_mode="RGB", depth_mode="I;16", depth_width=None,
+                   small_only=False, small_width=None, broken_face: int | None = None) -> Path:
+    """Matterport3D skybox files of every tiny-dataset viewpoint under ``sky/<scan>/...``,
+    with one property changed for vp0."""
+    from PIL import Image
+
+    from pipeline.perception import skybox as sb
+
+    for vp in VPS:
+        first = vp == "vp0"
+        p = sb.skybox_paths(sky, SCAN, vp)
+        p["depth"].parent.mkdir(parents=True, exist_ok=True)
+        if small_only:
+            w = small_width if (first and small_width) else 6 * SKY_FACE
+            Image.new("RGB", (w, SKY_FACE), (90, 120, 150)).save(p["small"])
+        else:
+            for k, f in enumerate(p["faces"][: faces if first else 6]):
+                n = face_size if (first and face_size and k == 3) else SKY_FACE
+                Image.new(face_mode if first and k == 3 else "RGB", (n, n), 128).save(f, "JPEG")
+                if first and broken_face == k:
+                    f.write_bytes(f.read_bytes()[:40])
+        depth = np.full((SKY_FACE, (depth_width if first and depth_width else 6 * SKY_FACE)), 8000, np.uint16)
+        im = Image.fromarray(depth) if not (first and depth_mode == "L") else Image.fromarray((depth // 64).astype(np.uint8))
+        im.save(p["depth"])
+    return sky
+
+
+def skybox_case(**kw):
+    def run(tmp: Path, ctx):
+        from pipeline.perception import skybox as sb
+
+        sky = write_skyboxes(tmp / "scans", **kw)
+        sb.read_skybox(sky, SCAN, "vp0", rgb="small" if kw.get("small_only") else "auto")
+    return run
+
+
+def skybox_poses_case(tmp: Path, ctx):
+    from pipeline.perception import skybox as sb
+
+    data = write_dataset(tmp, conn=_scale_pose(2, [1.0, 1.0, -1.0]))
+    sb.load_poses(data / "connectivity" / f"{SCAN}_connectivity.json")
 
 
 # ----------------------------------------------------------------------------- checkpoints
@@ -496,6 +595,52 @@ CASES = [
          "features.h5", f"{SCAN}_vp1", "shape", "(36, 8) like the first dataset"),
     Case("h5-not-hdf5", lambda tmp, ctx: read_h5_rows(tmp, raw=b"\x89HDF\r\n\x1a\n" + b"\0" * 40), "features.h5",
          None, None, "an HDF5 file"),
+    # --- REVERIE boxes and centres, Matterport3D category mapping
+    Case("reverie-file-of-unknown-viewpoint", reverie_case("bbox", bbox=lambda o: (f"{SCAN}_vpX.json", json.dumps(
+        {"vpX": o["vp0"]}))), f"REVERIE/BBox/{SCAN}_vpX.json", "vpX", "file name", "<viewpoint of the scanA"),
+    Case("reverie-top-level-key", reverie_case("bbox", bbox=lambda o: json.dumps({"vp1": o["vp0"]})),
+         f"REVERIE/BBox/{SCAN}_vp0.json", "top level", None, "one key, the file's viewpoint vp0"),
+    Case("reverie-boxes-per-view", reverie_case("bbox", bbox=_set("vp0.5.bbox2d", [[100, 200, 120, 80]])),
+         f"REVERIE/BBox/{SCAN}_vp0.json", "vp0/5", "bbox2d", "2 boxes, one per visible_pos entry"),
+    Case("reverie-view-out-of-range", reverie_case("bbox", bbox=_set("vp0.7.visible_pos", [36])),
+         f"REVERIE/BBox/{SCAN}_vp0.json", "vp0/7", "visible_pos", "view indices 0..35"),
+    Case("reverie-view-repeated", reverie_case("bbox", bbox=_set("vp0.5.visible_pos", [1, 1])),
+         f"REVERIE/BBox/{SCAN}_vp0.json", "vp0/5", "visible_pos", "each view once per object"),
+    Case("reverie-box-three-numbers", reverie_case("bbox", bbox=_set("vp0.7.bbox2d", [[300, 100, 40]])),
+         f"REVERIE/BBox/{SCAN}_vp0.json", "vp0/7", "bbox2d", "[x, y, w, h]: four numbers"),
+    Case("reverie-box-nan", reverie_case("bbox", bbox=_set("vp0.5.bbox2d.1.2", nan)),
+         f"REVERIE/BBox/{SCAN}_vp0.json", "vp0/5", "bbox2d", "finite numbers"),
+    Case("reverie-object-id-word", reverie_case("bbox", bbox=lambda o: o["vp0"].update({"lamp": o["vp0"].pop("7")})),
+         f"REVERIE/BBox/{SCAN}_vp0.json", "vp0/lamp", "object id", "a non-negative integer id"),
+    Case("reverie-centre-two-numbers", reverie_case("objpos", pos=_set(f"{SCAN}.7", [0.1, 0.2])),
+         "REVERIE/objpos.json", f"{SCAN}/7", None, "[x, y, z]: three numbers"),
+    Case("reverie-centre-nan", reverie_case("objpos", pos=_set(f"{SCAN}.5.2", nan)), "REVERIE/objpos.json",
+         f"{SCAN}/5", None, "finite coordinates"),
+    Case("mapping-missing-column", reverie_case("mapping", mapping=lambda rows: "index\traw_category\tcategory\n"),
+         "matterport/category_mapping.tsv", "header", "mpcat40index", "tab-separated columns including"),
+    Case("mapping-duplicate-label", reverie_case("mapping", mapping=lambda rows: rows.append(
+        "3\tbed\tbed\t2\t11\tbed")), "matterport/category_mapping.tsv", "line 4", "raw_category", "each raw label once"),
+    Case("mapping-mpcat40-out-of-range", reverie_case("mapping", mapping=_set("1", "2\ttable lamp\tlamp\t4\t42\tx")),
+         "matterport/category_mapping.tsv", "line 3 (table lamp)", "mpcat40index", "an integer 0..41"),
+    # --- Matterport3D skyboxes
+    Case("skybox-face-missing", skybox_case(faces=5), f"{SCAN}/matterport_skybox_images/vp0_skybox5_sami.jpg",
+         f"{SCAN}/vp0", None, "skybox face 5 of 6"),
+    Case("skybox-face-size", skybox_case(face_size=6), f"{SCAN}/matterport_skybox_images/vp0_skybox3_sami.jpg",
+         f"{SCAN}/vp0", "size", "a square face of 8 x 8"),
+    Case("skybox-face-grey", skybox_case(face_mode="L"), f"{SCAN}/matterport_skybox_images/vp0_skybox3_sami.jpg",
+         f"{SCAN}/vp0", "mode", "a 3-channel RGB JPEG"),
+    Case("skybox-face-truncated", skybox_case(broken_face=2),
+         f"{SCAN}/matterport_skybox_images/vp0_skybox2_sami.jpg", f"{SCAN}/vp0", None, "a readable image"),
+    Case("skybox-strip-width", skybox_case(small_only=True, small_width=5 * SKY_FACE),
+         f"{SCAN}/matterport_skybox_images/vp0_skybox_small.jpg", f"{SCAN}/vp0", "size",
+         "six square faces side by side"),
+    Case("skybox-depth-8-bit", skybox_case(depth_mode="L"),
+         f"{SCAN}/matterport_skybox_images/vp0_skybox_depth_small.png", f"{SCAN}/vp0", "mode",
+         "a single-channel 16-bit PNG"),
+    Case("skybox-depth-width", skybox_case(depth_width=5 * SKY_FACE),
+         f"{SCAN}/matterport_skybox_images/vp0_skybox_depth_small.png", f"{SCAN}/vp0", "size",
+         "six square faces side by side"),
+    Case("skybox-pose-reflection", skybox_poses_case, CONN_FILE, "vp2", "pose", "a rigid transform"),
     # --- speaker checkpoints
     Case("speaker-truncated", speaker_case("truncated"), "last.pt", None, None, "a speaker checkpoint"),
     Case("speaker-foreign-file", speaker_case("foreign"), "last.pt", None, "format", "sas-speaker-checkpoint/1"),
@@ -583,6 +728,18 @@ def test_the_valid_tiny_inputs_are_accepted(tmp_path):
     assert len(read_tsv_rows(tmp_path, [_tsv_line(SCAN, "vp0", _feats())])) == 1
     assert len(read_h5_rows(tmp_path, {f"{SCAN}_vp0": _feats(d=8), f"{SCAN}_vp1": _feats(d=8)})) == 2
     assert len(load_knowledge(["shipped"])) > 0
+    from pipeline.perception import reverie
+    from pipeline.perception import skybox as sb
+
+    data = write_dataset(tmp_path / "rev", reverie={})
+    boxes, counts = reverie.read_scan_boxes(data / "REVERIE" / "BBox", SCAN, t["viewpoints"])
+    assert len(boxes) == 3 and counts["files"] == 1
+    assert len(reverie.read_objpos(data / "REVERIE" / "objpos.json", [SCAN])[SCAN][0]) == 2
+    assert len(reverie.read_category_mapping(data / "matterport" / "category_mapping.tsv")) == 2
+    sky = write_skyboxes(tmp_path / "scans")
+    assert sb.read_skybox(sky, SCAN, "vp0").rgb.shape == (SKY_FACE, 6 * SKY_FACE, 3)
+    assert sb.read_skybox(write_skyboxes(tmp_path / "small", small_only=True), SCAN, "vp0", rgb="small").depth.dtype \
+        == np.uint16
 
 
 @pytest.mark.parametrize("profile", [None, "configs/paper.cfg", "configs/r2r.cfg"])
@@ -594,3 +751,138 @@ def test_the_shipped_configurations_are_in_range(profile):
     repo = Path(__file__).resolve().parents[1]
     with luigi_config(repo / "luigi.cfg"), luigi_config(repo / profile if profile else None):
         assert check_config() > 50
+
+
+# ----------------------------------------------------------------------------- through luigi.build
+@contextlib.contextmanager
+def stage_root(tmp: Path, cfg: str):
+    """A temporary artifact root and configuration for in-process ``luigi.build`` runs."""
+    from luigi.task_register import Register
+
+    import dag.stage
+
+    p = tmp / "test.cfg"
+    p.write_text(f"[dataset]\nroot = {tmp / 'artifacts'}\n" + cfg)
+    Register.clear_instance_cache()  # task instances cache their fingerprints
+    dag.stage._COMPLETE.clear()
+    with luigi_config(p):
+        try:
+            yield tmp / "artifacts"
+        finally:
+            Register.clear_instance_cache()
+            dag.stage._COMPLETE.clear()
+
+
+def build_fails(task) -> list[BaseException]:
+    """Run ``task`` with luigi.build; assert the run failed; return the exceptions raised."""
+    import luigi
+    from luigi.execution_summary import LuigiStatusCode
+
+    errors: list[BaseException] = []
+
+    def record(t, exc):
+        errors.append(exc)
+
+    events = (luigi.Event.FAILURE, luigi.Event.BROKEN_TASK)
+    for ev in events:
+        luigi.Task.event_handler(ev)(record)
+    try:
+        res = luigi.build([task], local_scheduler=True, detailed_summary=True, log_level="CRITICAL")
+    finally:
+        for ev in events:
+            luigi.Task._event_callbacks[luigi.Task][ev].discard(record)
+    # FAILED is what [retcode] task_failed (30 in luigi.cfg) reports; SCHEDULING_FAILED is scheduling_error
+    assert not res.scheduling_succeeded and res.status in (LuigiStatusCode.FAILED,
+                                                          LuigiStatusCode.SCHEDULING_FAILED), res.summary_text
+    return errors
+
+
+def r2r_cfg(data: Path, extra: str = "") -> str:
+    return f"name = r2r\ndata_dir = {data}\n[ImportDataset]\nsplits = [\"train\"]\n{extra}"
+
+
+def _nan_glove(tmp):
+    # vp0 is in the living room (label 6): its obj-in-room triple reads this (broken) vector
+    return glove_file(tmp, ["in 0.1 0.2 0.3", "living 0.2 nan 0.0", "room 0.3 0.3 0.3", "bed 0.1 0.1 0.2"])
+
+
+def _bad_edges(tmp):
+    p = tmp / "edges.json"
+    p.write_text(json.dumps({"bed": [_edge(weight=nan)]}))
+    return p
+
+
+def _tsv_35_views(tmp):
+    p = tmp / "ResNet-152-imagenet.tsv"
+    p.write_text(_tsv_line(SCAN, "vp0", _feats(n=35)) + "\n")
+    return p
+
+
+def _h5_nan(tmp):
+    p = tmp / "features.h5"
+    with h5py.File(p, "w") as f:
+        f.create_dataset(f"{SCAN}_vp0", data=_feats(d=8, nan=True))
+    return p
+
+
+REVERIE_CFG = "[PrecomputeBoxes]\nbackend = reverie\n"
+# KnowledgeTriples on real R2R reads REVERIE's objects (PrecomputeBoxes / LiftBoxes backend reverie)
+KNOWLEDGE_OK = {"rooms": lambda files: None, "reverie": {}}
+
+# (id, data-dir mutations, extra config (a function of tmp), the stage to build (a function of
+#  the tasks module), the stage directory that must not exist, the stages that must exist, the
+#  error's file and field)
+STAGE_CASES = [
+    ("import-r2r-missing-key", {"r2r": _del(0, "instructions")}, lambda tmp: "", lambda t: t.ImportDataset(),
+     "import", [], "R2R_train.json", "instructions"),
+    ("import-connectivity-pose", {"conn": _scale_pose(1, [2.0, 2.0, 2.0])}, lambda tmp: "",
+     lambda t: t.ImportDataset(), "import", [], f"{SCAN}_connectivity.json", "pose"),
+    ("import-room-label", {"rooms": lambda f: f.update({"train_room_pano_label.txt": "6\n6\n13\n12\n"})},
+     lambda tmp: "", lambda t: t.ImportDataset(), "import", [], "train_room_pano_label.txt", "label"),
+    ("triples-glove-nan", KNOWLEDGE_OK,
+     lambda tmp: REVERIE_CFG + f"[KnowledgeTriples]\nglove_source = {_nan_glove(tmp)}\n",
+     lambda t: t.KnowledgeTriples(), "triples", ["import", "lift"], "glove.test.txt", "vector"),
+    ("triples-conceptnet-weight", KNOWLEDGE_OK,
+     lambda tmp: REVERIE_CFG + f"[KnowledgeTriples]\nknowledge = [\"shipped\", \"{_bad_edges(tmp)}\"]\n",
+     lambda t: t.KnowledgeTriples(), "triples", ["import", "lift"], "edges.json", "weight"),
+    ("boxes-reverie-view", {"reverie": {"bbox": _set("vp0.7.visible_pos", [40])}}, lambda tmp: REVERIE_CFG,
+     lambda t: t.PrecomputeBoxes(), "boxes", ["import"], f"{SCAN}_vp0.json", "visible_pos"),
+    ("render-skybox-face", {}, lambda tmp: "[RenderViews]\nsource = skybox\nwidth = 32\nheight = 24\n"
+     f"skybox_dir = {write_skyboxes(tmp / 'scans', faces=4)}\n", lambda t: t.RenderViews(), "render", [],
+     "vp0_skybox4_sami.jpg", None),
+    ("features-tsv-shape", {}, lambda tmp: f"[ViewFeatures]\nbackend = tsv\nfeatures_file = {_tsv_35_views(tmp)}\n",
+     lambda t: t.ViewFeatures(), "view_features", ["import"], "ResNet-152-imagenet.tsv", "features"),
+    ("features-h5-nan", {}, lambda tmp: f"[ViewFeatures]\nbackend = h5\nfeatures_file = {_h5_nan(tmp)}\n",
+     lambda t: t.ViewFeatures(), "view_features", ["import"], "features.h5", "features"),
+]
+
+
+@pytest.mark.parametrize("case", STAGE_CASES, ids=[c[0] for c in STAGE_CASES])
+def test_bad_input_fails_the_stage_and_leaves_no_artifact(case, tmp_path):
+    import tasks
+
+    _, mutations, extra, make, stage, upstream, file, field = case
+    data = write_dataset(tmp_path, **mutations)
+    with stage_root(tmp_path, r2r_cfg(data, extra(tmp_path))) as root:
+        errors = build_fails(make(tasks))
+    ds = root / "r2r"
+    assert [type(e) for e in errors if isinstance(e, InputError)], errors
+    e = next(e for e in errors if isinstance(e, InputError))
+    assert e.file.endswith(file) and e.field == field, str(e)
+    assert not (ds / stage).exists()
+    assert not list(ds.glob(f"{stage}_shards/*/_stage.json"))
+    assert all((ds / u / "_stage.json").is_file() for u in upstream)
+    assert not list(ds.glob(".tmp-*"))
+
+
+@pytest.mark.xfail(strict=True, reason="needs the one-line hook in dag/stage.py Stage.run: "
+                                       "dag.config_check.check_task(self) before the transaction")
+def test_an_out_of_range_value_fails_its_stage_and_leaves_no_artifact(tmp_path):
+    import tasks
+
+    data = write_dataset(tmp_path)
+    with stage_root(tmp_path, r2r_cfg(data, "[DeriveR4R]\nsplits = [\"train\"]\ndistance_threshold = -3\n")) as root:
+        errors = build_fails(tasks.DeriveR4R())
+    e = next(e for e in errors if isinstance(e, InputError))
+    assert e.file.endswith("test.cfg") and e.record == "[DeriveR4R]" and e.field == "distance_threshold"
+    assert (root / "r2r" / "import" / "_stage.json").is_file() and not (root / "r2r" / "r4r").exists()
