@@ -525,17 +525,17 @@ def view_descriptors(det: pd.DataFrame, glove, keys: list[str]) -> dict[str, np.
     sel = dk.notna().to_numpy()
     dd = det[sel]
     row = dk[sel].to_numpy(np.int64) * camera.N_VIEWS + dd["view"].to_numpy(np.int64)
-    a = dd["area"].to_numpy(float) / (VIEW_W * VIEW_H)
+    a = dd["area"].to_numpy(np.float64) / (VIEW_W * VIEW_H)
     V = len(keys) * camera.N_VIEWS
-    bag = np.zeros((V, N_MPCAT40))
-    np.add.at(bag, (row, dd["mpcat40_index"].to_numpy(np.int64)), a)
-    emb = encode_classes(dd["class_name"].to_numpy(), glove).astype(np.float64)
-    g = np.zeros((V, glove.dim))
-    np.add.at(g, row, emb * a[:, None])
+    # one (V, C + D) float32 block (all 10,800 R2R viewpoints: ~140 MB), filled in place
+    x = np.zeros((V, N_MPCAT40 + glove.dim), np.float32)
+    np.add.at(x, (row, dd["mpcat40_index"].to_numpy(np.int64)), a.astype(np.float32))
+    np.minimum(x[:, :N_MPCAT40], 1.0, out=x[:, :N_MPCAT40])
     wsum = np.zeros(V)
     np.add.at(wsum, row, a)
-    g /= np.maximum(wsum, 1e-12)[:, None]
-    x = np.concatenate([np.minimum(bag, 1.0), g], 1).astype(np.float32).reshape(len(keys), camera.N_VIEWS, -1)
+    emb = encode_classes(dd["class_name"].to_numpy(), glove)
+    np.add.at(x[:, N_MPCAT40:], row, (emb * (a / np.maximum(wsum[row], 1e-12))[:, None]).astype(np.float32))
+    x = x.reshape(len(keys), camera.N_VIEWS, -1)
     return {k: x[i] for i, k in enumerate(keys)}
 
 
