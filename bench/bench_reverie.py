@@ -96,7 +96,10 @@ def main():
               f"{c['classes']:7d}   {'':10s}{op.get('viewpoints', 0):10d} {op.get('boxes', 0):7d} "
               f"{op.get('objects', 0):7d}")
     geo = reverie.geometry_summary(obj)
-    print("  geometry:", json.dumps(geo, default=lambda x: round(float(x), 3)))
+    def rounded(x):
+        return {k: rounded(v) for k, v in x.items()} if isinstance(x, dict) else round(x, 3)
+
+    print("  geometry:", json.dumps(rounded(geo)))
     top = obj.drop_duplicates(["scan", "viewpoint", "object_id"])["class_name"].value_counts().head(15)
     print("  commonest classes (objects per viewpoint):", ", ".join(f"{k} {v}" for k, v in top.items()))
     print(f"  estimated size median {np.median(obj['size']):.3f} m^3, distance median {np.median(obj['distance']):.2f} m")
