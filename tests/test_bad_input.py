@@ -886,3 +886,22 @@ def test_an_out_of_range_value_fails_its_stage_and_leaves_no_artifact(tmp_path):
     e = next(e for e in errors if isinstance(e, InputError))
     assert e.file.endswith("test.cfg") and e.record == "[DeriveR4R]" and e.field == "distance_threshold"
     assert (root / "r2r" / "import" / "_stage.json").is_file() and not (root / "r2r" / "r4r").exists()
+
+
+@pytest.mark.slow  # ~25 s: builds and renders the tiny world first
+def test_a_truncated_detector_checkpoint_fails_its_shard_and_leaves_no_artifact(tmp_path, detector_ckpt):
+    """The checkpoint kind through luigi.build: PrecomputeBoxes on the tiny embedded world with a
+    user checkpoint cut in half (BuildWorld and the scan's render run first and stay)."""
+    import tasks
+    from pipeline_env import TINY_WORLD
+    from tasks.world import world_scans
+
+    bad = _truncated(detector_ckpt["path"], tmp_path / "detector.pt")
+    with stage_root(tmp_path, TINY_WORLD) as root:
+        scan = world_scans()[0]
+        errors = build_fails(tasks.PrecomputeBoxesScan(scan=scan, backend="detector", checkpoint=str(bad)))
+    e = next(e for e in errors if isinstance(e, InputError))
+    assert e.file == str(bad) and "a torch.save'd detector checkpoint" in e.expected
+    ds = root / "synthetic"
+    assert (ds / "world" / "_stage.json").is_file() and (ds / "render_shards" / scan / "_stage.json").is_file()
+    assert not (ds / "boxes_shards" / scan).exists() and not list(ds.rglob(".tmp-*"))
