@@ -457,3 +457,18 @@ def test_train_arl_task_applies_its_parameters_under_either_profile():
         ARLConfig.paper(arch="gru", iterations=7, pg_weight=0.5)
     cpu = TrainARL(reward="cnn", iterations=9).config()
     assert cpu.iterations == 9 and cpu.reward.arch == "cnn" and cpu.reward_pretrain > 0
+
+
+def test_old_checkpoint_formats_are_refused_with_a_clear_error(tmp_path):
+    from model.train import load_checkpoint
+
+    torch.save({"format": "sas-arl-checkpoint/1", "iteration": 3}, tmp_path / "old.pt")
+    with pytest.raises(InputError, match=r"sas-arl-checkpoint/2.*another version of this format") as e:
+        load_arl_checkpoint(tmp_path / "old.pt")
+    assert str(tmp_path / "old.pt") in str(e.value)
+    torch.save({"format": "sas-speaker-checkpoint/0"}, tmp_path / "old_speaker.pt")
+    with pytest.raises(InputError, match="another version"):
+        load_checkpoint(tmp_path / "old_speaker.pt")
+    torch.save([1, 2], tmp_path / "foreign.pt")
+    with pytest.raises(InputError, match="format"):
+        load_arl_checkpoint(tmp_path / "foreign.pt")
