@@ -236,7 +236,12 @@ def _plain(v):
 
 
 if __name__ == "__main__":  # pragma: no cover - a command-line pre-flight
+    import sys
+
     import tasks  # noqa: F401  (registers the stages)
 
-    n = check_config()
+    try:
+        n = check_config()
+    except InputError as e:
+        sys.exit(f"configuration error: {e}")
     print(f"configuration ok: {n} values in range ({', '.join(map(str, config_files())) or 'defaults'})")
