@@ -161,6 +161,21 @@ def _scale_pose(i: int, factors: list[float]):
 
 
 # ----------------------------------------------------------------------------- other readers' files
+def _write(p: Path, text: str) -> Path:
+    p.write_text(text)
+    return p
+
+
+def vocab_case(reader: str, text: str):
+    def run(tmp: Path, ctx):
+        from pipeline.language import referral
+        from pipeline.perception.detection import classes
+
+        path = _write(tmp / "objects_vocab.txt", text)
+        (classes.load_vocab if reader == "detector" else referral.load_vocab)(path)
+    return run
+
+
 def glove_file(tmp: Path, lines: list[str]) -> Path:
     p = tmp / "glove.test.txt"
     p.write_text("\n".join(lines) + "\n")
@@ -641,6 +656,13 @@ CASES = [
          f"{SCAN}/matterport_skybox_images/vp0_skybox_depth_small.png", f"{SCAN}/vp0", "size",
          "six square faces side by side"),
     Case("skybox-pose-reflection", skybox_poses_case, CONN_FILE, "vp2", "pose", "a rigid transform"),
+    # --- class vocabularies (Visual Genome objects_vocab.txt: detector classes, landmark names)
+    Case("detector-vocab-blank-line", vocab_case("detector", "bed,beds\n , \nchair\n"), "objects_vocab.txt",
+         "line 2", None, "at least one class name"),
+    Case("detector-vocab-empty", vocab_case("detector", ""), "objects_vocab.txt", None, None,
+         "at least one class line"),
+    Case("landmark-vocab-only-commas", vocab_case("landmarks", "bed\n,,\n"), "objects_vocab.txt", "line 2", None,
+         "comma-separated names"),
     # --- speaker checkpoints
     Case("speaker-truncated", speaker_case("truncated"), "last.pt", None, None, "a speaker checkpoint"),
     Case("speaker-foreign-file", speaker_case("foreign"), "last.pt", None, "format", "sas-speaker-checkpoint/1"),
