@@ -98,3 +98,70 @@ def test_resnet_backend_runs_a_user_weights_file_on_real_views(tmp_path):
     torch.save(torchvision.models.resnet18(weights=None).state_dict(), bad)
     with pytest.raises(InputError, match="resnet18.pth.*resnet152 state dict"):
         features.ResNetFeatures(bad)
+
+
+# -- writers: the two formats the field uses, read back through the pipeline's importers ----------
+
+def _items(dim, n=3, seed=0):
+    rng = np.random.default_rng(seed)
+    return [("17DRP5sb8fy", f"{i:032x}", rng.standard_normal((36, dim)).astype(np.float32)) for i in range(n)]
+
+
+def test_h5_writer_round_trips_through_read_h5(tmp_path):
+    """HAMT/DUET layout: root datasets {scan}_{viewpoint} -> (36, D) float32 with the scan /
+    viewpoint / camera attributes; read_h5 gives back exactly what was written."""
+    for dim in (2048, 768 + 1000):
+        items = _items(dim, seed=dim)
+        f = tmp_path / f"feats_{dim}.hdf5"
+        assert features.write_h5(f, items) == len(items)
+        got = dict(features.read_h5(f))
+        assert sorted(got) == sorted(features.key(s, v) for s, v, _ in items)
+        for s, v, a in items:
+            np.testing.assert_array_equal(got[features.key(s, v)], a)
+        with h5py.File(f) as h:
+            d = h[features.key(*items[0][:2])]
+            assert d.dtype == np.float32 and d.shape == (36, dim)
+            assert (d.attrs["scanId"], d.attrs["viewpointId"]) == items[0][:2]
+            assert (d.attrs["image_w"], d.attrs["image_h"], d.attrs["vfov"]) == (640, 480, 60)
+
+
+def test_tsv_writer_round_trips_at_any_width(tmp_path):
+    items = _items(768)
+    f = tmp_path / "vit.tsv"
+    features.write_tsv(f, items)
+    got = list(features.read_tsv(f, dim=768))
+    assert [(s, v) for s, v, _ in got] == [(s, v) for s, v, _ in items]
+    for (_, _, a), (_, _, b) in zip(got, items):
+        np.testing.assert_array_equal(a, b)
+
+
+@pytest.mark.parametrize("writer", [features.write_tsv, features.write_h5])
+def test_writers_refuse_bad_rows_and_leave_the_old_file(tmp_path, writer):
+    f = tmp_path / "out.feats"
+    f.write_bytes(b"an older complete file")
+    good = _items(16, n=2)
+    for bad, msg in ((np.zeros((12, 16), np.float32), r"expected \(36, 16\)"),
+                     (np.zeros((36, 8), np.float32), r"expected \(36, 16\)"),
+                     (np.full((36, 16), np.nan, np.float32), "NaN")):
+        with pytest.raises(ValueError, match=msg):
+            writer(f, good + [("17DRP5sb8fy", "f" * 32, bad)])
+        assert f.read_bytes() == b"an older complete file"
+        assert [p.name for p in tmp_path.iterdir()] == ["out.feats"]  # no temporary left behind
+
+
+def test_resnet_weights_come_from_a_path_or_the_torch_cache(tmp_path, monkeypatch):
+    """No path: torchvision's file in $TORCH_HOME/hub/checkpoints; absent, the error names
+    that folder and the file to put there."""
+    pytest.importorskip("torch")
+    monkeypatch.setenv("TORCH_HOME", str(tmp_path / "torch"))
+    cache = tmp_path / "torch" / "hub" / "checkpoints"
+    with pytest.raises(FileNotFoundError, match=rf"{cache}.*resnet152-394f9c45.pth.*never downloads"):
+        features.resnet152_weights(None)
+    with pytest.raises(FileNotFoundError, match=rf"{cache}"):
+        features.ResNetFeatures(None)
+    cache.mkdir(parents=True)
+    (cache / "resnet152-f82ba261.pth").write_bytes(b"")
+    assert features.resnet152_weights("") == cache / "resnet152-f82ba261.pth"
+    own = tmp_path / "my_resnet.pth"
+    own.write_bytes(b"")
+    assert features.resnet152_weights(own) == own  # a path given wins over the cache

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import base64
 import csv
+import os
 import sys
 from pathlib import Path
 from typing import Iterable, Iterator
@@ -62,13 +63,71 @@ def read_tsv(path, n_views: int = 36, dim: int = 2048) -> Iterator[tuple[str, st
             yield row["scanId"], row["viewpointId"], a
 
 
+def _check_views(scan: str, vp: str, feats, dim: int | None) -> np.ndarray:
+    a = np.ascontiguousarray(feats, np.float32)
+    if a.ndim != 2 or a.shape[0] != camera.N_VIEWS or (dim is not None and a.shape[1] != dim):
+        want = f"({camera.N_VIEWS}, {dim if dim is not None else 'D'})"
+        raise ValueError(f"features of {key(scan, vp)}: expected {want} float32, got shape {a.shape}")
+    if not np.isfinite(a).all():
+        raise ValueError(f"features of {key(scan, vp)}: {int((~np.isfinite(a)).sum())} NaN/inf values")
+    return a
+
+
+def _tmp_beside(path: Path) -> Path:
+    """A temporary name beside ``path``; the writers rename it into place once every row is
+    written, so nothing appears at ``path`` (or replaces what is there) on a failure."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return path.with_name(f".{path.name}.tmp-{os.getpid()}")
+
+
 def write_tsv(path, items: Iterable[tuple[str, str, np.ndarray]], image_w=640, image_h=480, vfov=60) -> None:
-    """Write the R2R TSV format (used by tests and to export features)."""
-    with open(path, "w", newline="") as f:
-        w = csv.DictWriter(f, delimiter="\t", fieldnames=TSV_FIELDS)
-        for scan, vp, feats in items:
-            w.writerow({"scanId": scan, "viewpointId": vp, "image_w": image_w, "image_h": image_h, "vfov": vfov,
-                        "features": base64.b64encode(np.ascontiguousarray(feats, np.float32).tobytes()).decode()})
+    """Write the R2R TSV format (no header; scanId, viewpointId, image_w, image_h, vfov, base64
+    float32 (36, D)), which :func:`read_tsv` and the R2R codebases read. Every row must have the
+    same D. Written to a temporary file and renamed: a failure leaves no partial TSV."""
+    path = Path(path)
+    tmp = _tmp_beside(path)
+    dim = None
+    try:
+        with open(tmp, "w", newline="") as f:
+            w = csv.DictWriter(f, delimiter="\t", fieldnames=TSV_FIELDS)
+            for scan, vp, feats in items:
+                a = _check_views(scan, vp, feats, dim)
+                dim = a.shape[1]
+                w.writerow({"scanId": scan, "viewpointId": vp, "image_w": image_w, "image_h": image_h, "vfov": vfov,
+                            "features": base64.b64encode(a.tobytes()).decode()})
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def write_h5(path, items: Iterable[tuple[str, str, np.ndarray]], image_w=640, image_h=480, vfov=60,
+             compression: str | None = "gzip") -> int:
+    """Write the HDF5 layout of HAMT / DUET feature files: one float32 (36, D) dataset per
+    viewpoint at the root, key ``{scan}_{viewpoint}``, attrs scanId, viewpointId, image_w,
+    image_h, vfov; :func:`read_h5` (and ``f[key][...]`` in those codebases) reads it. Every row
+    must have the same D. Atomic like :func:`write_tsv`; returns the number of datasets."""
+    import h5py  # noqa: PLC0415
+
+    path = Path(path)
+    tmp = _tmp_beside(path)
+    dim, n = None, 0
+    try:
+        with h5py.File(tmp, "w") as f:
+            for scan, vp, feats in items:
+                a = _check_views(scan, vp, feats, dim)
+                dim = a.shape[1]
+                k = key(scan, vp)
+                if k in f:
+                    raise ValueError(f"features of {k}: written twice")
+                d = f.create_dataset(k, data=a, compression=compression, track_times=False)
+                d.attrs.update({"scanId": scan, "viewpointId": vp, "image_w": image_w, "image_h": image_h,
+                                "vfov": vfov})
+                n += 1
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return n
 
 
 def read_h5(path) -> Iterator[tuple[str, np.ndarray]]:
@@ -138,19 +197,46 @@ DESCRIPTOR_DIM = GRID * GRID * (12 + 8 + 1)
 
 # ----------------------------------------------------------------------------- ResNet-152
 
-class ResNetFeatures:
-    """torchvision ResNet-152 pooled features from a user-supplied ImageNet checkpoint."""
+# torchvision's ImageNet checkpoints of resnet152 (IMAGENET1K_V1, IMAGENET1K_V2): the names
+# ``torchvision.models.resnet152(weights=...)`` would fetch into the torch hub cache.
+RESNET152_FILES = ("resnet152-394f9c45.pth", "resnet152-f82ba261.pth")
+RESNET152_URL = "https://download.pytorch.org/models/"
 
-    def __init__(self, weights_path, device: str = "cpu", batch_size: int = 36):
+
+def resnet152_weights(path=None) -> Path:
+    """The ResNet-152 ImageNet state dict to load: ``path`` when given, else torchvision's file
+    in the torch hub cache (``$TORCH_HOME/hub/checkpoints``, default ~/.cache/torch/hub).
+    Never downloads: a FileNotFoundError says which file to put where."""
+    import torch  # noqa: PLC0415
+
+    if path:
+        p = Path(path)
+        if not p.is_file():
+            raise FileNotFoundError(
+                f"ViewFeatures backend 'resnet152': ImageNet weights file {str(path)!r} not found. Download "
+                f"{RESNET152_URL}{RESNET152_FILES[0]} on a machine with internet and point [ViewFeatures] "
+                "resnet_weights at it; this pipeline never downloads from a hub.")
+        return p
+    cache = Path(torch.hub.get_dir()) / "checkpoints"
+    for name in RESNET152_FILES:
+        if (cache / name).is_file():
+            return cache / name
+    raise FileNotFoundError(
+        f"ViewFeatures backend 'resnet152' needs torchvision's ImageNet weights and found none in the torch cache "
+        f"{cache}: put {RESNET152_FILES[0]} (IMAGENET1K_V1, {RESNET152_URL}{RESNET152_FILES[0]}) or "
+        f"{RESNET152_FILES[1]} (IMAGENET1K_V2) there, or set [ViewFeatures] resnet_weights = <file>; this pipeline "
+        "never downloads from a hub.")
+
+
+class ResNetFeatures:
+    """torchvision ResNet-152 pooled features from ImageNet weights in a user file or the
+    torch cache (:func:`resnet152_weights`)."""
+
+    def __init__(self, weights_path=None, device: str = "cpu", batch_size: int = 36):
         import torch
         import torchvision
 
-        p = Path(weights_path) if weights_path else None
-        if p is None or not p.exists():
-            raise FileNotFoundError(
-                f"ViewFeatures backend 'resnet152' needs ImageNet weights from a file: {weights_path!r} not found. "
-                "Download torchvision's resnet152 weights (e.g. resnet152-f82ba261.pth) on a machine with "
-                "internet and set [ViewFeatures] resnet_weights; this pipeline never downloads from a hub.")
+        p = resnet152_weights(weights_path)
         net = torchvision.models.resnet152(weights=None)
         state = torch.load(p, map_location="cpu", weights_only=True)
         try:

@@ -266,9 +266,12 @@ def _numba_kernel():
         numba.config.THREADING_LAYER_PRIORITY = ["omp", "workqueue", "tbb"]
 
     def kernel(M, x, y, rgb_strip, dep_strip, zf, rgb_out, depth_out, with_depth):
+        # float32 throughout (mixing in Python ints and floats makes numba promote to float64)
         V, H, W = rgb_out.shape[0], y.shape[0], x.shape[0]
         N = rgb_strip.shape[0]
         Nd = dep_strip.shape[0]
+        fN, fNd, nm1 = np.float32(N), np.float32(Nd), np.float32(N - 1)
+        half, zero, one = np.float32(0.5), np.float32(0.0), np.float32(1.0)
         for vr in numba.prange(V * H):
             v = vr // H
             r = vr - v * H
@@ -276,11 +279,12 @@ def _numba_kernel():
             b0 = yy * M[v, 0, 1] + M[v, 0, 2]
             b1 = yy * M[v, 1, 1] + M[v, 1, 2]
             b2 = yy * M[v, 2, 1] + M[v, 2, 2]
+            m00, m10, m20 = M[v, 0, 0], M[v, 1, 0], M[v, 2, 0]
             for c in range(W):
                 xx = x[c]
-                qx = xx * M[v, 0, 0] + b0
-                qy = xx * M[v, 1, 0] + b1
-                qz = xx * M[v, 2, 0] + b2
+                qx = xx * m00 + b0
+                qy = xx * m10 + b1
+                qz = xx * m20 + b2
                 ax, ay, az = abs(qx), abs(qy), abs(qz)
                 # major axis -> face, (nu, nv) = t * (u, v) with t = |q_major| (FACE_AXES inverted)
                 if ax >= ay and ax >= az:
@@ -304,25 +308,30 @@ def _numba_kernel():
                         face, nu = 3, qx
                     else:
                         face, nu = 1, -qx
-                su = nu * (np.float32(0.5) / t) + np.float32(0.5)  # texture coordinates in [0, 1]
-                sv = nv * (np.float32(0.5) / t) + np.float32(0.5)
-                fu = min(max(su * N - np.float32(0.5), np.float32(0.0)), np.float32(N - 1))
-                fv = min(max(sv * N - np.float32(0.5), np.float32(0.0)), np.float32(N - 1))
-                i0 = int(fu)
-                j0 = int(fv)
+                inv = half / t
+                su = nu * inv + half  # texture coordinates in [0, 1]
+                sv = nv * inv + half
+                fu = min(max(su * fN - half, zero), nm1)  # texel-centre coordinates, clamped to the face
+                fv = min(max(sv * fN - half, zero), nm1)
+                i0 = np.int32(fu)
+                j0 = np.int32(fv)
                 i1 = min(i0 + 1, N - 1)
                 j1 = min(j0 + 1, N - 1)
-                wu = fu - i0
-                wv = fv - j0
+                wu = fu - np.float32(i0)
+                wv = fv - np.float32(j0)
+                w00 = (one - wu) * (one - wv)
+                w01 = wu * (one - wv)
+                w10 = (one - wu) * wv
+                w11 = wu * wv
                 o = face * N
                 for ch in range(3):
-                    top = rgb_strip[j0, o + i0, ch] * (np.float32(1.0) - wu) + rgb_strip[j0, o + i1, ch] * wu
-                    bot = rgb_strip[j1, o + i0, ch] * (np.float32(1.0) - wu) + rgb_strip[j1, o + i1, ch] * wu
-                    rgb_out[v, r, c, ch] = np.uint8(top * (np.float32(1.0) - wv) + bot * wv + np.float32(0.5))
+                    p = (w00 * np.float32(rgb_strip[j0, o + i0, ch]) + w01 * np.float32(rgb_strip[j0, o + i1, ch])
+                         + w10 * np.float32(rgb_strip[j1, o + i0, ch]) + w11 * np.float32(rgb_strip[j1, o + i1, ch]))
+                    rgb_out[v, r, c, ch] = np.uint8(p + half)
                 if with_depth:
-                    di = min(int(su * Nd), Nd - 1)
-                    dj = min(int(sv * Nd), Nd - 1)
-                    depth_out[v, r, c] = dep_strip[dj, face * Nd + di] * zf[r, c]
+                    di = min(np.int32(su * fNd), Nd - 1)
+                    dj = min(np.int32(sv * fNd), Nd - 1)
+                    depth_out[v, r, c] = np.float32(dep_strip[dj, face * Nd + di]) * zf[r, c]
 
     try:
         _KERNEL = numba.njit(parallel=True, cache=True)(kernel)
@@ -374,20 +383,27 @@ class SkyboxRenderer:
         else:
             _numba_kernel()
 
-    def render(self, skybox: Skybox, rotation: np.ndarray) -> dict:
+    def render(self, skybox: Skybox, rotation: np.ndarray, out: dict | None = None) -> dict:
+        """``out``: arrays of an earlier call to write into (numba backend), which saves the
+        page faults of 77 MB of fresh output per 640x480 viewpoint; None = new arrays."""
         rgb_strip = np.asarray(skybox.rgb)
         if rgb_strip.ndim != 3 or rgb_strip.shape[1] != N_FACES * rgb_strip.shape[0] or rgb_strip.shape[2] != 3:
             raise ValueError(f"skybox rgb must be (N, 6N, 3), got {rgb_strip.shape}")
         M = view_pose_matrices(rotation).astype(np.float32)
         if self.backend == "numba":
-            return self._render_numba(rgb_strip, skybox.depth, M)
+            return self._render_numba(rgb_strip, skybox.depth, M, out)
         return self._render_torch(rgb_strip, skybox.depth, M)
 
-    def _render_numba(self, rgb_strip, dep, M) -> dict:
+    def _render_numba(self, rgb_strip, dep, M, out) -> dict:
         V, H, W = camera.N_VIEWS, self.height, self.width
-        rgb = np.empty((V, H, W, 3), np.uint8)
         with_depth = dep is not None
-        depth = np.empty((V, H, W), np.float32) if with_depth else np.zeros((V, H, W), np.float32)
+        if out is not None and out["rgb"].shape == (V, H, W, 3) and out["depth"].shape == (V, H, W):
+            rgb, depth = out["rgb"], out["depth"]
+            if not with_depth:
+                depth[...] = 0
+        else:
+            rgb = np.empty((V, H, W, 3), np.uint8)
+            depth = np.empty((V, H, W), np.float32) if with_depth else np.zeros((V, H, W), np.float32)
         dstrip = np.ascontiguousarray(dep) if with_depth else np.zeros((1, 6), np.uint16)
         if self.threads:
             import numba  # noqa: PLC0415
@@ -521,13 +537,15 @@ def render_scan(skybox_dir, scan: str, poses: dict[str, np.ndarray], h5_path, wi
         file_attrs["instance_ids"] = "no ground truth: -1 everywhere"
     file_attrs.update(attrs or {})
     writer = ViewsWriter(h5_path, scan, width, height, vfov_deg, compression, attrs=file_attrs)
+    buf = None
     with writer:
         for i, pano in enumerate(have):
             want_depth = require_depth or skybox_paths(skybox_dir, scan, pano)["depth"].is_file()
             sky = read_skybox(skybox_dir, scan, pano, rgb=rgb, depth=want_depth)
             no_depth += sky.depth is None
             pose = np.asarray(poses[pano], dtype=np.float64)
-            views = renderer.render(sky, pose[:3, :3])
+            # the writer copies into the file: one set of output arrays serves every viewpoint
+            views = buf = renderer.render(sky, pose[:3, :3], out=buf)
             inst = instance(pano) if instance is not None else np.full(shape, -1, np.int32)
             views["instance"] = np.asarray(inst, dtype=np.int32)
             vattrs = {"x": float(pose[0, 3]), "y": float(pose[1, 3]), "z": float(pose[2, 3]), "room_id": -1,

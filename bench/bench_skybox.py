@@ -1,0 +1,104 @@
+"""Skybox -> 36 R2R views throughput (pipeline/perception/skybox.py): views/s, RGB + depth.
+
+Usage: .venv/bin/python bench/bench_skybox.py [--width 640 --height 480] [--threads 2]
+       [--face 512] [--depth-face 512] [--repeat 5] [--device cpu|cuda] [--backends numba torch]
+
+The panorama is one of the embedded world's viewpoints, ray-cast as a Matterport-sized
+skybox (six ``--face`` RGB faces, MatterSim's ``--depth-face`` depth strip) with a tilted pose,
+written as JPEG/PNG in Matterport's layout. Printed per backend, best of ``--repeat``:
+
+- render: ``SkyboxRenderer.render`` on a decoded skybox (the 36 views, RGB uint8 + z-depth);
+- read + render: decoding the six JPEG faces and the depth PNG too (what RenderViews pays per
+  viewpoint, less the HDF5 write).
+
+``--threads`` sets both numba's and torch's CPU threads (2 = this machine's cores; the stage
+default is 1 per shard with ``--workers 2``). ``--device cuda`` runs the torch backend on the GPU.
+The load average is printed with the figures: on a shared machine they scale with it.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def _best(fn, repeat: int) -> float:
+    fn()  # warm-up: numba compile / CUDA context / allocator
+    times = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return min(times)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--width", type=int, default=640)
+    ap.add_argument("--height", type=int, default=480)
+    ap.add_argument("--face", type=int, default=512, help="RGB face size (MatterSim's strip: 512; Matterport: 1024)")
+    ap.add_argument("--depth-face", type=int, default=512, help="depth face size (MatterSim: 512)")
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--repeat", type=int, default=5)
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--backends", nargs="+", default=None, help="default: numba on cpu, torch on cuda")
+    args = ap.parse_args()
+
+    import numba
+    import torch
+
+    from pipeline.perception import skybox as sb
+    from pipeline.world import write
+    from pipeline.world.generate import WorldConfig, generate_house, house_rng, random_scan_id
+
+    torch.set_num_threads(args.threads)
+    numba.set_num_threads(min(args.threads, numba.config.NUMBA_NUM_THREADS))
+    cfg = WorldConfig(seed=0, n_train_houses=1, n_unseen_houses=0, n_test_houses=0, rooms_per_house=(3, 3),
+                      viewpoints_per_house=(5, 6))
+    rng = house_rng(cfg, "seen", 0, 0)
+    house = generate_house(rng, random_scan_id(rng), cfg)
+    house = dataclasses.replace(house, viewpoints=house.viewpoints[:1], edges=[])
+    recs = write.connectivity_records(house, np.random.default_rng(0))
+    poses = {r["image_id"]: np.asarray(r["pose"]).reshape(4, 4) for r in recs}
+    pano = house.viewpoints[0].viewpoint
+    R = poses[pano][:3, :3]
+    backends = args.backends or (["numba"] if args.device == "cpu" else ["torch"])
+    dev = args.device
+    gpu = torch.cuda.get_device_name(0) if dev.startswith("cuda") else None
+    print(f"skybox -> 36 views at {args.width}x{args.height} (RGB bilinear + depth nearest -> z-depth); "
+          f"faces {args.face}, depth faces {args.depth_face}; device {dev}{f' ({gpu})' if gpu else ''}; "
+          f"threads {args.threads}; best of {args.repeat}; load average {os.getloadavg()[0]:.1f} "
+          f"on {os.cpu_count()} cores")
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        write.write_skyboxes(house, poses, Path(tmp), face_size=args.face, depth_size=args.depth_face)
+        print(f"  (skybox ray-cast and written in {time.perf_counter() - t0:.1f} s)")
+        sky = sb.read_skybox(tmp, house.scan, pano)
+        bufs: dict = {}
+        for be in backends:
+            r = sb.SkyboxRenderer(args.width, args.height, device=dev if be == "torch" else "cpu", backend=be,
+                                  threads=args.threads)
+
+            def render():
+                out = r.render(sky, R, out=bufs.get(be))
+                bufs[be] = out
+                if dev.startswith("cuda"):
+                    torch.cuda.synchronize()
+                return out
+
+            def read_render():
+                return r.render(sb.read_skybox(tmp, house.scan, pano), R, out=bufs.get(be))
+
+            t_r = _best(render, args.repeat)
+            t_rr = _best(read_render, args.repeat)
+            print(f"  {be:6s} render       {t_r * 1e3:8.1f} ms / viewpoint = {36 / t_r:7.1f} views/s")
+            print(f"  {be:6s} read + render{t_rr * 1e3:8.1f} ms / viewpoint = {36 / t_rr:7.1f} views/s")
+
+
+if __name__ == "__main__":
+    main()
