@@ -392,6 +392,26 @@ def module_file_hash(name: str) -> str:
     return _FILE_HASH[name]
 
 
+_COMMIT: list[str] = []
+
+
+def source_commit() -> str:
+    """``git describe``-like id of the source tree: the commit, ``+dirty`` with uncommitted
+    changes to tracked files; "" outside a git checkout. Once per process."""
+    if not _COMMIT:
+        import subprocess
+
+        def git(*args):
+            try:
+                return subprocess.run(["git", "-C", str(Path(__file__).resolve().parents[1]), *args],
+                                      capture_output=True, text=True, timeout=10).stdout.strip()
+            except (OSError, subprocess.SubprocessError):
+                return ""
+        sha = git("rev-parse", "--short=12", "HEAD")
+        _COMMIT.append(sha + ("+dirty" if sha and git("status", "--porcelain", "--untracked-files=no") else ""))
+    return _COMMIT[0]
+
+
 _STAGE_SRC: dict[type, str] = {}
 
 
@@ -640,7 +660,11 @@ class Stage(luigi.Task):
         raise NotImplementedError
 
     def run(self):
+        from dag.config_check import check_task
+
+        check_task(self)  # a parameter out of range fails here, before anything is written
         t0 = time.time()
+        self.__dict__["_build_t0"] = t0  # the marker records the build's wall time (a measurement, not an input)
         with Transaction(self) as tx:
             self.build(tx)
         log.info("%s finished in %.1f s -> %s", self, time.time() - t0, self.stage_dir())
@@ -707,7 +731,12 @@ class Transaction:
         if exc_type is not None:
             shutil.rmtree(self.dir, ignore_errors=True)
             return False
-        self._finalise()
+        try:
+            self._finalise()
+        except BaseException:
+            # a commit that fails (disk full writing the marker, a refused rename) leaves what was there
+            shutil.rmtree(self.dir, ignore_errors=True)
+            raise
         return False
 
     def _finalise(self) -> None:
@@ -728,6 +757,10 @@ class Transaction:
             **json.loads(self.meta),
             "run_id": uuid.uuid4().hex,
             "created": time.time(),
+            "build_seconds": round(time.time() - self.task.__dict__.get("_build_t0", time.time()), 3),
+            # what made it (facts for documents, not inputs: neither is in the fingerprint)
+            "commit": source_commit(),
+            "profile": os.environ.get("LUIGI_CONFIG_PATH") or "luigi.cfg",
             "stage": self.task.stage,
             "task_id": self.task.task_id,
             "input_runs": input_runs,
@@ -739,7 +772,12 @@ class Transaction:
         if self.final.exists():
             trash = self.final.parent / f".tmp-old-{self.final.name}-{uuid.uuid4().hex[:8]}"
             os.rename(self.final, trash)
-        os.rename(self.dir, self.final)
+        try:
+            os.rename(self.dir, self.final)
+        except BaseException:
+            if trash is not None:  # put the previous complete artifact back
+                os.rename(trash, self.final)
+            raise
         if trash is not None:
             shutil.rmtree(trash, ignore_errors=True)
 
@@ -771,8 +809,12 @@ def write_table_with_meta(table: pa.Table, path: Path, meta_json: str) -> None:
     md = dict(table.schema.metadata or {})
     md[b"pipeline"] = meta_json.encode()
     tmp = path.with_name(path.name + ".part")
-    pq.write_table(table.replace_schema_metadata(md), tmp)
-    os.replace(tmp, path)
+    try:
+        pq.write_table(table.replace_schema_metadata(md), tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
 
 
 def stamp_parquet(path: Path, meta_json: str) -> None:
@@ -898,3 +940,17 @@ class ShardedStage(Stage):
 
     def merge(self, out: "Transaction", shards: list[Stage]) -> None:  # pragma: no cover - abstract
         raise NotImplementedError
+
+
+@Stage.event_handler(luigi.Event.DEPENDENCY_PRESENT)
+def _manifest_catch_up(task) -> None:
+    """A complete stage committed after the manifest was last written (its manifest update
+    failed, e.g. on a full disk): rebuild the manifest now, so it never stays stale."""
+    ds = dataset().dataset_dir()
+    try:
+        man = ds / "manifest.parquet"
+        marker = task.stage_dir() / MARKER
+        if not man.exists() or man.stat().st_mtime_ns < marker.stat().st_mtime_ns:
+            update_manifest(ds)
+    except OSError as e:
+        log.warning("manifest not updated: %s", e)

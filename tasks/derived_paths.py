@@ -22,7 +22,7 @@ class MixPaths(Stage):
 
     # 500 on the embedded world's 1,080 train instructions: at the CPU budget (1,200 iterations)
     # 3,000 pairs (74 % of the samples) left the human data 4.6 epochs and cost SAS 2 BLEU-4 /
-    # 2 CIDEr on val_seen (measured, README); the real-data profile keeps 3,000.
+    # 2 CIDEr on val_seen (measured, docs/DECISIONS.md "Share of path-mixing items"); the real-data profile keeps 3,000.
     n_pairs = luigi.IntParameter(default=500, description="pairs to generate (paper: 162k from FGR2R train)")
     seed = luigi.IntParameter(default=0)
     source_split = luigi.Parameter(default="train")

@@ -14,6 +14,7 @@ import pandas as pd
 
 from pipeline import report
 from pipeline.report import maps
+from pipeline.report import results as results_doc
 from dag.stage import Stage, dataset
 from tasks.evaluation import DEFAULT_MODELS, Ablation, ExportAugmentation, Score
 
@@ -125,6 +126,8 @@ class Report(Stage):
                             "or run `luigi --module tasks Ablation`"})})
         self.progress(1, 2, "writing report")
         report.build_report(inputs, out.dir)
+        # the results document (docs/RESULTS.md is this file of a default run; see pipeline/report/results.py)
+        out.path("results.md").write_text(results_doc.results_markdown(root))
 
     def _examples(self, d) -> list[dict]:
         paths = pd.read_parquet(d["import"] / "paths.parquet")

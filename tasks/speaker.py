@@ -76,10 +76,10 @@ CPU_MODEL = dict(word_emb=64, hidden=128, enc_hidden=128, qkv=128, action_emb=16
 # lr 1e-3: both speakers are still improving at 1,200 iterations with the paper's 5e-4 (measured,
 # embedded world); 2e-3 with a cosine decay was worse for both. pm_share 0.15: path-mixing items
 # are a fixed 15 % of each batch rather than 500 / 1,580 = 32 % of one pool (chosen on val_seen
-# loss and BLEU; see README "Quality, measured").
+# loss and BLEU; docs/DECISIONS.md "Share of path-mixing items").
 # 1,200 iterations keep the embedded DAG near 11 min on 2 cores. Both speakers still improve
 # after it (2,000 iterations: the DAG took 14 min 43 s; Speaker-Follower gained more than SAS,
-# README "Quality, measured"); SAS's panoramic branch only comes alive after ~800-1,200
+# docs/DECISIONS.md "CPU profile"); SAS's panoramic branch only comes alive after ~800-1,200
 # (validation pano_g_std 0.004 at 400, 0.3-0.5 at 1,200, 0.65 at 2,000).
 CPU_TRAIN = dict(iterations=1200, batch_size=16, lr=1e-3, val_every=400, ckpt_every=200, log_every=20,
                  val_max_paths=120, val_max_instructions=240, uls_every=2, pm_share=0.15, best_metric="loss")
@@ -113,7 +113,7 @@ def evaluation_splits(paths: pd.DataFrame) -> list[str]:
 
 def torch_threads_param():
     """``threads``: torch intra-op threads of one training/decoding task. Not significant: it
-    changes speed, not the model (up to float reduction order, see README "Determinism").
+    changes speed, not the model (up to float reduction order, see docs/DESIGN.md "Determinism").
     1 by default because two OpenMP threads on a shared 2-core CPU run 2-7x slower than one
     (measured); run independent trainings side by side with ``--workers 2`` instead."""
     return luigi.IntParameter(default=1, significant=False,

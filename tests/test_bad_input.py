@@ -897,8 +897,6 @@ def test_bad_input_fails_the_stage_and_leaves_no_artifact(case, tmp_path):
     assert not list(ds.glob(".tmp-*"))
 
 
-@pytest.mark.xfail(strict=True, reason="needs the one-line hook in dag/stage.py Stage.run: "
-                                       "dag.config_check.check_task(self) before the transaction")
 def test_an_out_of_range_value_fails_its_stage_and_leaves_no_artifact(tmp_path):
     import tasks
 

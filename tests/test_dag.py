@@ -73,6 +73,10 @@ val_every = 3
 n_pairs = 40
 [ExportAugmentation]
 n_paths = 10
+[Score]
+seeds = [0, 1]
+bootstrap = 50
+bootstrap_meteor = 5
 """
 
 
@@ -86,7 +90,21 @@ def test_whole_embedded_dag_on_a_tiny_world(tmp_path):
         pd.read_parquet(ds / p)
     assert (ds / "report" / "report.html").stat().st_size > 10_000
     scores = pd.read_parquet(ds / "score" / "scores.parquet")
-    assert {"sas", "speaker_follower", "arl_cnn", "arl_gru"} <= set(scores.model)
+    assert {"sas", "sas_objattn", "speaker_follower", "arl_cnn", "arl_gru"} <= set(scores.model)
+    learnt = scores[scores.model.isin(["sas", "speaker_follower"]) & (scores.metric == "BLEU-4")]
+    assert (learnt.n_seeds == 2).all() and (learnt.seeds == "0,1").all()
+    per_seed = pd.read_parquet(ds / "score" / "scores_per_seed.parquet")
+    assert set(per_seed[per_seed.model == "sas"].seed) == {0, 1}
+    assert (ds / "report" / "results.md").read_text().startswith("# Results")
     # a no-op rerun runs nothing
     again = luigi_cmd(tmp_path, "All")
     assert "ran successfully" not in again.stdout + again.stderr
+    # a second run from scratch, in another root, gives the same scores (same machine and threads:
+    # torch on CPU is bit-reproducible there; see docs/DESIGN.md, determinism)
+    other = tmp_path / "again"
+    other.mkdir()
+    write_cfg(other, TINY_BUDGET)
+    luigi_cmd(other, "All", timeout=1800)
+    b = pd.read_parquet(other / "artifacts" / "synthetic" / "score" / "scores_per_seed.parquet")
+    a = per_seed
+    pd.testing.assert_frame_equal(a.reset_index(drop=True), b.reset_index(drop=True))

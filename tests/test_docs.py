@@ -3,10 +3,6 @@
 History wording is what a lab notebook leaves behind: numbered rounds or sessions of work,
 "an earlier version", commit hashes used as places where an old table lives. The patterns
 below are the ones the README used as a lab notebook; a hit fails with ``file:line``.
-
-Files that other work has open right now are checked by a separate, non-strict xfail test
-(``OPEN_ELSEWHERE``), so their hits are listed without failing the suite; drop a prefix from
-that tuple once its file is clean.
 """
 from __future__ import annotations
 
@@ -37,9 +33,6 @@ HISTORY = [
 ]
 HISTORY_RX = re.compile("|".join(f"(?:{p})" for p, _ in HISTORY), re.IGNORECASE)
 
-# Paths other work has open at present (checked by the xfail test below).
-OPEN_ELSEWHERE = ("model/", "tasks/", "pipeline/perception/", "pipeline/world/", "dag/",
-                  "tests/test_speaker.py", "tests/test_train.py", "tests/test_arl.py")
 
 
 def _files() -> list[Path]:
@@ -66,11 +59,6 @@ def _hits(rx: re.Pattern, files: list[Path]) -> list[str]:
             if m:
                 hits.append(f"{f.relative_to(REPO)}:{i}: {m.group(0)!r}: {line.strip()[:120]}")
     return hits
-
-
-def _open_elsewhere(f: Path) -> bool:
-    rel = f.relative_to(REPO).as_posix()
-    return any(rel == p or rel.startswith(p) for p in OPEN_ELSEWHERE)
 
 
 @pytest.mark.parametrize("text", [
@@ -101,14 +89,9 @@ def test_history_patterns_leave_ordinary_words_alone(text):
 
 
 def test_no_history_wording():
-    hits = _hits(HISTORY_RX, [f for f in _files() if not _open_elsewhere(f)])
+    hits = _hits(HISTORY_RX, _files())
     assert not hits, "history wording (describe what is, not when it changed):\n" + "\n".join(hits)
 
-
-@pytest.mark.xfail(strict=False, reason="files other work has open; listed so they get cleaned")
-def test_no_history_wording_in_files_open_elsewhere():
-    hits = _hits(HISTORY_RX, [f for f in _files() if _open_elsewhere(f)])
-    assert not hits, "history wording (describe what is, not when it changed):\n" + "\n".join(hits)
 
 
 # ----------------------------------------------------------------------------- citations
@@ -165,14 +148,9 @@ def test_citation_check_finds_a_missing_section_and_a_readme_measurement(tmp_pat
 
 
 def test_citations_of_doc_sections_resolve():
-    bad = _citation_hits([f for f in _files() if not _open_elsewhere(f)])
+    bad = _citation_hits(_files())
     assert not bad, "\n".join(bad)
 
-
-@pytest.mark.xfail(strict=False, reason="files other work has open; listed so they get cleaned")
-def test_citations_of_doc_sections_resolve_in_files_open_elsewhere():
-    bad = _citation_hits([f for f in _files() if _open_elsewhere(f)])
-    assert not bad, "\n".join(bad)
 
 
 # ----------------------------------------------------------------------------- CI == README

@@ -139,7 +139,7 @@ def test_pano_diagnostics_detect_a_dead_gate():
 def test_actions_reach_the_decoder_without_the_panoramic_gate(reading):
     """With g_t constant (a dead gate) and a uniform step attention, the printed formula
     c_w = alpha_w h^a still carries the actions to BiLSTM_VA; with values from h^v (the
-    reading of sessions 1-4) nothing of the actions reaches the decoder, concat or not."""
+    other reading) nothing of the actions reaches the decoder, concat or not."""
     def outputs(cfg):
         torch.manual_seed(0)
         m = Speaker(cfg).eval()
@@ -548,7 +548,7 @@ def test_generate_one_per_path(real):
 
 def test_checkpoint_config_without_new_switches_loads_the_model_it_was():
     """A config dict written before a switch existed rebuilds that model (its state dict
-    loads strictly): the session-1-4 SAS took the step attention's values from h^v."""
+    loads strictly): a SAS that took the step attention's values from h^v."""
     cfg = tiny_cfg()
     old = {k: v for k, v in cfg.to_dict().items() if k not in ("temporal_values", "pano_norm")}
     back = SpeakerConfig.from_dict(old)

@@ -129,8 +129,6 @@ def test_read_only_dataset_directory_fails_and_keeps_the_previous_artifact(built
     _no_debris(ds)
 
 
-@pytest.mark.xfail(strict=True, reason="dag/stage.py Transaction.__exit__: a failure inside _finalise "
-                                       "(marker write, metadata stamping, the swap) leaves the .tmp- directory")
 def test_disk_full_while_writing_the_marker_leaves_no_debris(built, monkeypatch):
     root, imp, before = built
     real = pathlib.Path.write_text
@@ -147,8 +145,6 @@ def test_disk_full_while_writing_the_marker_leaves_no_debris(built, monkeypatch)
     _no_debris(root / "r2r")
 
 
-@pytest.mark.xfail(strict=True, reason="dag/stage.py Transaction._finalise: when the second rename fails the "
-                                       "previous artifact stays in .tmp-old-* (deleted by the next run)")
 def test_a_failed_swap_puts_the_previous_artifact_back(built, monkeypatch):
     root, imp, before = built
     real = os.rename
@@ -165,8 +161,6 @@ def test_a_failed_swap_puts_the_previous_artifact_back(built, monkeypatch):
     _no_debris(root / "r2r")
 
 
-@pytest.mark.xfail(strict=True, reason="dag/stage.py: write_table_with_meta leaves manifest.parquet.part on a failed "
-                                       "write, and a later run that builds nothing never refreshes the manifest")
 def test_disk_full_while_updating_the_manifest_leaves_no_debris_and_a_later_run_catches_up(built, monkeypatch):
     import luigi
     import pandas as pd
