@@ -31,6 +31,7 @@ at exact texel boundaries):
 """
 from __future__ import annotations
 
+import functools
 import json
 import os
 from dataclasses import dataclass
@@ -68,13 +69,25 @@ class SkyboxError(InputError):
 
 # ----------------------------------------------------------------------------- geometry
 
+@functools.lru_cache(maxsize=8)
 def face_rays(n: int) -> np.ndarray:
     """(6, n, n, 3) pose-frame rays through the pixel centres of the six faces (unnormalised:
-    their face-frame z is 1, so a ray parameter along them is the face's z-depth)."""
+    their face-frame z is 1, so a ray parameter along them is the face's z-depth). Cached per
+    size; read-only."""
     t = (np.arange(n) + 0.5) * (2.0 / n) - 1.0
     u, v = np.meshgrid(t, t)  # (row, column): u varies along columns
-    uv1 = np.stack([u, v, np.ones_like(u)], axis=-1)
-    return np.einsum("kij,rcj->krci", FACE_AXES, uv1)
+    uv1 = np.stack([u, v, np.ones_like(u)], axis=-1).reshape(-1, 3)
+    rays = np.stack([uv1 @ A.T for A in FACE_AXES]).reshape(N_FACES, n, n, 3)
+    rays.setflags(write=False)
+    return rays
+
+
+@functools.lru_cache(maxsize=8)
+def face_ray_lengths(n: int) -> np.ndarray:
+    """(6, n, n) |face_rays(n)|: range = face z-depth x this. Cached per size; read-only."""
+    lengths = np.linalg.norm(face_rays(n), axis=-1)
+    lengths.setflags(write=False)
+    return lengths
 
 
 def lookup(q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -282,17 +282,19 @@ class HouseRenderer:
         if n < 1 or s < 1:
             raise ValueError(f"face_size and supersample must be >= 1, got {face_size}, {supersample}")
         fine = sb.face_rays(n * s)  # (6, ns, ns, 3), pose frame
-        shaded = self.cast(origin, np.einsum("ij,krcj->krci", R, fine).astype(np.float32))
-        faces = shaded["rgb"].reshape(6, n, s, n, s, 3).mean(axis=(2, 4)) if s > 1 else shaded["rgb"]
-        faces = np.clip(np.rint(faces), 0, 255).astype(np.uint8)
+        shaded = self.cast(origin, (fine.reshape(-1, 3) @ R.T).astype(np.float32).reshape(fine.shape))
+        if s > 1:
+            faces = np.clip(np.rint(shaded["rgb"].reshape(6, n, s, n, s, 3).mean(axis=(2, 4))), 0, 255).astype(np.uint8)
+        else:
+            faces = shaded["rgb"]
         nd = int(depth_size or n)
-        rays_d = sb.face_rays(nd)
         if nd == n and s == 1:
             t = shaded["t"]
         else:
-            t = self.cast(origin, np.einsum("ij,krcj->krci", R, rays_d).astype(np.float32))["t"]
-        rng = t * np.linalg.norm(rays_d, axis=-1)  # t is in units of the (unnormalised) ray
-        units = np.clip(np.rint(rng * sb.DEPTH_UNITS_PER_M), 0, 65535).astype(np.uint16)
+            rays_d = sb.face_rays(nd)
+            t = self.cast(origin, (rays_d.reshape(-1, 3) @ R.T).astype(np.float32).reshape(rays_d.shape))["t"]
+        rng = t * sb.face_ray_lengths(nd)  # t is in units of the (unnormalised) ray
+        units = np.minimum(np.rint(rng * sb.DEPTH_UNITS_PER_M), 65535).astype(np.uint16)
         return {"faces": faces, "depth": np.concatenate(list(units), axis=1)}
 
 

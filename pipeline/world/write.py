@@ -276,12 +276,13 @@ def _png16_bytes(a: np.ndarray) -> bytes:
     from PIL import Image  # noqa: PLC0415
 
     buf = io.BytesIO()
-    Image.fromarray(np.ascontiguousarray(a, dtype=np.uint16)).save(buf, "PNG")  # mode I;16: 16-bit grey
+    # mode I;16: 16-bit grey; zlib level 1 like OpenCV's default, which MatterSim's script uses
+    Image.fromarray(np.ascontiguousarray(a, dtype=np.uint16)).save(buf, "PNG", compress_level=1)
     return buf.getvalue()
 
 
 def write_skyboxes(house: House, poses: dict[str, np.ndarray], skybox_dir: Path, face_size: int = 256,
-                   depth_size: int | None = None, quality: int = 95, supersample: int = 2, small: bool = False,
+                   depth_size: int | None = None, quality: int = 95, supersample: int = 1, small: bool = False,
                    progress: Callable[[int, int], None] | None = None) -> list[Path]:
     """Write every viewpoint's skybox in Matterport3D's layout and encodings:
     ``<skybox_dir>/<scan>/matterport_skybox_images/<pano>_skybox<k>_sami.jpg`` (k = 0..5, JPEG
