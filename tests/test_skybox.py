@@ -8,6 +8,7 @@ import io
 import json
 import math
 import shutil
+from pathlib import Path
 
 import h5py
 import numpy as np
@@ -22,6 +23,7 @@ from pipeline.world.generate import WorldConfig, generate_house, house_rng, rand
 from pipeline.world.house import Box, House, Obj, Room, Viewpoint
 from pipeline.world.render import HouseRenderer, read_views
 
+REPO = Path(__file__).resolve().parents[1]
 W, H = 160, 120  # the embedded world's default view size
 FACE = 256  # WriteSkyboxes' default face size
 
@@ -349,3 +351,26 @@ def test_render_views_source_skybox_on_a_tiny_world(tmp_path):
     assert (v["instance"] >= -1).all() and (v["instance"] > 0).any()  # ground truth, ray-cast
     p = luigi_cmd(tmp_path, "RenderViews")
     assert "ran successfully" not in p.stdout + p.stderr  # complete: nothing reruns
+
+
+def test_real_connectivity_poses_orient_the_faces():
+    """The real pose of 17DRP5sb8fy's first viewpoint (a camera frame turned by -159 deg and
+    leaned by ~1 deg): with each face a flat colour, the centre of every one of the 36 views
+    shows the face whose centre direction, R @ FACE_AXES[k] @ (0, 0, 1) in the world, is
+    closest to the view's centre ray (cos e sin h, cos e cos h, sin e)."""
+    conn = REPO.parent / "shared" / "data" / "connectivity" / "17DRP5sb8fy_connectivity.json"
+    if not conn.is_file():
+        pytest.skip("../shared/data/connectivity not present")
+    poses = sb.load_poses(conn)
+    R = poses["10c252c90fa24ef3b698c6f54d984c5c"][:3, :3]
+    palette = np.array([[250, 250, 250], [200, 0, 0], [0, 200, 0], [0, 0, 200], [200, 200, 0], [20, 20, 20]], np.uint8)
+    n = 32
+    strip = np.concatenate([np.broadcast_to(palette[k], (n, n, 3)) for k in range(6)], axis=1)
+    out = sb.SkyboxRenderer(32, 24).render(sb.Skybox(np.ascontiguousarray(strip), None), R)
+    h, e = camera.view_angles()
+    centre_ray = np.stack([np.cos(e) * np.sin(h), np.cos(e) * np.cos(h), np.sin(e)], axis=1)
+    face_dirs = (R @ sb.FACE_AXES[:, :, 2].T).T  # (6, 3) world directions of the face centres
+    want = np.argmax(centre_ray @ face_dirs.T, axis=1)
+    got = out["rgb"][:, 12, 16]  # the pixel just below-right of the optical axis
+    np.testing.assert_array_equal(got, palette[want])
+    assert len(set(want[12:24].tolist())) == 4  # a full turn passes all four side faces
