@@ -34,7 +34,7 @@ def main():
     from pipeline.evaluation import scoring
     from dag.stage import dataset
     from tasks.evaluation import Score, _references, score_generations
-    from tasks.speaker import Generate
+    from tasks.generate import Generate
 
     if not args.no_train:
         ok = luigi.build([Generate(variant=v) for v in args.variants], local_scheduler=True, workers=2,

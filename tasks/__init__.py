@@ -25,8 +25,9 @@ from tasks.perception import (  # noqa: E402,F401
 from tasks.language import AlignSubInstructions, ParseActions  # noqa: E402,F401
 from tasks.derived_paths import DeriveR4R, MixPaths  # noqa: E402,F401
 from tasks.knowledge import KnowledgeTriples  # noqa: E402,F401
-from tasks.speaker import Generate, TrainSpeaker  # noqa: E402,F401
+from tasks.speaker import TrainSpeaker  # noqa: E402,F401
 from tasks.arl import TrainARL  # noqa: E402,F401
+from tasks.generate import Generate  # noqa: E402,F401
 from tasks.floors import Floors  # noqa: E402,F401
 from tasks.evaluation import Ablation, ExportAugmentation, Score  # noqa: E402,F401
 from tasks.report import Report  # noqa: E402,F401

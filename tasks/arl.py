@@ -42,7 +42,6 @@ class TrainARL(Stage):
     profile's value under either profile, and unset takes it."""
 
     stage = "arl"
-    code = (model_arl, model_reward)
     reward = luigi.ChoiceParameter(choices=["cnn", "gru"], default="cnn")
     base = luigi.Parameter(default="sas", description="TrainSpeaker variant to fine-tune")
     profile = luigi.ChoiceParameter(choices=["cpu", "paper"], default="cpu")

@@ -8,9 +8,7 @@ from pathlib import Path
 
 import luigi
 
-from pipeline.dataset import connectivity
 from pipeline.dataset import importer as dataset_io
-from pipeline.dataset import r2r_json as r2r_io
 from dag.stage import Stage, dataset
 
 SPLITS = {"synthetic": ["train", "val_seen", "val_unseen", "test"],
@@ -19,7 +17,6 @@ SPLITS = {"synthetic": ["train", "val_seen", "val_unseen", "test"],
 
 class ImportDataset(Stage):
     stage = "import"
-    code = (dataset_io, r2r_io, connectivity)
 
     splits = luigi.ListParameter(default=[], description="splits to import; empty = all splits of the dataset")
     check_hops = luigi.BoolParameter(default=True, parsing=luigi.BoolParameter.EXPLICIT_PARSING,

@@ -18,7 +18,6 @@ from tasks.dataset import ImportDataset
 
 class MixPaths(Stage):
     stage = "mix"
-    code = (path_mixing, graph)
 
     # 500 on the embedded world's 1,080 train instructions: at the CPU budget (1,200 iterations)
     # 3,000 pairs (74 % of the samples) left the human data 4.6 epochs and cost SAS 2 BLEU-4 /
@@ -60,7 +59,6 @@ class MixPaths(Stage):
 
 class DeriveR4R(Stage):
     stage = "r4r"
-    code = (r4r, graph)
 
     splits = luigi.ListParameter(default=["val_seen", "val_unseen"],
                                  description="R2R splits to derive R4R from (train is large: 233k instructions)")

@@ -15,7 +15,6 @@ from __future__ import annotations
 import json
 
 import luigi
-import numpy as np
 import pandas as pd
 
 from pipeline.dataset import augment
@@ -28,7 +27,8 @@ from pipeline.evaluation import seeds as seeds_lib
 from pipeline.evaluation.scoring import diversity, grounding
 from pipeline.evaluation.scoring import tables as score_tables
 from dag.stage import Stage, dataset
-from tasks.speaker import VARIANTS, Generate, SpeakerData, TrainSpeaker, speaker_requires
+from tasks.generate import Generate
+from tasks.speaker import SpeakerData, speaker_requires
 
 DEFAULT_MODELS = ["speaker_follower", "sas", "sas_objattn", "arl_cnn", "arl_gru"]
 
@@ -56,7 +56,6 @@ def score_generations(gens: pd.DataFrame, refs: pd.DataFrame, scorer, progress=N
 
 class Score(Stage):
     stage = "score"
-    code = (scoring, referral, landmarks, floors_lib)  # (pipeline.evaluation.scoring is a package: diversity.py included)
     models = luigi.ListParameter(default=DEFAULT_MODELS, description="Generate variants to score")
     seeds = luigi.ListParameter(default=[0, 1, 2], description="training seeds of every trained model (ARL "
                                                                "variants: the first only); tables give the mean "
@@ -249,7 +248,6 @@ class Ablation(Stage):
     budget -> ``ablation/ablation.parquet`` (scores rows + ``ablation`` id)."""
 
     stage = "ablation"
-    code = (scoring,)
     split = luigi.Parameter(default="val_unseen")
     tokenizer = luigi.ChoiceParameter(choices=["r2r", "ptb"], default="r2r")
 
@@ -281,7 +279,6 @@ class ExportAugmentation(Stage):
     R2R JSON (``augment/R2R_aug.json``: path_id, scan, path, heading, distance, instructions)."""
 
     stage = "augment"
-    code = (augment,)
     model = luigi.Parameter(default="sas", description="Generate/TrainSpeaker variant or arl_cnn/arl_gru")
     n_paths = luigi.IntParameter(default=500)
     seed = luigi.IntParameter(default=0)

@@ -23,7 +23,6 @@ class Floors(Stage):
     """Non-learnt floor speakers (constant medoid instruction; turn-pattern retrieval) for every evaluation split."""
 
     stage = "floors"
-    code = (floors,)
     train_split = luigi.Parameter(default="train", description="split the floors draw their instructions from")
     sample_size = luigi.IntParameter(default=1000, description="train instructions the constant candidate is "
                                                                "compared with (seeded sample)")

@@ -27,7 +27,6 @@ from tasks.dataset import ImportDataset
 
 class KnowledgeTriples(Stage):
     stage = "triples"
-    code = (conceptnet, glove, triples)
 
     knowledge = luigi.ListParameter(default=["shipped"], description=(
         "knowledge sources: 'shipped' (the project's household file), ConceptNet assertions .csv/.csv.gz, "

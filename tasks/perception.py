@@ -33,7 +33,6 @@ class ViewFeaturesScan(Stage):
 
     stage = "view_features"
     shard_key = "scan"
-    code = (features, camera)
     scan = luigi.Parameter()
     backend = luigi.Parameter()
     resnet_weights = luigi.Parameter(default="")
@@ -65,7 +64,6 @@ class ViewFeatures(ShardedStage):
     """
 
     stage = "view_features"
-    code = (features, camera)
     backend = luigi.Parameter(default="", description=f"one of {FEATURE_BACKENDS}; empty = descriptor on the "
                                                       "embedded world, blind on r2r")
     resnet_weights = luigi.Parameter(default="", description="torchvision resnet152 ImageNet state dict (.pth)")
@@ -196,11 +194,6 @@ class TrainDetector(Stage):
     threads = luigi.IntParameter(default=1, description="torch threads (measured: 1 thread trains ~2x more "
                                                         "iterations than 2 on a shared 2-core CPU)")
 
-    @property
-    def code(self):
-        from pipeline.perception import detection
-
-        return (detection,)
 
     def requires(self):
         from tasks.world import BuildWorld
@@ -256,11 +249,6 @@ class PrecomputeBoxesScan(Stage):
     miss_rate = luigi.FloatParameter(default=0.0)
     threads = luigi.IntParameter(default=1, significant=False)
 
-    @property
-    def code(self):
-        from pipeline.perception import detection
-
-        return (detection,)
 
     def requires(self):
         from tasks.world import BuildWorld
@@ -366,11 +354,6 @@ class PrecomputeBoxes(ShardedStage):
                                  description="torch threads per shard: 1 thread is 2x faster than 2 on a shared "
                                              "2-core CPU; use --workers 2 to run two scans at once")
 
-    @property
-    def code(self):
-        from pipeline.perception import detection
-
-        return (detection,)
 
     def upstream(self):
         real = dataset().name != "synthetic"
@@ -512,7 +495,6 @@ class LiftBoxesScan(Stage):
 
     stage = "lift"
     shard_key = "scan"
-    code = (lift, camera)
     scan = luigi.Parameter()
     min_points = luigi.IntParameter(default=20)
     backend = luigi.Parameter(default="open3d")
@@ -582,7 +564,6 @@ class LiftBoxes(ShardedStage):
     """
 
     stage = "lift"
-    code = (lift, camera)
     min_points = luigi.IntParameter(default=20, description="fewer inlier points -> valid = false")
     backend = luigi.ChoiceParameter(choices=["open3d", "numpy"], default="open3d",
                                     description="back-projection: open3d point cloud or its numpy twin")

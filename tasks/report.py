@@ -13,7 +13,6 @@ import numpy as np
 import pandas as pd
 
 from pipeline import report
-from pipeline.report import maps
 from pipeline.report import results as results_doc
 from dag.stage import Stage, dataset
 from tasks.evaluation import DEFAULT_MODELS, Ablation, ExportAugmentation, Score
@@ -25,7 +24,6 @@ def _json(p):
 
 class Report(Stage):
     stage = "report"
-    code = (report, maps)
     models = luigi.ListParameter(default=DEFAULT_MODELS)
     include_ablation = luigi.BoolParameter(default=False, description="also train and score the 7 ablation rows "
                                                                       "(5 extra trainings)")
@@ -37,7 +35,7 @@ class Report(Stage):
         from tasks.dataset import ImportDataset
         from tasks.language import AlignSubInstructions
         from tasks.perception import ViewFeatures
-        from tasks.speaker import Generate
+        from tasks.generate import Generate
 
         reqs = {"score": Score(models=self.models), "import": ImportDataset(), "align": AlignSubInstructions(),
                 "mix": MixPaths(), "r4r": DeriveR4R(), "features": ViewFeatures(),

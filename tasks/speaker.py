@@ -1,16 +1,12 @@
-"""Stages 11 and 13 — TrainSpeaker and Generate.
+"""Stage 11 — TrainSpeaker (Generate, stage 13, is in tasks/generate.py).
 
 A *variant* names one model configuration (``VARIANTS``): the SAS speaker, the baselines and
 the paper's ablation rows. Every variant is one ``TrainSpeaker(variant=...)`` task with its own
-directory ``train_<variant>/``: ``best.pt`` (model + vocabulary + configs), ``last.pt``,
+directory ``train_<variant>_seed<n>/``: ``best.pt`` (model + vocabulary + configs), ``last.pt``,
 ``train_log.parquet``, ``learning_curve.png``, ``summary.json``. Training checkpoints live in
-``.work/train_<variant>-<fingerprint>/`` while the stage runs, so killing it and running the
+``.work/train_<variant>_seed<n>-<fingerprint>/`` while the stage runs, so killing it and running the
 stage again resumes from the last checkpoint (same fingerprint = same configuration); the
 work directory is removed once the stage's artifacts are committed.
-
-``Generate(variant=...)`` decodes one instruction per path of every evaluation split
-(val_seen, val_unseen, test where present, R4R val splits) into
-``generate_<variant>/generations.parquet`` (model, split, path_id, decoding, text).
 
 Tunables: ``[TrainSpeaker]`` holds every TrainConfig and SpeakerConfig field; a field left
 unset takes the value of the ``profile`` (``cpu``: small, sized for the embedded DAG on 2
@@ -20,19 +16,14 @@ baseline's ``arch``) override both.
 from __future__ import annotations
 
 import dataclasses
-import json
 import shutil
 
 import luigi
-import numpy as np
 import pandas as pd
 
 from model import artifacts as model_artifacts
 from model import config as model_config
 from model import data as model_data
-from model import decode as model_decode
-from model import losses as model_losses
-from model import speaker as model_speaker
 from model import train as model_train
 from model import instruction_vocab as model_vocab
 from dag.stage import Stage, dataset
@@ -194,7 +185,6 @@ class TrainSpeaker(Stage):
 
     stage = "train"
     source_exclude = ("VARIANTS", "ABLATION")  # this variant's entry is in fingerprint_extra
-    code = (model_config, model_data, model_speaker, model_losses, model_train, model_vocab, model_artifacts)
     variant = luigi.ChoiceParameter(choices=list(VARIANTS), default="sas")
     profile = luigi.ChoiceParameter(choices=["cpu", "paper"], default="cpu")
     min_word_count = luigi.IntParameter(default=5, description="R2R vocabulary: words seen >= 5 times in train")
@@ -264,55 +254,3 @@ class TrainSpeaker(Stage):
     def run(self):
         super().run()
         shutil.rmtree(self.work_dir(), ignore_errors=True)
-
-
-class Generate(Stage):
-    """Decode one instruction per path of every evaluation split with a trained speaker."""
-
-    stage = "generate"
-    source_exclude = ("VARIANTS", "ABLATION")  # the variant's overrides reach it via TrainSpeaker's fingerprint
-    code = (model_decode, model_data, model_artifacts, model_speaker)
-    variant = luigi.Parameter(default="sas", description="a TrainSpeaker variant, or 'arl_cnn' / 'arl_gru'")
-    seed = luigi.IntParameter(default=0, description="the TrainSpeaker seed to decode with (ARL variants: 0 only, "
-                                                     "the fine-tune of the seed-0 speaker)")
-    decoding = luigi.ChoiceParameter(choices=["greedy", "beam"], default="greedy")
-    beam_width = luigi.IntParameter(default=5)
-    length_penalty = luigi.FloatParameter(default=1.0, description="beam score = logp / length^penalty")
-    max_len = luigi.IntParameter(default=80)
-    batch_size = luigi.IntParameter(default=32)
-    threads = torch_threads_param()
-
-    def stage_dir(self):
-        return dataset().dataset_dir() / f"generate_{self.variant}_seed{self.seed}"
-
-    def model_task(self):
-        if self.variant.startswith("arl_"):
-            from tasks.arl import TrainARL
-
-            if self.seed != 0:
-                raise ValueError(f"[Generate] variant {self.variant!r} with seed {self.seed}: ARL fine-tunes the "
-                                 f"seed-0 speaker only (docs/DECISIONS.md, seeds)")
-            return TrainARL(reward=self.variant[4:])
-        return TrainSpeaker(variant=self.variant, seed=self.seed)
-
-    def requires(self):
-        return {**speaker_requires(with_pm=False), "model": self.model_task()}
-
-    def build(self, out):
-        set_torch_threads(self.threads)
-        ckpt = self.input_dirs()["model"] / "best.pt"
-        model, vocab, mc = model_train.load_speaker(ckpt)
-        data = SpeakerData(self, use_pm=False, use_structural=mc.use_structural and mc.arch == "sas",
-                           use_semantic=(mc.use_semantic or mc.use_room) and mc.arch == "sas")
-        splits = evaluation_splits(data.paths) + sorted(s for s in data.paths.split.unique() if s.startswith("r4r_"))
-        frames = []
-        for n, split in enumerate(splits):
-            ds = data.dataset([split], vocab, split)
-            g = model_decode.generate(model, ds, vocab, self.decoding, self.batch_size, self.max_len,
-                                      self.beam_width, self.length_penalty)
-            frames.append(g.assign(model=self.variant, seed=self.seed, split=split))
-            self.progress(n + 1, len(splits), f"decoded {split}")
-        gen = pd.concat(frames, ignore_index=True)[["model", "seed", "split", "path_id", "instr_id", "decoding", "text"]]
-        out.write_parquet("generations.parquet", gen)
-        out.write_json("summary.json", {"checkpoint": str(ckpt), "splits": {s: int((gen.split == s).sum()) for s in splits},
-                                        "empty": int((gen.text.str.len() == 0).sum())})

@@ -36,8 +36,8 @@ import numpy as np
 import pandas as pd
 
 from pipeline.dataset import connectivity
-from pipeline.perception import camera, skybox
-from pipeline.world import generate, house, instructions, render, write
+from pipeline.perception import skybox
+from pipeline.world import generate, render, write
 from dag.stage import ShardedStage, Stage, dataset
 
 
@@ -68,7 +68,6 @@ class BuildWorld(Stage):
     """Generate the embedded world's houses, paths and instructions in the real file formats."""
 
     stage = "world"
-    code = (generate, house, instructions, write)
     locals().update(_world_params())
 
     def world_config(self) -> "generate.WorldConfig":
@@ -154,7 +153,6 @@ class RenderViewsScan(Stage):
 
     stage = "render"
     shard_key = "scan"
-    code = (render, camera, house, skybox)
     scan = luigi.Parameter()
     width = luigi.IntParameter(default=render.DEFAULT_WIDTH)
     height = luigi.IntParameter(default=render.DEFAULT_HEIGHT)
@@ -254,7 +252,6 @@ class RenderViews(ShardedStage):
     """36-view RGB-D + instance renders of every viewpoint: ray-cast from the embedded world, or rendered from Matterport3D skyboxes."""
 
     stage = "render"
-    code = (render, camera, house, skybox)
     width = luigi.IntParameter(default=render.DEFAULT_WIDTH, description="view width in pixels (4:3 like Matterport)")
     height = luigi.IntParameter(default=render.DEFAULT_HEIGHT, description="view height in pixels")
     source = luigi.ChoiceParameter(choices=["direct", "skybox"], default="direct",
