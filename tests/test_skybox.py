@@ -374,3 +374,29 @@ def test_real_connectivity_poses_orient_the_faces():
     got = out["rgb"][:, 12, 16]  # the pixel just below-right of the optical axis
     np.testing.assert_array_equal(got, palette[want])
     assert len(set(want[12:24].tolist())) == 4  # a full turn passes all four side faces
+
+
+@pytest.mark.slow
+def test_render_views_on_real_data_layout(world, direct, tmp_path):
+    """``[dataset] name = r2r`` with ``skybox_dir`` at a Matterport-style download: RenderViews
+    lists the scans from the connectivity folder, reads the poses there and writes views.h5 +
+    the index, no embedded world involved (instance unknown: -1)."""
+    from pipeline_env import luigi_cmd, write_cfg
+    import pandas as pd
+
+    data = tmp_path / "data"
+    (data / "connectivity").mkdir(parents=True)
+    scan = world["house"].scan
+    shutil.copy(world["conn"], data / "connectivity" / world["conn"].name)
+    (data / "connectivity" / "scans.txt").write_text(f"{scan}\n")
+    write_cfg(tmp_path, f"[dataset]\nname = r2r\ndata_dir = {data}\n[RenderViews]\nsource = skybox\n"
+                        f"skybox_dir = {world['skybox_dir']}\nwidth = {W}\nheight = {H}\n")
+    luigi_cmd(tmp_path, "RenderViews")
+    art = tmp_path / "artifacts" / "r2r"
+    views = pd.read_parquet(art / "render" / "views.parquet")
+    assert sorted(views["viewpoint"]) == sorted(world["poses"]) and set(views["scan"]) == {scan}
+    pano = views["viewpoint"].iloc[0]
+    v = read_views(art / views["h5"].iloc[0], pano)
+    assert (v["instance"] == -1).all()
+    assert sb.compare_views(v, direct[pano])["psnr"] >= 30.0
+    assert json.loads((art / "render" / "skybox_quality.json").read_text())["skipped_viewpoints"] == 0
