@@ -13,7 +13,9 @@ written as JPEG/PNG in Matterport's layout. Printed per backend, best of ``--rep
 
 ``--threads`` sets both numba's and torch's CPU threads (2 = this machine's cores; the stage
 default is 1 per shard with ``--workers 2``). ``--device cuda`` runs the torch backend on the GPU.
-The load average is printed with the figures: on a shared machine they scale with it.
+The load average is printed with the figures: on a shared machine the wall-clock figure
+scales with it, so the CPU time of the same run is printed too; 36 x threads / CPU seconds is
+the rate on that many cores the process had to itself (torch's CUDA runs: wall only).
 """
 from __future__ import annotations
 
@@ -27,14 +29,15 @@ from pathlib import Path
 import numpy as np
 
 
-def _best(fn, repeat: int) -> float:
+def _best(fn, repeat: int) -> tuple[float, float]:
+    """(best wall seconds, CPU seconds of that run) over ``repeat`` calls after a warm-up."""
     fn()  # warm-up: numba compile / CUDA context / allocator
-    times = []
+    runs = []
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         fn()
-        times.append(time.perf_counter() - t0)
-    return min(times)
+        runs.append((time.perf_counter() - t0, time.process_time() - c0))
+    return min(runs)
 
 
 def main() -> None:
@@ -94,10 +97,12 @@ def main() -> None:
             def read_render():
                 return r.render(sb.read_skybox(tmp, house.scan, pano), R, out=bufs.get(be))
 
-            t_r = _best(render, args.repeat)
-            t_rr = _best(read_render, args.repeat)
-            print(f"  {be:6s} render       {t_r * 1e3:8.1f} ms / viewpoint = {36 / t_r:7.1f} views/s")
-            print(f"  {be:6s} read + render{t_rr * 1e3:8.1f} ms / viewpoint = {36 / t_rr:7.1f} views/s")
+            for what, fn in (("render", render), ("read + render", read_render)):
+                wall, cpu = _best(fn, args.repeat)
+                # CPU seconds / threads = the wall time this would take with the cores to itself
+                print(f"  {be:6s} {what:14s} {wall * 1e3:7.1f} ms / viewpoint = {36 / wall:6.1f} views/s wall; "
+                      f"{cpu * 1e3:7.1f} ms CPU = {36 * args.threads / max(cpu, 1e-9):6.1f} views/s on "
+                      f"{args.threads} idle cores")
 
 
 if __name__ == "__main__":
