@@ -112,7 +112,7 @@ class WriteSkyboxes(ShardedStage):
 
     stage = "skybox"
     face_size = luigi.IntParameter(default=256, description="RGB face size in pixels (Matterport: 1024; "
-                                   "256 matches 160x120 views: 36.9 dB against the direct renders)")
+                                   "256 for 160x120 views: about 36 dB PSNR against the direct renders)")
     depth_size = luigi.IntParameter(default=256, description="depth face size (MatterSim: 512)")
     quality = luigi.IntParameter(default=95, description="JPEG quality of the faces")
     supersample = luigi.IntParameter(default=1, description="rays per face pixel along each axis (anti-aliasing)")
