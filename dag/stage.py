@@ -60,6 +60,8 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from pipeline.atomic import atomic_write
+
 log = logging.getLogger("luigi-interface")
 
 MARKER = "_stage.json"
@@ -808,13 +810,7 @@ def _pid_alive(pid: int) -> bool:
 def write_table_with_meta(table: pa.Table, path: Path, meta_json: str) -> None:
     md = dict(table.schema.metadata or {})
     md[b"pipeline"] = meta_json.encode()
-    tmp = path.with_name(path.name + ".part")
-    try:
-        pq.write_table(table.replace_schema_metadata(md), tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    atomic_write(path, lambda tmp: pq.write_table(table.replace_schema_metadata(md), tmp))
 
 
 def stamp_parquet(path: Path, meta_json: str) -> None:

@@ -1,7 +1,7 @@
 """The checkpoint scaffold of speaker training (:mod:`model.train`) and ARL (:mod:`model.arl`).
 
-One place for what both loops need to stop and resume exactly: atomic writes (temp file in
-the target's folder + ``os.replace``, so a kill never leaves a half-written file), the RNG
+One place for what both loops need to stop and resume exactly: atomic writes
+(:mod:`pipeline.atomic`, so a kill never leaves a half-written file), the RNG
 states (python, numpy global, torch, the loop's numpy Generator), seeding, reading a
 checkpoint of a given format, and checking that a checkpoint belongs to this run
 (vocabulary, model config, train config, training set size).
@@ -13,15 +13,14 @@ stage, which writes the current format).
 """
 from __future__ import annotations
 
-import os
 import random
-import tempfile
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 import torch
 
+from pipeline.atomic import atomic_parquet, atomic_savefig, atomic_write  # noqa: F401 - model.train/arl use them
 from pipeline.errors import InputError
 
 from model.config import RESUME_SAFE_FIELDS, SpeakerConfig, TrainConfig
@@ -29,31 +28,8 @@ from model.instruction_vocab import Vocab
 
 
 # ---------------------------------------------------------------------------- atomic writes
-def atomic_write(path: str | Path, write: Callable[[str], Any]) -> Path:
-    """``write(tmp)`` into a temp file beside ``path``, then ``os.replace`` it onto ``path``."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
-
-
 def atomic_torch_save(obj: Any, path: str | Path) -> Path:
     return atomic_write(path, lambda tmp: torch.save(obj, tmp))
-
-
-def atomic_parquet(df, path: str | Path) -> Path:
-    return atomic_write(path, lambda tmp: df.to_parquet(tmp, index=False))
-
-
-def atomic_savefig(fig, path: str | Path, dpi: int = 100) -> Path:
-    # matplotlib picks the format from the name: keep the target's suffix on the temp file
-    return atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=dpi, format=Path(path).suffix.lstrip(".") or "png"))
 
 
 # ---------------------------------------------------------------------------- RNG state

@@ -20,6 +20,8 @@ from collections import Counter
 from pathlib import Path
 from typing import Iterable, Sequence
 
+from pipeline.atomic import atomic_text
+
 SPECIALS = ("<PAD>", "<UNK>", "<BOS>", "<EOS>")
 PAD, UNK, BOS, EOS = 0, 1, 2, 3
 
@@ -124,7 +126,7 @@ class Vocab:
         return cls(itos[len(SPECIALS):], min_count=d.get("min_count"))
 
     def save(self, path: str | Path) -> None:
-        Path(path).write_text(self.to_json())
+        atomic_text(path, self.to_json())
 
     @classmethod
     def load(cls, path: str | Path) -> "Vocab":

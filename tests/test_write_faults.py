@@ -60,7 +60,7 @@ def _rebuild_fails():
 
 def _no_debris(ds: Path) -> None:
     assert not list(ds.glob(".tmp-*")), list(ds.glob(".tmp-*"))
-    assert not list(ds.rglob("*.part"))
+    assert not list(ds.rglob(".*.tmp"))  # pipeline.atomic's temporary files
 
 
 def disk_with(budget: int):
@@ -171,7 +171,8 @@ def test_disk_full_while_updating_the_manifest_leaves_no_debris_and_a_later_run_
     real = pq.write_table
 
     def write_table(table, where, *args, **kwargs):
-        if Path(str(where)).name == "manifest.parquet.part":
+        name = Path(str(where)).name
+        if name.startswith(".manifest.parquet.") and name.endswith(".tmp"):
             with open(where, "wb") as f:
                 f.write(b"PAR1")
             raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(where))

@@ -11,14 +11,12 @@ instruction, or "#<index>" before the path_id is known) and the field.
 from __future__ import annotations
 
 import ast
-import json
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
+from pipeline.atomic import atomic_json
 from pipeline.dataset.connectivity import check_scan_id, load_json
 from pipeline.errors import InputError
 
@@ -193,20 +191,6 @@ def read_fgr2r(path, split: str):
 
 # ---------------------------------------------------------------------------- writing
 
-def _atomic_write_json(obj, path: Path):
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as fh:
-            json.dump(obj, fh)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def write_r2r(paths_df: pd.DataFrame, instructions_df: pd.DataFrame, path, with_chunks: bool = False) -> Path:
     """Write paths + their instructions as R2R JSON (atomically); returns the path written.
 
@@ -245,5 +229,5 @@ def write_r2r(paths_df: pd.DataFrame, instructions_df: pd.DataFrame, path, with_
             rec["new_instructions"] = repr([[s.split() for s in subs] for subs in subs_by[pid][:n]])
             rec["chunk_view"] = [[[int(a), int(b)] for a, b in v] for v in views_by[pid][:n]]
         records.append(rec)
-    _atomic_write_json(records, path)
+    atomic_json(path, records, fsync=True)
     return path

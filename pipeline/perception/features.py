@@ -17,13 +17,13 @@ from __future__ import annotations
 
 import base64
 import csv
-import os
 import sys
 from pathlib import Path
 from typing import Iterable, Iterator
 
 import numpy as np
 
+from pipeline.atomic import replacing
 from pipeline.perception import camera
 from pipeline.errors import InputError
 
@@ -73,32 +73,18 @@ def _check_views(scan: str, vp: str, feats, dim: int | None) -> np.ndarray:
     return a
 
 
-def _tmp_beside(path: Path) -> Path:
-    """A temporary name beside ``path``; the writers rename it into place once every row is
-    written, so nothing appears at ``path`` (or replaces what is there) on a failure."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    return path.with_name(f".{path.name}.tmp-{os.getpid()}")
-
-
 def write_tsv(path, items: Iterable[tuple[str, str, np.ndarray]], image_w=640, image_h=480, vfov=60) -> None:
     """Write the R2R TSV format (no header; scanId, viewpointId, image_w, image_h, vfov, base64
     float32 (36, D)), which :func:`read_tsv` and the R2R codebases read. Every row must have the
     same D. Written to a temporary file and renamed: a failure leaves no partial TSV."""
-    path = Path(path)
-    tmp = _tmp_beside(path)
     dim = None
-    try:
-        with open(tmp, "w", newline="") as f:
-            w = csv.DictWriter(f, delimiter="\t", fieldnames=TSV_FIELDS)
-            for scan, vp, feats in items:
-                a = _check_views(scan, vp, feats, dim)
-                dim = a.shape[1]
-                w.writerow({"scanId": scan, "viewpointId": vp, "image_w": image_w, "image_h": image_h, "vfov": vfov,
-                            "features": base64.b64encode(a.tobytes()).decode()})
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
+    with replacing(path) as tmp, open(tmp, "w", newline="") as f:
+        w = csv.DictWriter(f, delimiter="\t", fieldnames=TSV_FIELDS)
+        for scan, vp, feats in items:
+            a = _check_views(scan, vp, feats, dim)
+            dim = a.shape[1]
+            w.writerow({"scanId": scan, "viewpointId": vp, "image_w": image_w, "image_h": image_h, "vfov": vfov,
+                        "features": base64.b64encode(a.tobytes()).decode()})
 
 
 def write_h5(path, items: Iterable[tuple[str, str, np.ndarray]], image_w=640, image_h=480, vfov=60,
@@ -109,24 +95,18 @@ def write_h5(path, items: Iterable[tuple[str, str, np.ndarray]], image_w=640, im
     must have the same D. Atomic like :func:`write_tsv`; returns the number of datasets."""
     import h5py  # noqa: PLC0415
 
-    path = Path(path)
-    tmp = _tmp_beside(path)
     dim, n = None, 0
-    try:
-        with h5py.File(tmp, "w") as f:
-            for scan, vp, feats in items:
-                a = _check_views(scan, vp, feats, dim)
-                dim = a.shape[1]
-                k = key(scan, vp)
-                if k in f:
-                    raise ValueError(f"features of {k}: written twice")
-                d = f.create_dataset(k, data=a, compression=compression, track_times=False)
-                d.attrs.update({"scanId": scan, "viewpointId": vp, "image_w": image_w, "image_h": image_h,
-                                "vfov": vfov})
-                n += 1
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
+    with replacing(path) as tmp, h5py.File(tmp, "w") as f:
+        for scan, vp, feats in items:
+            a = _check_views(scan, vp, feats, dim)
+            dim = a.shape[1]
+            k = key(scan, vp)
+            if k in f:
+                raise ValueError(f"features of {k}: written twice")
+            d = f.create_dataset(k, data=a, compression=compression, track_times=False)
+            d.attrs.update({"scanId": scan, "viewpointId": vp, "image_w": image_w, "image_h": image_h,
+                            "vfov": vfov})
+            n += 1
     return n
 
 

@@ -23,6 +23,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 import pandas as pd
 
+from pipeline.atomic import atomic_bytes
 from pipeline.errors import InputError
 
 from pipeline.report import maps
@@ -752,12 +753,6 @@ def _r4r_from_scores(inputs: ReportInputs) -> tuple[_Input, tuple[str, ...]]:
     return r4r, tuple(inputs.splits)
 
 
-def _atomic_write(path: Path, data: bytes):
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_bytes(data)
-    tmp.replace(path)
-
-
 def build_document(inputs: ReportInputs) -> Document:
     """The report as a :class:`Document` (what :func:`build_report` renders)."""
     doc = Document(f"SAS pipeline report: {inputs.dataset}")
@@ -804,8 +799,8 @@ def build_report(inputs: ReportInputs, out_dir) -> tuple[Path, Path]:
     fig_dir = out_dir / "figures"
     fig_dir.mkdir(parents=True, exist_ok=True)
     for im in doc.images():
-        _atomic_write(fig_dir / im.name, im.png)
+        atomic_bytes(fig_dir / im.name, im.png)
     md, html_path = out_dir / "report.md", out_dir / "report.html"
-    _atomic_write(md, doc.markdown("figures").encode("utf-8"))
-    _atomic_write(html_path, doc.html().encode("utf-8"))
+    atomic_bytes(md, doc.markdown("figures").encode("utf-8"))
+    atomic_bytes(html_path, doc.html().encode("utf-8"))
     return md, html_path

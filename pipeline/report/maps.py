@@ -23,6 +23,7 @@ from matplotlib.collections import LineCollection
 from matplotlib.figure import Figure
 from matplotlib.patches import FancyArrowPatch, Rectangle
 
+from pipeline.atomic import atomic_bytes
 from pipeline.errors import InputError
 
 VIEWPOINT_COLUMNS = ("scan", "viewpoint", "x", "y")
@@ -204,13 +205,8 @@ def draw_trajectory(target, viewpoints: pd.DataFrame, edges: pd.DataFrame, path:
     floor_band, legend, extent="house"|"path", margin).
     """
     if isinstance(target, (str, Path)):
-        out = Path(target)
         png = trajectory_png(viewpoints, edges, path, landmarks=landmarks, title=title, rooms=rooms, scan=scan,
                              **kwargs)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        tmp = out.with_name(f".{out.name}.tmp")
-        tmp.write_bytes(png)
-        tmp.replace(out)
-        return out
+        return atomic_bytes(target, png)
     return draw_on_axes(target, viewpoints, edges, path, landmarks=landmarks, title=title, rooms=rooms,
                         scan=scan, **kwargs)

@@ -12,13 +12,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import re
 import sys
 from pathlib import Path
 
-import numpy as np
 import pandas as pd
+
+from pipeline.atomic import atomic_text
 
 MAIN = ["BLEU-4", "METEOR", "ROUGE-L", "CIDEr"]
 GROUND = ["landmark_precision", "landmark_recall", "landmark_ref_precision", "first_turn", "turn_sequence",
@@ -209,20 +209,14 @@ def results_markdown(root: Path) -> str:
 
 def write_docs(root: Path, repo: Path) -> None:
     """docs/RESULTS.md and the README block between the headline markers, both atomically."""
-    _atomic(repo / "docs" / "RESULTS.md", results_markdown(root))
+    atomic_text(repo / "docs" / "RESULTS.md", results_markdown(root))
     readme = repo / "README.md"
     text = readme.read_text()
     if HEADLINE_BEGIN not in text or HEADLINE_END not in text:
         raise SystemExit(f"{readme}: no headline markers ({HEADLINE_BEGIN!r} ... {HEADLINE_END!r})")
     new = re.sub(re.escape(HEADLINE_BEGIN) + r".*?" + re.escape(HEADLINE_END),
                  lambda _: f"{HEADLINE_BEGIN}\n{headline(root)}\n{HEADLINE_END}", text, flags=re.S)
-    _atomic(readme, new)
-
-
-def _atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+    atomic_text(readme, new)
 
 
 def main(argv=None) -> int:

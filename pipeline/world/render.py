@@ -15,6 +15,7 @@ Per pixel outputs:
 """
 from __future__ import annotations
 
+import contextlib
 import os
 import zlib
 from pathlib import Path
@@ -23,6 +24,7 @@ from typing import Callable
 import numpy as np
 import pandas as pd
 
+from pipeline.atomic import replacing
 from pipeline.perception import camera
 from pipeline.errors import InputError
 from pipeline.perception.open3d_loader import import_open3d
@@ -312,9 +314,10 @@ def _check_ids(house: House) -> None:
 
 class ViewsWriter:
     """Writes the per-scan views HDF5 (the layout :func:`render_house` documents) atomically:
-    into a temporary file beside the target, ``os.replace``-d on a clean exit, deleted on an
-    error, so a failure never leaves a file that looks complete. Used by the direct renderer
-    and by the skybox importer (:mod:`pipeline.perception.skybox`), so both write the same file.
+    into a temporary file beside the target (:func:`pipeline.atomic.replacing`), renamed onto
+    it on a clean exit, deleted on an error, so a failure never leaves a file that looks
+    complete. Used by the direct renderer and by the skybox importer
+    (:mod:`pipeline.perception.skybox`), so both write the same file.
 
     ``attrs`` are extra root attributes (e.g. ``source``). ``rows`` is the manifest (one row per
     dataset: scan, viewpoint, dataset, key, shape, dtype)."""
@@ -329,16 +332,24 @@ class ViewsWriter:
         self.h5_path = Path(h5_path)
         self.scan, self.width, self.height, self.vfov_deg = scan, int(width), int(height), float(vfov_deg)
         self.attrs = dict(attrs or {})
-        self.tmp = self.h5_path.with_name(f".{self.h5_path.name}.tmp-{os.getpid()}")
+        self._stack = None
         self.rows: list[tuple] = []
         self._f = None
 
     def __enter__(self) -> "ViewsWriter":
         import h5py  # noqa: PLC0415 - only the writer needs it
 
-        self.h5_path.parent.mkdir(parents=True, exist_ok=True)
-        # track_times=False (below) and no libver timestamps: identical input -> identical bytes.
-        f = self._f = h5py.File(self.tmp, "w")
+        # the file is closed, then renamed into place (or removed on an error) on exit; a
+        # failure below unwinds both at once
+        with contextlib.ExitStack() as stack:
+            tmp = stack.enter_context(replacing(self.h5_path))
+            # track_times=False (below) and no libver timestamps: identical input -> identical bytes.
+            f = self._f = stack.enter_context(h5py.File(tmp, "w"))
+            self._write_root_attrs(f)
+            self._stack = stack.pop_all()
+        return self
+
+    def _write_root_attrs(self, f) -> None:
         f.attrs["scan"] = self.scan
         f.attrs["format_version"] = FORMAT_VERSION
         f.attrs["width"] = self.width
@@ -351,7 +362,6 @@ class ViewsWriter:
         f.attrs["instance_ids"] = "Obj.object_id of the hit object; 0 = floor/ceiling/walls; -1 = miss"
         for k, val in self.attrs.items():
             f.attrs[k] = val
-        return self
 
     def add(self, viewpoint: str, views: dict, attrs: dict) -> None:
         """One viewpoint: ``views`` rgb (36,H,W,3) uint8, depth (36,H,W) float32, instance
@@ -370,14 +380,8 @@ class ViewsWriter:
             self.rows.append((self.scan, viewpoint, name, f"{viewpoint}/{name}", list(arr.shape), str(arr.dtype)))
 
     def __exit__(self, exc_type, exc, tb) -> bool:
-        try:
-            self._f.close()
-        finally:
-            if exc_type is None:
-                os.replace(self.tmp, self.h5_path)
-            else:
-                self.tmp.unlink(missing_ok=True)
-        return False
+        stack, self._stack = self._stack, None
+        return stack.__exit__(exc_type, exc, tb)
 
     def manifest(self) -> pd.DataFrame:
         return pd.DataFrame(self.rows, columns=["scan", "viewpoint", "dataset", "key", "shape", "dtype"])
@@ -392,7 +396,7 @@ def render_house(house: House, h5_path: str | os.PathLike, width: int = DEFAULT_
     Layout: root attributes (scan, width, height, vfov_deg, K, conventions, format_version);
     one group per viewpoint id with datasets ``rgb`` (36,H,W,3) uint8, ``depth`` (36,H,W)
     float32, ``instance`` (36,H,W) int32, chunked one view per chunk, and attributes
-    x, y, z, room_id. Written to a temporary file beside the target, then ``os.replace``-d
+    x, y, z, room_id. Written to a temporary file beside the target, then renamed onto it
     so a failure never leaves a file that looks complete. ``progress(done, total)`` is
     called after each viewpoint. Returns the manifest (one row per dataset): scan,
     viewpoint, dataset, key (HDF5 path), shape (list), dtype.

@@ -20,7 +20,6 @@ from __future__ import annotations
 import io
 import json
 import math
-import os
 from pathlib import Path
 from typing import Callable
 
@@ -29,6 +28,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 from tqdm import tqdm
 
+from pipeline.atomic import atomic_bytes
 from pipeline.perception import camera
 from pipeline.world.generate import (SPLITS, Obstacles, WorldConfig, generate_house, house_rng, random_scan_id,
                        sample_paths, segments_blocked)
@@ -40,18 +40,6 @@ WORLD_FORMAT = 1
 
 class WorldFileError(ValueError):
     """A world file that is missing a field or is not what `write_world` writes."""
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        with open(tmp, "wb") as fh:
-            fh.write(data)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
 
 
 def _json_bytes(obj, indent=None) -> bytes:
@@ -219,7 +207,7 @@ def write_world(config: WorldConfig, out_dir: Path, progress: Callable[[int, int
     files: list[Path] = []
 
     def put(rel: str, data: bytes):
-        _atomic_write(out_dir / rel, data)
+        atomic_bytes(out_dir / rel, data)
         files.append(Path(rel))
 
     for h in houses:
@@ -260,7 +248,7 @@ def write_world(config: WorldConfig, out_dir: Path, progress: Callable[[int, int
         "instructions": {s: sum(len(r["instructions"]) for r in records[s]) for s in SPLITS},
         "files": sorted(str(f) for f in files) + ["world.json"],
     }
-    _atomic_write(out_dir / "world.json", _json_bytes(summary, indent=2))
+    atomic_bytes(out_dir / "world.json", _json_bytes(summary, indent=2))
     return summary
 
 
@@ -308,7 +296,7 @@ def write_skyboxes(house: House, poses: dict[str, np.ndarray], skybox_dir: Path,
         files[sb.DEPTH_FILE.format(pano=v.viewpoint)] = _png16_bytes(sky["depth"])
         for name, data in files.items():
             rel = Path(house.scan) / sb.SKYBOX_SUBDIR / name
-            _atomic_write(root / rel, data)
+            atomic_bytes(root / rel, data)
             out.append(rel)
         if progress is not None:
             progress(i + 1, len(house.viewpoints))

@@ -22,6 +22,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
+from pipeline.atomic import atomic_write
 from pipeline.errors import InputError
 
 TINY = "fasterrcnn_tiny"
@@ -143,13 +144,12 @@ def roi_feature_dim(model: nn.Module) -> int:
 
 def save_detector(model: nn.Module, path: str | os.PathLike, class_names: list[str], build: dict,
                   training: dict | None = None) -> Path:
-    """Write a checkpoint atomically (temporary file + ``os.replace``): a dict with
+    """Write a checkpoint atomically (:func:`pipeline.atomic.atomic_write`): a dict with
     ``format``, ``model_state``, ``arch``, ``class_names``, ``min_size``, ``max_size``,
     ``build`` (the :func:`build_detector` kwargs) and ``training`` (config and stats)."""
     path = Path(path)
     if len(class_names) != int(build["num_classes"]):
         raise ValueError(f"{len(class_names)} class names for a {build['num_classes']}-class model")
-    path.parent.mkdir(parents=True, exist_ok=True)
     ckpt = {
         "format": CHECKPOINT_FORMAT,
         "model_state": {k: v.detach().cpu() for k, v in model.state_dict().items()},
@@ -161,14 +161,7 @@ def save_detector(model: nn.Module, path: str | os.PathLike, class_names: list[s
         "training": dict(training or {}),
         "torch_version": str(torch.__version__),
     }
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        torch.save(ckpt, tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    return path
+    return atomic_write(path, lambda tmp: torch.save(ckpt, tmp))
 
 
 def read_checkpoint(checkpoint_path: str | os.PathLike) -> dict:
