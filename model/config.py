@@ -1,9 +1,9 @@
 """Configuration dataclasses for the speaker models and their training.
 
 `SpeakerConfig` holds every dimension and switch of a speaker (SAS and the two baselines);
-`TrainConfig` holds everything the training loop needs. Both are plain dataclasses that
-round-trip through JSON (`to_dict` / `from_dict`), because they are stored inside every
-checkpoint and compared on resume.
+`TrainConfig` holds everything the training loop needs. Both round-trip through JSON
+(:class:`pipeline.config.Config`), because they are stored inside every checkpoint and
+compared on resume.
 
 Profiles:
 
@@ -31,24 +31,13 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
+from pipeline.config import Config
+
 ARCHS = ("sas", "speaker_follower", "envdrop")
 
 
-def _from_dict(cls, d: dict[str, Any]):
-    names = {f.name for f in dataclasses.fields(cls)}
-    unknown = set(d) - names
-    if unknown:
-        raise ValueError(f"{cls.__name__}: unknown field(s) {sorted(unknown)}; known: {sorted(names)}")
-    kw = dict(d)
-    for f in dataclasses.fields(cls):
-        # JSON turns tuples into lists; keep the dataclass comparable after a round trip.
-        if f.name in kw and isinstance(kw[f.name], list) and isinstance(f.default, tuple):
-            kw[f.name] = tuple(kw[f.name])
-    return cls(**kw)
-
-
 @dataclass(frozen=True)
-class SpeakerConfig:
+class SpeakerConfig(Config):
     """Every dimension and switch of a speaker.
 
     Feature dims (``n_views``, ``view_dim``, ``obj_dim``, ``max_objects``, ``sem_dim``) must
@@ -158,16 +147,10 @@ class SpeakerConfig:
         kw["obj_geo_dim"] = min(kw.get("obj_geo_dim", self.obj_geo_dim), kw["obj_dim"])
         return dataclasses.replace(self, **kw)
 
-    def replace(self, **kw) -> "SpeakerConfig":
-        return dataclasses.replace(self, **kw)
-
-    def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
-
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "SpeakerConfig":
         # configs stored before a field existed meant the behaviour of that time
-        return _from_dict(cls, {**_SPEAKER_LEGACY, **d})
+        return super().from_dict({**_SPEAKER_LEGACY, **d})
 
 
 # SpeakerConfig fields added after checkpoints were written, with the value that reproduces
@@ -183,7 +166,7 @@ RESUME_SAFE_FIELDS = frozenset({"iterations", "val_every", "ckpt_every", "log_ev
 
 
 @dataclass(frozen=True)
-class TrainConfig:
+class TrainConfig(Config):
     """Everything the training loop needs. Defaults: a small CPU run."""
 
     iterations: int = 2000
@@ -245,15 +228,3 @@ class TrainConfig:
                   val_every=2000, ckpt_every=2000, log_every=50)
         kw.update(overrides)
         return cls(**kw)
-
-    def replace(self, **kw) -> "TrainConfig":
-        return dataclasses.replace(self, **kw)
-
-    def to_dict(self) -> dict[str, Any]:
-        d = dataclasses.asdict(self)
-        d["betas"] = list(d["betas"])
-        return d
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "TrainConfig":
-        return _from_dict(cls, d)

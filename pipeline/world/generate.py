@@ -15,11 +15,12 @@ are exact after the JSON round trip. Every random draw comes from the generator 
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, fields
+from dataclasses import dataclass
 
 import networkx as nx
 import numpy as np
 
+from pipeline.config import Config
 from pipeline.world.house import CAMERA_HEIGHT, WALL_HEIGHT, Box, Door, House, Obj, Room, Viewpoint
 from pipeline.world.catalogue import CLASS_COLORS, CLASSES, FLAT_HEIGHT, ROOM_TEMPLATES, Item
 
@@ -48,7 +49,9 @@ class WorldConfigError(ValueError):
 
 
 @dataclass(frozen=True)
-class WorldConfig:
+class WorldConfig(Config):
+    config_error = WorldConfigError
+
     seed: int = 0
     n_train_houses: int = 6          # houses of train and val_seen
     n_unseen_houses: int = 2         # houses of val_unseen
@@ -97,17 +100,6 @@ class WorldConfig:
         return cls(seed=seed, n_train_houses=61, n_unseen_houses=11, n_test_houses=18,
                    rooms_per_house=(8, 13), viewpoints_per_house=(60, 90), train_paths_per_house=75,
                    val_seen_paths_per_house=6, val_unseen_paths_per_house=70, test_paths_per_house=100)
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "WorldConfig":
-        names = {f.name for f in fields(cls)}
-        unknown = sorted(set(d) - names)
-        if unknown:
-            raise WorldConfigError(f"WorldConfig: unknown fields {unknown}")
-        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
-
-    def to_dict(self) -> dict:
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
 
     def house_plan(self) -> list[tuple[str, int]]:
         """(group, index) per house: group "seen" (train + val_seen), "val_unseen" or "test"."""

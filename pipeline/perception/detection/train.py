@@ -14,20 +14,21 @@ import logging
 import math
 import os
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from typing import Callable, Sequence
 
 import numpy as np
 import torch
 
 from pipeline.perception.detection.model import build_detector, build_kwargs, save_detector
+from pipeline.config import Config
 from pipeline.errors import InputError
 
 log = logging.getLogger(__name__)
 
 
 @dataclass
-class TrainConfig:
+class TrainConfig(Config):
     """CPU-sized defaults; ``configs/`` profiles can scale them up."""
 
     arch: str = "fasterrcnn_tiny"  # see pipeline.perception.detection.tiny; torchvision's archs for real images
@@ -200,7 +201,7 @@ def train_detector(samples: Sequence, class_names: Sequence[str], cfg: TrainConf
     model.eval()
     if out_path is not None:
         save_detector(model, out_path, class_names, build,
-                      training={"config": asdict(cfg), "seed": int(seed),
+                      training={"config": cfg.to_dict(), "seed": int(seed),
                                 **{k: v for k, v in stats.items() if k != "components_last"},
                                 "components_last": stats["components_last"]})
     stats["model"] = model
