@@ -251,11 +251,17 @@ def test_student_forcing_training_lowers_the_loss_on_a_tiny_case():
     tc = TrainConfig(forcing="student", use_uls=False, use_tal=False)
     opt = torch.optim.Adam(model.parameters(), lr=1e-2)
     losses = []
-    for it in range(60):
-        loss, st = speaker_loss(model, b, tc, iteration=it)
+    for it in range(60):  # every input the model's own (share 1): the loss still falls on a memorisable case
+        loss, st = speaker_loss(model, b, tc, iteration=it, share=1.0)
         opt.zero_grad()
         loss.backward()
         opt.step()
         losses.append(st["lm"])
     assert np.mean(losses[-5:]) < 0.5 * np.mean(losses[:5]), (losses[:5], losses[-5:])
     assert "sf_agree" in st and 0.0 <= st["sf_agree"] <= 1.0
+    # the default schedule: teacher forcing at the start, STUDENT_SHARE_MAX at the last iteration
+    from model.losses import STUDENT_SHARE_MAX, student_share
+
+    run = TrainConfig(iterations=101, forcing="student")
+    assert student_share(run, 0) == 0.0 and student_share(run, 50) == pytest.approx(STUDENT_SHARE_MAX / 2)
+    assert student_share(run, 100) == pytest.approx(STUDENT_SHARE_MAX) and 0 < STUDENT_SHARE_MAX < 1
