@@ -126,7 +126,7 @@ class ARLConfig:
     batch_size: int = 8
     # --- reward pre-training: before the first policy phase ---
     reward_pretrain: int = 400        # at most this many reward-only iterations (0: none)
-    reward_pretrain_min: int = 50     # and at least this many
+    reward_pretrain_min: int = 50     # and at least this many (or all of reward_pretrain, if fewer)
     reward_pretrain_target: float = 0.75   # stop once the held-out accuracy reaches it
     reward_eval_every: int = 50       # held-out accuracy every N pre-training iterations
     # --- optimisers (AdamW) ---
@@ -179,9 +179,8 @@ class ARLConfig:
             raise ValueError(f"ARLConfig.sample_max_len: expected >= 1 or None, got {self.sample_max_len}")
         if self.iterations < 0 or self.temperature <= 0 or self.reward_pretrain < 0:
             raise ValueError("ARLConfig: iterations and reward_pretrain must be >= 0 and temperature > 0")
-        if not 0 <= self.reward_pretrain_min <= max(self.reward_pretrain, 0) and self.reward_pretrain:
-            raise ValueError(f"ARLConfig.reward_pretrain_min: expected 0..reward_pretrain "
-                             f"({self.reward_pretrain}), got {self.reward_pretrain_min}")
+        if self.reward_pretrain_min < 0:
+            raise ValueError(f"ARLConfig.reward_pretrain_min: expected >= 0, got {self.reward_pretrain_min}")
         if isinstance(self.reward, dict):  # tolerate a dict (JSON) for the nested config
             object.__setattr__(self, "reward", RewardConfig.from_dict(self.reward))
 
@@ -898,7 +897,7 @@ def train_arl(cfg: ARLConfig, speaker_checkpoint: str | Path, train_ds: SpeakerD
                     acc = rec.get("heldout_reward_acc")
                     pre["heldout_reward_acc"] = acc
                     reached = acc is not None and acc >= cfg.reward_pretrain_target
-                    if n_pre == cfg.reward_pretrain or (reached and n_pre >= cfg.reward_pretrain_min):
+                    if n_pre >= cfg.reward_pretrain or (reached and n_pre >= cfg.reward_pretrain_min):
                         pre["done"] = True
                         bar.total = total()
                         bar.refresh()
