@@ -2,6 +2,10 @@
 
 `luigi --module tasks All --local-scheduler` runs the whole DAG. Every stage's tunables are
 read from the section of `luigi.cfg` named after its class.
+
+Task modules import their logic (`pipeline.*`, `model.*`) inside the methods that use it, so
+loading the DAG and checking a complete tree never imports torch, spaCy or matplotlib; the
+code fingerprints find those imports all the same (dag/stage.py, code closure).
 """
 import os
 

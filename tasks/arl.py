@@ -12,8 +12,6 @@ import shutil
 
 import luigi
 
-from model import arl as model_arl
-from model import reward as model_reward
 from dag.stage import Stage, dataset
 from tasks.speaker import (VARIANTS, SpeakerData, TrainSpeaker, set_torch_threads, speaker_requires,
                            torch_threads_param)
@@ -56,6 +54,9 @@ class TrainARL(Stage):
                 "speaker": TrainSpeaker(variant=self.base)}
 
     def config(self) -> model_arl.ARLConfig:
+        from model import arl as model_arl
+        from model import reward as model_reward
+
         if self.profile == "paper":
             base = model_arl.ARLConfig.paper(arch=self.reward)
         else:
@@ -66,6 +67,8 @@ class TrainARL(Stage):
         return dataset().dataset_dir() / ".work" / f"arl_{self.reward}-{self.fingerprint()[:16]}"
 
     def build(self, out):
+        from model import arl as model_arl
+
         from model import train as model_train
 
         set_torch_threads(self.threads)

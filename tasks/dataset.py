@@ -8,7 +8,6 @@ from pathlib import Path
 
 import luigi
 
-from pipeline.dataset import importer as dataset_io
 from dag.stage import Stage, dataset
 
 SPLITS = {"synthetic": ["train", "val_seen", "val_unseen", "test"],
@@ -42,6 +41,8 @@ class ImportDataset(Stage):
         return [d / sub for sub in ("R2R", "FGR2R", "connectivity", "rooms")]
 
     def build(self, out):
+        from pipeline.dataset import importer as dataset_io
+
         src = self.source_dir()
         rooms = src / "ground_truth" / "viewpoint_rooms.parquet" if dataset().name == "synthetic" else None
         tables = dataset_io.import_dataset(

@@ -9,9 +9,7 @@ DeriveR4R writes ``r4r/paths.parquet`` and ``r4r/instructions.parquet`` with spl
 import luigi
 import pandas as pd
 
-from pipeline.dataset import graph
 from pipeline.language import path_mixing
-from pipeline.dataset import r4r
 from dag.stage import Stage
 from tasks.dataset import ImportDataset
 
@@ -72,6 +70,9 @@ class DeriveR4R(Stage):
         return {"import": ImportDataset()}
 
     def build(self, out):
+        from pipeline.dataset import graph
+        from pipeline.dataset import r4r
+
         d = self.input_dirs()["import"]
         paths = pd.read_parquet(d / "paths.parquet")
         ins = pd.read_parquet(d / "instructions.parquet")

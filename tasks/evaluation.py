@@ -17,15 +17,6 @@ import json
 import luigi
 import pandas as pd
 
-from pipeline.dataset import augment
-from pipeline.evaluation import landmarks
-from pipeline.language import nlp
-from pipeline.language import referral
-from pipeline.evaluation import scoring
-from pipeline.evaluation import floors as floors_lib  # (Score has a `floors` parameter)
-from pipeline.evaluation import seeds as seeds_lib
-from pipeline.evaluation.scoring import diversity, grounding
-from pipeline.evaluation.scoring import tables as score_tables
 from dag.stage import Stage, dataset
 from tasks.generate import Generate
 from tasks.speaker import SpeakerData, speaker_requires
@@ -42,6 +33,9 @@ def _references(task_dirs) -> pd.DataFrame:
 
 def score_generations(gens: pd.DataFrame, refs: pd.DataFrame, scorer, progress=None) -> pd.DataFrame:
     """Every (model, split) of ``gens`` scored with one Scorer -> scores rows."""
+    from pipeline.evaluation import scoring
+    from pipeline.evaluation.scoring import tables as score_tables
+
     rows = []
     groups = list(gens.groupby(["model", "split"], sort=True))
     for n, ((model, split), g) in enumerate(groups):
@@ -104,6 +98,11 @@ class Score(Stage):
         return seeds[:1] if model.startswith("arl_") else seeds
 
     def build(self, out):
+        from pipeline.evaluation import scoring
+        from pipeline.evaluation import seeds as seeds_lib
+        from pipeline.language import nlp
+        from pipeline.language import referral
+
         d = self.input_dirs()
         refs = _references(d)
         learnt = pd.concat([pd.read_parquet(d[f"gen.{m}.seed{s}"] / "generations.parquet")
@@ -158,6 +157,9 @@ class Score(Stage):
 
     def _bootstrap(self, gens, refs, scorer) -> pd.DataFrame:
         """Paired bootstrap of each ``compare`` model against ``baseline`` on ``bootstrap_splits``."""
+        from pipeline.evaluation import scoring
+        from pipeline.evaluation.scoring import tables as score_tables
+
         # models this run does not score (e.g. Report(models=["sas"])) are left out, not an error
         scored = set(gens["model"])
         compare = [m for m in self.compare if m in scored and m != self.baseline] if self.baseline in scored else []
@@ -195,6 +197,9 @@ class Score(Stage):
     @staticmethod
     def _diversity(gens, refs) -> pd.DataFrame:
         """Length / distinct-n rows per model and split, and for the humans (first reference per path)."""
+        from pipeline.evaluation import floors as floors_lib
+        from pipeline.evaluation.scoring import diversity
+
         rows = []
         for (m, s), g in gens.groupby(["model", "split"]):
             for k, v in diversity.diversity(g["text"]).items():
@@ -212,6 +217,8 @@ class Score(Stage):
     @staticmethod
     def _grounding(gens, refs) -> pd.DataFrame:
         """Turn / room / stop-word agreement with the references per model and split."""
+        from pipeline.evaluation.scoring import grounding
+
         rows = []
         for (m, s), g in gens.groupby(["model", "split"]):
             res = grounding.grounding_scores(g, refs[refs.split == s])
@@ -222,6 +229,8 @@ class Score(Stage):
 
     @staticmethod
     def _landmarks(d, gens, refs) -> pd.DataFrame:
+        from pipeline.evaluation import landmarks
+
         from tasks.perception import _world_classes
 
         names = dict(enumerate(["__background__"] + _world_classes(d["world"])))
@@ -262,6 +271,8 @@ class Ablation(Stage):
                 "gen": {k: Generate(variant=v) for k, v in self.ROWS.items()}}
 
     def build(self, out):
+        from pipeline.evaluation import scoring
+
         d = self.input_dirs()
         refs = _references(d)
         gens = pd.concat([pd.read_parquet(d[f"gen.{k}"] / "generations.parquet") for k in self.ROWS],
@@ -290,6 +301,8 @@ class ExportAugmentation(Stage):
         return {**speaker_requires(with_pm=False), "model": Generate(variant=self.model).model_task()}
 
     def build(self, out):
+        from pipeline.dataset import augment
+
         import time
 
         from model import decode as model_decode

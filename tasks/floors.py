@@ -14,7 +14,6 @@ import time
 import luigi
 import pandas as pd
 
-from pipeline.evaluation import floors
 from dag.stage import Stage
 from tasks.speaker import evaluation_splits
 
@@ -35,6 +34,8 @@ class Floors(Stage):
         return {"import": ImportDataset(), "r4r": DeriveR4R()}
 
     def build(self, out):
+        from pipeline.evaluation import floors
+
         d = self.input_dirs()
         cols_p = ["split", "path_id", "scan", "path", "heading", "distance"]
         cols_i = ["split", "instr_id", "path_id", "text"]

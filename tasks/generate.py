@@ -10,8 +10,6 @@ from __future__ import annotations
 import luigi
 import pandas as pd
 
-from model import decode as model_decode
-from model import train as model_train
 from dag.stage import Stage, dataset
 from tasks.speaker import (SpeakerData, TrainSpeaker, evaluation_splits, set_torch_threads, speaker_requires,
                            torch_threads_param)
@@ -49,6 +47,9 @@ class Generate(Stage):
         return {**speaker_requires(with_pm=False), "model": self.model_task()}
 
     def build(self, out):
+        from model import decode as model_decode
+        from model import train as model_train
+
         set_torch_threads(self.threads)
         ckpt = self.input_dirs()["model"] / "best.pt"
         model, vocab, mc = model_train.load_speaker(ckpt)

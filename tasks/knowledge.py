@@ -17,10 +17,6 @@ import luigi
 import numpy as np
 import pandas as pd
 
-from pipeline.knowledge import conceptnet
-from pipeline.perception import features
-from pipeline.knowledge import glove
-from pipeline.knowledge import triples
 from dag.stage import Stage
 from tasks.dataset import ImportDataset
 
@@ -47,6 +43,11 @@ class KnowledgeTriples(Stage):
         return paths
 
     def build(self, out):
+        from pipeline.knowledge import conceptnet
+        from pipeline.knowledge import glove
+        from pipeline.knowledge import triples
+        from pipeline.perception import features
+
         d = self.input_dirs()
         vps = pd.read_parquet(d["import"] / "viewpoints.parquet")
         objects = pd.read_parquet(d["objects"] / "objects3d.parquet")

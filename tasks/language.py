@@ -15,11 +15,6 @@ import luigi
 import numpy as np
 import pandas as pd
 
-from pipeline.language import actions
-from pipeline.language import align
-from pipeline.language import nlp
-from pipeline.language import referral
-from pipeline.dataset.importer import ARROW_SCHEMAS
 from dag.stage import Stage
 from tasks.dataset import ImportDataset
 
@@ -37,6 +32,10 @@ class AlignSubInstructions(Stage):
         return {"import": ImportDataset()}
 
     def build(self, out):
+        from pipeline.dataset.importer import ARROW_SCHEMAS
+        from pipeline.language import align
+        from pipeline.language import nlp
+
         d = self.input_dirs()["import"]
         ins = pd.read_parquet(d / "instructions.parquet")
         paths = pd.read_parquet(d / "paths.parquet")
@@ -69,6 +68,10 @@ class ParseActions(Stage):
         return {"align": AlignSubInstructions()}
 
     def build(self, out):
+        from pipeline.language import actions
+        from pipeline.language import nlp
+        from pipeline.language import referral
+
         ins = pd.read_parquet(self.input_dirs()["align"] / "instructions.parquet")
         model = nlp.load_nlp(self.spacy_model)
         texts = actions.explode_instructions(ins)

@@ -11,9 +11,6 @@ import luigi
 import numpy as np
 import pandas as pd
 
-from pipeline.perception import camera
-from pipeline.perception import features
-from pipeline.perception import lift
 from dag.stage import ShardedStage, Stage, dataset
 from tasks.dataset import ImportDataset
 
@@ -41,6 +38,8 @@ class ViewFeaturesScan(Stage):
         return {"render": render_shard(self.scan)}
 
     def build(self, out):
+        from pipeline.perception import features
+
         from pipeline.world import render
 
         h5 = self.input_dirs()["render"] / "views.h5"
@@ -100,6 +99,8 @@ class ViewFeatures(ShardedStage):
         return [ViewFeaturesScan(scan=s, backend=b, resnet_weights=self.resnet_weights) for s in world_scans()]
 
     def merge(self, out, shards):
+        from pipeline.perception import features
+
         vps = pd.read_parquet(self.input_dirs()["import"] / "viewpoints.parquet")
         keys = (vps.scan + "_" + vps.viewpoint).tolist()
         b = self.chosen_backend()
@@ -508,6 +509,9 @@ class LiftBoxesScan(Stage):
         return {"boxes": boxes, "render": render_shard(self.scan), "import": ImportDataset(), "world": BuildWorld()}
 
     def build(self, out):
+        from pipeline.perception import camera
+        from pipeline.perception import lift
+
         from pipeline.world import render
 
         d = self.input_dirs()
@@ -589,6 +593,8 @@ class LiftBoxes(ShardedStage):
                               fuse_views=self.fuse_views, amodal_depth=self.amodal_depth) for s in world_scans()]
 
     def merge(self, out, shards):
+        from pipeline.perception import lift
+
         d = self.input_dirs()
         obj = pd.concat([pd.read_parquet(t.path("objects3d.parquet")) for t in shards], ignore_index=True)
         out.write_parquet("objects3d.parquet", obj)

@@ -12,8 +12,6 @@ import luigi
 import numpy as np
 import pandas as pd
 
-from pipeline import report
-from pipeline.report import results as results_doc
 from dag.stage import Stage, dataset
 from tasks.evaluation import DEFAULT_MODELS, Ablation, ExportAugmentation, Score
 
@@ -60,6 +58,9 @@ class Report(Stage):
         return list(Score(models=self.models).floors)
 
     def build(self, out):
+        from pipeline import report
+        from pipeline.report import results as results_doc
+
         d = self.input_dirs()
         root = dataset().dataset_dir()
         rel = lambda p: str(p.relative_to(root))  # noqa: E731

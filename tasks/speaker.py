@@ -21,11 +21,7 @@ import shutil
 import luigi
 import pandas as pd
 
-from model import artifacts as model_artifacts
 from model import config as model_config
-from model import data as model_data
-from model import train as model_train
-from model import instruction_vocab as model_vocab
 from dag.stage import Stage, dataset
 
 # variant -> overrides of TrainConfig / SpeakerConfig fields, plus "use_pm" (train on path-mixing pairs)
@@ -124,6 +120,8 @@ class SpeakerData:
 
     def __init__(self, task: "Stage", use_pm: bool, use_structural: bool, use_semantic: bool,
                  extra: tuple[pd.DataFrame, pd.DataFrame] | None = None):
+        from model import artifacts as model_artifacts
+
         d = task.input_dirs()
         self.viewpoints = pd.read_parquet(d["import"] / "viewpoints.parquet")
         self.edges = pd.read_parquet(d["import"] / "edges.parquet")
@@ -155,6 +153,8 @@ class SpeakerData:
             fit_keys=train_keys, use_objects=use_structural, use_semantic=use_semantic)
 
     def dataset(self, splits: list[str], vocab, name: str, max_steps: int = 40, max_len: int = 80):
+        from model import data as model_data
+
         p = self.paths[self.paths.split.isin(splits)]
         i = self.instructions[self.instructions.split.isin(splits)]
         return model_data.SpeakerDataset(p, i, self.edges, self.viewpoints, self.provider, vocab,
@@ -228,6 +228,9 @@ class TrainSpeaker(Stage):
         return dataset().dataset_dir() / ".work" / f"train_{self.variant}_seed{self.seed}-{self.fingerprint()[:16]}"
 
     def build(self, out):
+        from model import instruction_vocab as model_vocab
+        from model import train as model_train
+
         set_torch_threads(self.threads)
         tc, mc = self.configs()
         data = SpeakerData(self, use_pm=self.overrides().get("use_pm", False),

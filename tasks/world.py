@@ -35,14 +35,14 @@ import luigi
 import numpy as np
 import pandas as pd
 
-from pipeline.dataset import connectivity
-from pipeline.perception import skybox
-from pipeline.world import generate, render, write
+from pipeline.world import render
 from dag.stage import ShardedStage, Stage, dataset
 
 
 def _world_params():
     """One luigi parameter per WorldConfig field, so every tunable lives in [BuildWorld]."""
+    from pipeline.world import generate
+
     params = {}
     for f in dataclasses.fields(generate.WorldConfig):
         default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
@@ -61,6 +61,8 @@ def _world_params():
 
 def world_scans() -> list[str]:
     """Scan ids of the configured world, known before it is built (sorted)."""
+    from pipeline.world import write
+
     return sorted(write.scan_ids(BuildWorld().world_config()))
 
 
@@ -71,6 +73,8 @@ class BuildWorld(Stage):
     locals().update(_world_params())
 
     def world_config(self) -> "generate.WorldConfig":
+        from pipeline.world import generate
+
         kw = {}
         for f in dataclasses.fields(generate.WorldConfig):
             v = getattr(self, f.name)
@@ -78,6 +82,8 @@ class BuildWorld(Stage):
         return generate.WorldConfig(**kw)
 
     def build(self, out):
+        from pipeline.world import write
+
         write.write_world(self.world_config(), out.dir,
                           progress=lambda done, total: self.progress(done, total, "houses"))
 
@@ -97,6 +103,10 @@ class WriteSkyboxesScan(Stage):
         return {"world": BuildWorld()}
 
     def build(self, out):
+        from pipeline.dataset import connectivity
+        from pipeline.perception import skybox
+        from pipeline.world import write
+
         world = self.input_dirs()["world"]
         h = write.load_house(world, self.scan)
         poses = skybox.load_poses(world / "connectivity" / f"{self.scan}{connectivity.CONNECTIVITY_SUFFIX}")
@@ -186,6 +196,8 @@ class RenderViewsScan(Stage):
         return req
 
     def external_inputs(self):
+        from pipeline.perception import skybox
+
         if self.source != "skybox" or not self.skybox_dir:
             return []
         ins = [skybox.scan_skybox_dir(self.skybox_dir, self.scan)]
@@ -194,10 +206,14 @@ class RenderViewsScan(Stage):
         return ins
 
     def _connectivity_file(self) -> Path:
+        from pipeline.dataset import connectivity
+
         base = self.input_dirs()["world"] if dataset().name == "synthetic" else Path(dataset().data_dir)
         return base / "connectivity" / f"{self.scan}{connectivity.CONNECTIVITY_SUFFIX}"
 
     def build(self, out):
+        from pipeline.world import write
+
         if self.source == "direct":
             if dataset().name != "synthetic":
                 raise RuntimeError("[RenderViews] source = direct ray-casts the embedded world; on real data set "
@@ -210,6 +226,9 @@ class RenderViewsScan(Stage):
         self._build_from_skyboxes(out)
 
     def _build_from_skyboxes(self, out):
+        from pipeline.perception import skybox
+        from pipeline.world import write
+
         import torch  # noqa: PLC0415
 
         torch.set_num_threads(max(1, self.threads))
@@ -283,6 +302,8 @@ class RenderViews(ShardedStage):
         return {"world": BuildWorld()}
 
     def scans(self) -> list[str]:
+        from pipeline.dataset import connectivity
+
         if dataset().name == "synthetic":
             return world_scans()
         return connectivity.list_scans(Path(dataset().data_dir) / "connectivity")
