@@ -29,6 +29,11 @@ What the base gives every stage:
   last and the directory is swapped into place with ``os.rename``. A killed stage leaves either
   the previous complete artifact or none (plus a ``.tmp-*`` directory that is ignored and
   cleaned by the next run), never a half-written one that looks complete.
+* **One builder per stage.** ``run`` holds an exclusive lock on ``<parent>/.lock-<name>``
+  (``flock``) while it builds and commits, so processes sharing an artifact root (several
+  ``--local-scheduler --no-lock`` runs, workers on several hosts) never build one stage at
+  once. A process that finds the lock held logs who holds it and waits; once it has the lock
+  it checks completeness again and does not rebuild what the other process committed.
 * **Metadata.** Every Parquet file gets schema metadata ``pipeline`` (JSON of task, parameters,
   code fingerprint, input fingerprints); every HDF5 file gets a ``<name>.manifest.parquet``
   beside it; ``<root>/<dataset>/manifest.parquet`` lists every artifact of every stage.
@@ -47,7 +52,9 @@ import inspect
 import json
 import logging
 import os
+import re
 import shutil
+import socket
 import sys
 import time
 import uuid
@@ -638,6 +645,7 @@ class Stage(luigi.Task):
             return True
         if self._complete_here() and all(t.complete() for t in _flatten_requires(self.requires()).values()):
             _COMPLETE.add(key)
+            _after_complete(self)
             return True
         return False
 
@@ -657,6 +665,13 @@ class Stage(luigi.Task):
     def output(self):
         return luigi.LocalTarget(str(self.stage_dir() / MARKER))
 
+    def work_dir(self) -> Path | None:
+        """Scratch directory that outlives a killed build (training checkpoints to resume
+        from), or None: ``<dataset>/.work/<stage dir name>-<fingerprint[:16]>``. Once the stage
+        commits, it goes, and so do its siblings of other fingerprints (checkpoints of another
+        code or configuration, which this stage can never resume)."""
+        return None
+
     # ------------------------------------------------------------ running
     def build(self, out: "Transaction") -> None:  # pragma: no cover - abstract
         raise NotImplementedError
@@ -665,11 +680,20 @@ class Stage(luigi.Task):
         from dag.config_check import check_task
 
         check_task(self)  # a parameter out of range fails here, before anything is written
-        t0 = time.time()
-        self.__dict__["_build_t0"] = t0  # the marker records the build's wall time (a measurement, not an input)
-        with Transaction(self) as tx:
-            self.build(tx)
-        log.info("%s finished in %.1f s -> %s", self, time.time() - t0, self.stage_dir())
+        with StageLock(self) as lock:
+            # Another process may have committed this stage since the scheduler found it
+            # incomplete (while we waited for the lock, or just before): building it again
+            # would replace its run id under the downstream stages that process builds on it.
+            if not self._forced() and self._complete_here():
+                log.info("%s: committed by %s meanwhile (run %s): not rebuilding", self,
+                         lock.holder or "another process", (read_marker(self.stage_dir()) or {}).get("run_id"))
+                return
+            t0 = time.time()
+            self.__dict__["_build_t0"] = t0  # the marker records the build's wall time (a measurement, not an input)
+            with Transaction(self) as tx:
+                self.build(tx)
+            log.info("%s finished in %.1f s -> %s", self, time.time() - t0, self.stage_dir())
+            _remove_work_dirs(self)  # under the lock: a forced rebuild by another process may reuse it next
         update_manifest(dataset().dataset_dir())
 
     _last_progress = 0.0
@@ -772,7 +796,9 @@ class Transaction:
         # Swap directories: between the two renames there is no stage dir, i.e. "incomplete".
         trash = None
         if self.final.exists():
-            trash = self.final.parent / f".tmp-old-{self.final.name}-{uuid.uuid4().hex[:8]}"
+            # named like a build's temp dir (pid included): a kill right after the swap leaves
+            # it behind, and the next run of this stage, or the next completeness check, removes it
+            trash = self.final.parent / f".tmp-old-{self.final.name}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
             os.rename(self.final, trash)
         try:
             os.rename(self.dir, self.final)
@@ -784,14 +810,130 @@ class Transaction:
             shutil.rmtree(trash, ignore_errors=True)
 
 
+def _tmp_dirs(final: Path) -> list[tuple[Path, int]]:
+    """(dir, pid) of this stage's build and swap temp dirs: ``.tmp-<name>-<pid>-<hex>``,
+    ``.tmp-old-<name>-<pid>-<hex>``; exactly this name (a glob would also match a stage whose
+    name ends in this one's)."""
+    pat = re.compile(r"\.tmp-(?:old-)?" + re.escape(final.name) + r"-(\d+)-[0-9a-f]+")
+    try:
+        names = os.listdir(final.parent)
+    except FileNotFoundError:
+        return []
+    return [(final.parent / n, int(m.group(1))) for n in names if (m := pat.fullmatch(n))]
+
+
 def _clean_stale_tmp(final: Path) -> None:
     """Remove temp dirs of earlier killed runs of this stage (their pid no longer exists)."""
-    for d in final.parent.glob(f".tmp-*{final.name}-*"):
-        parts = d.name.split("-")
-        pid = parts[-2] if len(parts) >= 2 and parts[-2].isdigit() else None
-        if pid is not None and pid != str(os.getpid()) and _pid_alive(int(pid)):
+    for d, pid in _tmp_dirs(final):
+        if pid != os.getpid() and _pid_alive(pid):
             continue
         shutil.rmtree(d, ignore_errors=True)
+
+
+class StageLock:
+    """Exclusive ``flock`` on ``<parent>/.lock-<name>``, held while one stage builds and commits.
+
+    The lock file holds its holder (pid, host, task, since) for a waiting process to report;
+    the kernel drops the lock when the holder dies, however it dies, so a killed build never
+    blocks the next one. The file itself stays (deleting a lock file others may hold open
+    would let two processes lock two different files)."""
+
+    def __init__(self, task: Stage):
+        self.task = task
+        final = task.stage_dir()
+        self.path = final.parent / f".lock-{final.name}"
+        self.holder = ""  # who held the lock when we found it taken ("" = it was free)
+        self._f = None
+
+    def __enter__(self) -> "StageLock":
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._f = open(self.path, "a+")
+        try:
+            fcntl.flock(self._f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            self.holder = self._read_holder()
+            what = f"{self.holder} to finish {self.path.parent / self.path.name[len('.lock-'):]}"
+            log.info("%s: waiting for %s", self.task, what)
+            try:
+                self.task.set_status_message(f"waiting for {what}")
+            except Exception:  # no scheduler callback outside a worker
+                pass
+            t0 = time.time()
+            fcntl.flock(self._f, fcntl.LOCK_EX)
+            log.info("%s: lock free after %.1f s", self.task, time.time() - t0)
+        self._f.seek(0)
+        self._f.truncate()
+        self._f.write(json.dumps({"pid": os.getpid(), "host": socket.gethostname(), "task": self.task.task_id,
+                                  "since": time.strftime("%Y-%m-%d %H:%M:%S")}))
+        self._f.flush()
+        return self
+
+    def _read_holder(self) -> str:
+        try:
+            self._f.seek(0)
+            h = json.loads(self._f.read() or "{}")
+            return f"pid {h['pid']} on {h['host']} (building {h['task']} since {h['since']})"
+        except (ValueError, KeyError, OSError):
+            return "another process"
+
+    def __exit__(self, *exc) -> bool:
+        try:
+            self._f.truncate(0)
+        finally:
+            self._f.close()  # closing drops the lock
+        return False
+
+
+def try_stage_lock(task: Stage):
+    """The stage's lock file, locked, or None when another process holds it (no waiting)."""
+    final = task.stage_dir()
+    path = final.parent / f".lock-{final.name}"
+    try:
+        f = open(path, "a+")
+    except OSError:
+        return None
+    try:
+        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        f.close()
+        return None
+    return f
+
+
+def _work_dirs(task: Stage) -> list[Path]:
+    """The stage's scratch dir and its siblings of other fingerprints (see ``Stage.work_dir``)."""
+    wd = task.work_dir()
+    if wd is None:
+        return []
+    prefix = wd.name.rsplit("-", 1)[0]
+    try:
+        names = os.listdir(wd.parent)
+    except FileNotFoundError:
+        return []
+    return [wd.parent / n for n in names if n == wd.name or n.rsplit("-", 1)[0] == prefix]
+
+
+def _remove_work_dirs(task: Stage) -> None:
+    for d in _work_dirs(task):
+        shutil.rmtree(d, ignore_errors=True)
+
+
+def _after_complete(task: Stage) -> None:
+    """Once per process per complete stage: the manifest catches up with a commit it missed,
+    and debris a killed run left (a temp dir after the swap, the scratch dirs of a build that
+    committed) goes, unless another process holds the stage's lock."""
+    _manifest_catch_up(task)
+    final = task.stage_dir()
+    if not _tmp_dirs(final) and not _work_dirs(task):
+        return
+    f = try_stage_lock(task)
+    if f is None:
+        return
+    try:
+        _clean_stale_tmp(final)
+        _remove_work_dirs(task)
+    finally:
+        f.close()
 
 
 def _pid_alive(pid: int) -> bool:
@@ -888,6 +1030,10 @@ def update_manifest(ds_dir: Path) -> pd.DataFrame:
     ds_dir.mkdir(parents=True, exist_ok=True)
     with open(ds_dir / ".manifest.lock", "w") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
+        # only the lock holder writes the manifest: a temp file of it found now is a killed
+        # writer's (pipeline.atomic names them .{name}.{random}.tmp)
+        for t in [*ds_dir.glob(".manifest.parquet.*.tmp"), ds_dir / "manifest.parquet.part"]:
+            t.unlink(missing_ok=True)
         rows = []
         for marker in _stage_markers(ds_dir):
             m = read_marker(marker.parent)
@@ -938,7 +1084,6 @@ class ShardedStage(Stage):
         raise NotImplementedError
 
 
-@Stage.event_handler(luigi.Event.DEPENDENCY_PRESENT)
 def _manifest_catch_up(task) -> None:
     """A complete stage committed after the manifest was last written (its manifest update
     failed, e.g. on a full disk): rebuild the manifest now, so it never stays stale."""
