@@ -106,7 +106,7 @@ RANGES: dict[str, dict[str, Range]] = {
         "uls_start": GE0, "pm_share": Range(hi=1), "val_every": GE1, "val_max_paths": GE1,
         "val_max_instructions": GE1, "val_batch_size": GE1, "decode_max_len": GE1, "ckpt_every": GE1,
         "log_every": GE1, "action_emb": GE1, "word_emb": GE1, "hidden": GE1, "enc_hidden": Range(2),
-        "enc_layers": GE1, "va_layers": GE1, "qkv": GE1, "affinity_self": Range(hi=1), "dropout": FRACTION,
+        "enc_layers": GE1, "va_layers": GE1, "qkv": GE1, "dropout": FRACTION,
         "feat_dropout": FRACTION, "room_dropout": FRACTION,
     },
     "TrainARL": {

@@ -13,6 +13,7 @@ stage, which writes the current format).
 """
 from __future__ import annotations
 
+import dataclasses
 import random
 from pathlib import Path
 from typing import Any
@@ -76,7 +77,29 @@ def load_format(path: str | Path, fmt: str, what: str) -> dict:
         if isinstance(got, str) and got.rsplit("/", 1)[0] == family:
             got = f"{got} (another version of this format: not read; retrain or rerun the stage)"
         raise InputError(path, None, "format", f"{what} ({fmt})", got)
+    for key, cls in (("model_config", SpeakerConfig), ("train_config", TrainConfig)):
+        if key in ckpt:
+            _check_config(path, key, cls, ckpt[key])
     return ckpt
+
+
+def _check_config(path: Path, key: str, cls: type, stored) -> None:
+    """A stored config must have exactly the fields of ``cls`` now: a switch since removed, or
+    one added since (whose default need not be what the checkpoint's model did), means the
+    checkpoint was written by another version of the code, and no layout is converted."""
+    names = {f.name for f in dataclasses.fields(cls)}
+    if not isinstance(stored, dict):
+        raise InputError(path, None, key, f"a {cls.__name__} dict", type(stored).__name__)
+    gone, new = sorted(set(stored) - names), sorted(names - set(stored))
+    if gone or new:
+        got = "; ".join(s for s in (gone and f"fields this version has not: {gone}",
+                                    new and f"no value for {new}") if s)
+        raise InputError(path, None, key, f"the {cls.__name__} fields of this version (written by another "
+                         "version of the code: retrain, or rerun the stage)", got)
+    try:
+        cls.from_dict(stored)
+    except (TypeError, ValueError) as e:
+        raise InputError(path, None, key, f"a valid {cls.__name__}", str(e)) from e
 
 
 def check_checkpoint(ckpt: dict, path, vocab: Vocab | None = None, model_cfg: SpeakerConfig | None = None,

@@ -5,15 +5,26 @@
 (:class:`pipeline.config.Config`), because they are stored inside every checkpoint and
 compared on resume.
 
-Profiles:
+Profiles (the ``profile`` parameter of TrainSpeaker picks one; ARL's are beside
+:class:`model.arl.ARLConfig`):
 
-* ``SpeakerConfig()``            - small CPU default (trains in minutes on 2 cores);
+* ``SpeakerConfig.cpu()`` / ``TrainConfig.cpu()`` - the ``cpu`` profile: sized for the whole
+  embedded DAG on 2 cores (1,200 iterations of hidden-128 speakers);
 * ``SpeakerConfig.paper()``      - the paper's SAS, its sizes and its formula: 14.36M
   parameters (paper: 14.3M); our additions (``pano_norm``, ``tag_synthetic``,
   ``decoder_objects``) off, each one override away;
 * ``SpeakerConfig.paper("speaker_follower" | "envdrop")`` - the baselines at the sizes
   of their papers (hidden 512);
-* ``TrainConfig.paper()``        - AdamW, lr 5e-4, batch 8, 100k iterations, 2:1:1 losses.
+* ``TrainConfig.paper()``        - AdamW, lr 5e-4, batch 8, 100k iterations, 2:1:1 losses;
+* ``SpeakerConfig()`` / ``TrainConfig()`` - the smallest sizes, for unit tests and benches.
+
+A switch is a field only where it is a choice between the paper and our addition
+(``pano_norm``, ``tag_synthetic``, ``decoder_objects``) or what a variant of
+``tasks/speaker.py`` varies (the ablations' inputs, objectives and data). The readings the
+paper leaves open and we settled by measuring (docs/DECISIONS.md) are code, not switches:
+the step attention's values are the action states (``c_w = alpha_w h^a``, as printed),
+BiLSTM_VA reads the fused h~, the view attention's query is h^a_t, the fixed view affinity
+is the uniform 3x3 neighbourhood.
 
 How the paper's sizes are read. Hidden 512: LSTM_v, f_cs, the gates and the decoder LSTM.
 QKV 768: every scaled-dot attention (D_k = 768 in the scaling). GloVe 300 word embeddings,
@@ -29,7 +40,6 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from typing import Any
 
 from pipeline.config import Config
 
@@ -64,20 +74,12 @@ class SpeakerConfig(Config):
     va_layers: int = 1                # layers of BiLSTM_VA
     qkv: int = 64                     # query/key/value size of the scaled-dot attentions
     # --- SAS switches ---
-    affinity: str = "fixed"           # view-patch affinity f_p: "fixed" (grid adjacency) | "learnt"
-    affinity_self: float = -1.0       # fixed f_p: weight of a view itself (rest spread over its 8 neighbours);
-                                      # < 0: uniform over the 3x3 neighbourhood (1/9 each)
-    pano_query: str = "state"         # query of the view attention: "state" = Q(h^a_t) (the paper);
-                                      # "state_action" = Q([h^a_t ; a_t]) adds the step's own action embedding
+    affinity: str = "fixed"           # view-patch affinity f_p: "fixed" (the uniform 3x3 grid neighbourhood)
+                                      # | "learnt" (36 x 36 logits initialised to it)
     tag_synthetic: bool = True        # a learnt start-state tag on synthetic (path-mixing) items, never used
                                       # when generating: tagged augmentation (Caswell et al. 2019), see speaker.py
     pano_norm: bool = True            # LayerNorm on the panoramic context c before the tanh gate g_t
                                       # (False: the paper's formula as printed; see speaker.py)
-    temporal_values: str = "action"   # values of the step attention alpha_w: "action" = c_w = alpha_w h^a (the
-                                      # paper as printed); "panoramic" = alpha_w h^v (another reading)
-    va_input: str = "fused"           # BiLSTM_VA input: "fused" = h~ (which holds c_w; 14.36M parameters at
-                                      # the paper size, the count of the published code); "concat" = [c_w ; h~]
-                                      # (a literal reading of BiLSTM_VA(c_w, h~), +1.05M parameters)
     object_pool: str = "mean"         # pooling of a view's objects into E_so: "mean" | "max"
     use_structural: bool = True       # E_so (objects) in f_cs
     use_semantic: bool = True         # E_sm (per-view obj-rel-obj triple) in f_cs
@@ -102,22 +104,22 @@ class SpeakerConfig(Config):
             raise ValueError(f"SpeakerConfig.arch: expected one of {ARCHS}, got {self.arch!r}")
         if self.affinity not in ("fixed", "learnt"):
             raise ValueError(f"SpeakerConfig.affinity: expected 'fixed' or 'learnt', got {self.affinity!r}")
-        if self.pano_query not in ("state", "state_action"):
-            raise ValueError(f"SpeakerConfig.pano_query: expected 'state' or 'state_action', got {self.pano_query!r}")
-        if self.temporal_values not in ("action", "panoramic"):
-            raise ValueError(f"SpeakerConfig.temporal_values: expected 'action' or 'panoramic', got {self.temporal_values!r}")
-        if self.va_input not in ("concat", "fused"):
-            raise ValueError(f"SpeakerConfig.va_input: expected 'concat' or 'fused', got {self.va_input!r}")
         if self.object_pool not in ("mean", "max"):
             raise ValueError(f"SpeakerConfig.object_pool: expected 'mean' or 'max', got {self.object_pool!r}")
         if not 0.0 <= self.room_dropout < 1.0:
             raise ValueError(f"SpeakerConfig.room_dropout: expected a probability in [0, 1), got {self.room_dropout}")
-        if self.affinity_self > 1.0:
-            raise ValueError(f"SpeakerConfig.affinity_self: expected <= 1 (< 0 = uniform), got {self.affinity_self}")
         if self.enc_hidden % 2:
             raise ValueError(f"SpeakerConfig.enc_hidden: expected an even size (two directions), got {self.enc_hidden}")
         if not 0 <= self.angle_dim <= self.view_dim or not 0 <= self.obj_geo_dim <= self.obj_dim:
             raise ValueError("SpeakerConfig: angle_dim/obj_geo_dim must not exceed view_dim/obj_dim")
+
+    @classmethod
+    def cpu(cls, arch: str = "sas", **overrides) -> "SpeakerConfig":
+        """The ``cpu`` profile: hidden 128, one-layer BiLSTM_A, our additions on (``pano_norm``,
+        ``tag_synthetic``; ``decoder_objects``, which the ``sas`` variant turns off); feature
+        dims from the provider (:meth:`with_dims`)."""
+        kw = dict(arch=arch, word_emb=64, hidden=128, enc_hidden=128, qkv=128, action_emb=16, enc_layers=1)
+        return cls(**{**kw, **overrides})
 
     @classmethod
     def paper(cls, arch: str = "sas", vocab_size: int = 992, **overrides) -> "SpeakerConfig":
@@ -147,16 +149,6 @@ class SpeakerConfig(Config):
         kw["obj_geo_dim"] = min(kw.get("obj_geo_dim", self.obj_geo_dim), kw["obj_dim"])
         return dataclasses.replace(self, **kw)
 
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "SpeakerConfig":
-        # configs stored before a field existed meant the behaviour of that time
-        return super().from_dict({**_SPEAKER_LEGACY, **d})
-
-
-# SpeakerConfig fields added after checkpoints were written, with the value that reproduces
-# those checkpoints' models (their state dicts have no parameters for the new behaviour).
-_SPEAKER_LEGACY = {"pano_norm": False, "pano_query": "state", "tag_synthetic": False,
-                   "temporal_values": "panoramic", "decoder_objects": False}
 
 
 # TrainConfig fields that may differ between a checkpoint and the run resuming it: they do
@@ -219,6 +211,25 @@ class TrainConfig(Config):
             raise ValueError(f"TrainConfig.uls_start: expected >= 0, got {self.uls_start}")
         if self.iterations < 0 or self.batch_size < 1:
             raise ValueError("TrainConfig: iterations must be >= 0 and batch_size >= 1")
+
+    @classmethod
+    def cpu(cls, **overrides) -> "TrainConfig":
+        """The ``cpu`` profile: 1,200 iterations of batch 16 at lr 1e-3, the embedded DAG in
+        ~11 min on 2 cores (docs/DECISIONS.md "CPU profile").
+
+        lr 1e-3: both speakers still improve at 1,200 iterations with the paper's 5e-4; 2e-3
+        with a cosine decay was worse for both. ``uls_every=2``: ULS on every other step, the
+        published SAS code's rate of 0.5, which halves the cost of its greedy continuations.
+        ``pm_share=0.15``: path-mixing items a fixed 15 % of each batch rather than 32 % of one
+        pool (docs/DECISIONS.md "Share of path-mixing items"). ``best_metric="loss"`` (val_seen
+        teacher-forced LM loss): on 60-80 validation paths the greedy BLEU-4 / CIDEr are noisy
+        and reward generic text (the constant floor scores BLEU-4 30 on the embedded
+        val_unseen); BLEU-4 selection picked SAS's iteration 400, whose panoramic branch was
+        still dead (5 % unique instructions on val_unseen). SAS's panoramic branch comes alive
+        after ~800-1,200 iterations (validation ``pano_g_std`` 0.004 at 400, 0.3-0.5 at 1,200)."""
+        kw = dict(iterations=1200, batch_size=16, lr=1e-3, val_every=400, ckpt_every=200, log_every=20,
+                  val_max_paths=120, val_max_instructions=240, uls_every=2, pm_share=0.15, best_metric="loss")
+        return cls(**{**kw, **overrides})
 
     @classmethod
     def paper(cls, **overrides) -> "TrainConfig":

@@ -30,15 +30,16 @@ Reading of the paper where it is loose:
 
 * The paper's values ``V = F_v(h^X)`` would come from the query side; we take the values
   from the vision-action context ``F_v(h^va)`` (the keys are ``h^va`` itself, as written).
-* ``c_w = sum alpha_w h^a`` as printed: the step attention's values are the action states
-  (``temporal_values="action"``). Values from h^v (``"panoramic"``) cut the actions off the
-  decoder: they reach it only through the tanh gate g_t, where the normalised panoramic
-  context outweighs them, and SAS named the first turn of a val_unseen path correctly 40 %
-  of the time against Speaker-Follower's 80 % (embedded world, greedy; 69-82 % with the
-  printed values).
-* ``BiLSTM_VA(c_w, h~)`` is fed h~ (which holds c_w): ``va_input="fused"``, 14.36M parameters
-  at the paper size, the published code's count; ``"concat"`` feeds [c_w ; h~] (+1.05M) and
-  measured the same (val_unseen loss 1.246 vs 1.245, one seed).
+* ``c_w = sum alpha_w h^a`` as printed: the step attention's values are the action states.
+  Values from h^v cut the actions off the decoder: they reach it only through the tanh gate
+  g_t, where the normalised panoramic context outweighs them, and SAS named the first turn of
+  a val_unseen path correctly 40 % of the time against Speaker-Follower's 80 % (embedded
+  world, greedy; 69-82 % with the printed values).
+* ``BiLSTM_VA(c_w, h~)`` is fed h~ (which holds c_w): 14.36M parameters at the paper size,
+  the published code's count; [c_w ; h~] (+1.05M) measured the same (val_unseen loss 1.246
+  vs 1.245, one seed).
+* The view attention's query is Q(h^a_t), as printed (adding the step's action embedding
+  measured no better, docs/DECISIONS.md).
 * Objects are pooled per view with a masked **mean** (``object_pool="max"``: masked max)
   of the raw encodings [f_o, cx, cy, s_o, d_o]; views without objects give zeros.
 * The room encoding is one vector per step: ``W_r e_room`` is the same for all 36 views,
@@ -63,8 +64,9 @@ Reading of the paper where it is loose:
   value for words that name no object (Lu et al. 2017), combine W_c[ctx ; h ; ctx_o]. This is
   bottom-up region attention of image captioning (Anderson et al. 2018) under the paper's step
   attention. Measured (seeds 0 / 1 / 2): val_seen loss 1.016 / 1.008 / 1.007 vs 1.123 / 1.111 /
-  1.111, val_unseen landmark precision 96.6 / 97.2 / 97.2 % vs 68.9 / 77.9 / 72.5 %. ``decoder_objects=False`` is the paper's decoder
-  (variant ``sas_paper_decoder``); the baselines ignore the switch.
+  1.111, val_unseen landmark precision 96.6 / 97.2 / 97.2 % vs 68.9 / 77.9 / 72.5 %.
+  ``decoder_objects=False`` is the paper's decoder (the variant ``sas``; ``sas_objattn`` turns
+  the object attention on); the baselines ignore the switch.
 * f_p: ``affinity="fixed"`` is the row-normalised 8-neighbourhood (+ self) of the 3x12
   view grid, headings wrapping around; ``"learnt"`` is a softmax over learnt 36x36 logits
   initialised to that neighbourhood.
@@ -241,19 +243,13 @@ class PanoramicRoomObjectAttention(nn.Module):
         self.w_sem = nn.Linear(cfg.sem_dim, H, bias=False) if cfg.use_semantic else None
         self.w_obj = nn.Linear(cfg.obj_dim, H, bias=False) if cfg.use_structural else None
         self.w_room = nn.Linear(cfg.sem_dim, H, bias=False) if cfg.use_room else None
-        self.query = nn.Linear(E + (cfg.action_emb if cfg.pano_query == "state_action" else 0), Q)
+        self.query = nn.Linear(E, Q)
         self.key = nn.Linear(H, Q, bias=False)   # a key bias shifts every view's score alike: no gradient
         self.gate = nn.Linear(H + E, H)
         self.norm = nn.LayerNorm(H) if cfg.pano_norm else nn.Identity()
         adj = view_adjacency(cfg.n_views)
         if cfg.affinity == "fixed":
-            if cfg.affinity_self < 0:
-                fixed = adj / adj.sum(1, keepdim=True)
-            else:  # a view keeps affinity_self of its own feature, its neighbours share the rest
-                eye = torch.eye(cfg.n_views)
-                nb = adj - eye
-                fixed = cfg.affinity_self * eye + (1 - cfg.affinity_self) * nb / nb.sum(1, keepdim=True).clamp(min=1)
-            self.register_buffer("affinity_fixed", fixed, persistent=False)
+            self.register_buffer("affinity_fixed", adj / adj.sum(1, keepdim=True), persistent=False)
             self.affinity_logits = None
         else:
             self.affinity_logits = nn.Parameter(torch.where(adj > 0, 0.0, -4.0))
@@ -277,18 +273,10 @@ class PanoramicRoomObjectAttention(nn.Module):
             parts.append((pooled, self.w_obj, channel_dropout_mask(pooled, cfg.feat_dropout, cfg.obj_geo_dim, tr)))
         return parts
 
-    def _query(self, h_a: torch.Tensor, a: torch.Tensor | None) -> torch.Tensor:
-        if self.cfg.pano_query == "state_action":
-            if a is None:
-                raise ValueError("pano_query='state_action' needs the action embedding a (B,T,action_emb)")
-            h_a = torch.cat([h_a, a], -1)
-        return self.query(h_a)
-
-    def forward(self, h_a: torch.Tensor, b: dict, a: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-        """h^a (B,T,E) [and action embedding a (B,T,A)] -> gated panoramic feature g (B,T,H)
-        and view attention alpha (B,T,V)."""
+    def forward(self, h_a: torch.Tensor, b: dict) -> tuple[torch.Tensor, torch.Tensor]:
+        """h^a (B,T,E) -> gated panoramic feature g (B,T,H) and view attention alpha (B,T,V)."""
         parts = self.inputs(b)
-        q = self._query(h_a, a)                                # (B,T,Q)
+        q = self.query(h_a)                                    # (B,T,Q)
         u = q @ self.key.weight                                # K^T q, (B,T,H)
         # q . K(W (m*x) + b) = (m * W^T K^T q) . x + const(view): the const drops out of the softmax.
         scores = 0
@@ -317,13 +305,13 @@ class PanoramicRoomObjectAttention(nn.Module):
             m = m & (torch.rand(m.shape[0], 1, device=m.device) >= p)
         return b["room_sem"] * m.unsqueeze(-1).to(dtype)
 
-    def forward_direct(self, h_a: torch.Tensor, b: dict, a: torch.Tensor | None = None) -> torch.Tensor:
+    def forward_direct(self, h_a: torch.Tensor, b: dict) -> torch.Tensor:
         """The unfolded formula (f_cs materialised for every view); reference for tests."""
         parts = self.inputs(b)
         f_cs = sum(w(x if m is None else x * m) for x, w, m in parts)
         if self.w_room is not None:
             f_cs = f_cs + self.w_room(self.room_input(b, f_cs.dtype)).unsqueeze(-2)
-        q = self._query(h_a, a).unsqueeze(-2)                  # (B,T,1,Q)
+        q = self.query(h_a).unsqueeze(-2)                      # (B,T,1,Q)
         k = self.key(f_cs)                                     # (B,T,V,Q)
         alpha = torch.softmax((q * k).sum(-1) / math.sqrt(q.shape[-1]), -1)
         values = torch.einsum("ij,btjd->btid", self.affinity(), f_cs)
@@ -343,9 +331,8 @@ class SASEncoder(nn.Module):
         self.q_a = nn.Linear(E, Q)
         self.k_v = nn.Linear(H, Q, bias=False)   # no bias: it would shift every step's score alike
         self.cfg = cfg
-        cw_dim = E if cfg.temporal_values == "action" else H
-        self.fuse = nn.Linear(cw_dim + H, H)
-        self.bilstm_va = nn.LSTM(H + (cw_dim if cfg.va_input == "concat" else 0), E // 2, num_layers=cfg.va_layers, bidirectional=True, batch_first=True,
+        self.fuse = nn.Linear(E + H, H)  # [c_w ; h^v], c_w = alpha_w h^a
+        self.bilstm_va = nn.LSTM(H, E // 2, num_layers=cfg.va_layers, bidirectional=True, batch_first=True,
                                  dropout=cfg.dropout if cfg.va_layers > 1 else 0.0)
         self.init = StateBridge(E, H)
         self.drop = Dropout(cfg.dropout)
@@ -355,7 +342,7 @@ class SASEncoder(nn.Module):
         """Action states h^a (B,T,E), gated panoramic features g (B,T,H), view attention (B,T,V)."""
         a = self.action(b["actions"])
         h_a, _ = run_lstm(self.bilstm_a, a, b["n_steps"])
-        g, alpha = self.pano(h_a, b, a)
+        g, alpha = self.pano(h_a, b)
         return h_a, g, alpha
 
     def forward(self, b: dict) -> Encoded:
@@ -364,10 +351,9 @@ class SASEncoder(nn.Module):
         h_v, _ = run_lstm(self.lstm_v, self.drop(g), n)
         s = self.q_a(h_a) @ self.k_v(h_v).transpose(1, 2) / math.sqrt(self.q_a.out_features)
         alpha_w = torch.softmax(s.masked_fill(~mask.unsqueeze(1), NEG_INF), -1)   # (B,T,T)
-        c_w = alpha_w @ (h_a if self.cfg.temporal_values == "action" else h_v)
+        c_w = alpha_w @ h_a
         h_t = torch.tanh(self.fuse(torch.cat([c_w, h_v], -1)))
-        x_va = torch.cat([c_w, h_t], -1) if self.cfg.va_input == "concat" else h_t
-        h_va, (hn, cn) = run_lstm(self.bilstm_va, self.drop(x_va), n)
+        h_va, (hn, cn) = run_lstm(self.bilstm_va, self.drop(h_t), n)
         return Encoded(h_va, mask, self.init(final_state(hn, True), final_state(cn, True)),
                        objects=self.path_objects(b) if self.cfg.decoder_objects else None)
 

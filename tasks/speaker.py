@@ -9,8 +9,9 @@ stage again resumes from the last checkpoint (same fingerprint = same configurat
 work directory is removed once the stage's artifacts are committed.
 
 Tunables: ``[TrainSpeaker]`` holds every TrainConfig and SpeakerConfig field; a field left
-unset takes the value of the ``profile`` (``cpu``: small, sized for the embedded DAG on 2
-cores; ``paper``: the paper's sizes and schedule). A variant's own settings (e.g. the
+unset takes the value of the ``profile`` (``cpu``: ``SpeakerConfig.cpu()`` /
+``TrainConfig.cpu()``, sized for the embedded DAG on 2 cores; ``paper``: ``.paper()``, the
+paper's sizes and schedule; both in model/config.py). A variant's own settings (e.g. the
 baseline's ``arch``) override both.
 """
 from __future__ import annotations
@@ -55,25 +56,6 @@ VARIANTS: dict[str, dict] = {
     "sas_lm_only": _sas(use_pm=False, use_tal=False, use_uls=False),
 }
 ABLATION = {"#1": "abl1_sf", "#2": "abl2_tf", "#3": "abl3_pm", "#4": "abl4_tal", "#5": "sas"}
-
-# the CPU profile: small enough for the whole embedded DAG to fit ~15 min on 2 cores
-CPU_MODEL = dict(word_emb=64, hidden=128, enc_hidden=128, qkv=128, action_emb=16, enc_layers=1)
-# (uls_every=2: ULS on every other step, the published SAS code's rate of 0.5; it halves the
-# cost of the greedy continuations that ULS decodes)
-# lr 1e-3: both speakers are still improving at 1,200 iterations with the paper's 5e-4 (measured,
-# embedded world); 2e-3 with a cosine decay was worse for both. pm_share 0.15: path-mixing items
-# are a fixed 15 % of each batch rather than 500 / 1,580 = 32 % of one pool (chosen on val_seen
-# loss and BLEU; docs/DECISIONS.md "Share of path-mixing items").
-# 1,200 iterations keep the embedded DAG near 11 min on 2 cores. Both speakers still improve
-# after it (2,000 iterations: the DAG took 14 min 43 s; Speaker-Follower gained more than SAS,
-# docs/DECISIONS.md "CPU profile"); SAS's panoramic branch only comes alive after ~800-1,200
-# (validation pano_g_std 0.004 at 400, 0.3-0.5 at 1,200, 0.65 at 2,000).
-CPU_TRAIN = dict(iterations=1200, batch_size=16, lr=1e-3, val_every=400, ckpt_every=200, log_every=20,
-                 val_max_paths=120, val_max_instructions=240, uls_every=2, pm_share=0.15, best_metric="loss")
-# best_metric "loss" (val_seen teacher-forced LM loss), not BLEU-4: on 60-80 validation paths the
-# quick BLEU-4 / CIDEr of greedy outputs are noisy and reward generic text (the constant floor
-# scores BLEU-4 30 on the embedded val_unseen). Measured: BLEU-4 selection picked SAS's iteration
-# 400, when its panoramic branch was still dead (5 % unique instructions on val_unseen).
 
 _DIM_FIELDS = {"vocab_size", "n_views", "view_dim", "angle_dim", "obj_dim", "obj_geo_dim", "max_objects",
                "sem_dim", "action_dim", "pad_id", "unk_id", "bos_id", "eos_id"}
@@ -210,9 +192,8 @@ class TrainSpeaker(Stage):
         arch = ov.get("arch", self.arch or "sas")
         if self.profile == "paper":
             tc, mc = model_config.TrainConfig.paper(), model_config.SpeakerConfig.paper(arch=arch)
-        else:
-            tc = model_config.TrainConfig(**CPU_TRAIN)
-            mc = model_config.SpeakerConfig(arch=arch, **CPU_MODEL)
+        else:  # the profiles live beside each other in model/config.py
+            tc, mc = model_config.TrainConfig.cpu(), model_config.SpeakerConfig.cpu(arch=arch)
         set_t = {f.name: getattr(self, f.name) for f in dataclasses.fields(tc)
                  if hasattr(self, f.name) and getattr(self, f.name) is not None}
         set_m = {f.name: getattr(self, f.name) for f in dataclasses.fields(mc)

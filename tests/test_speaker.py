@@ -103,20 +103,19 @@ def test_view_affinity_grid():
 
 @pytest.mark.parametrize("variant", [dict(), dict(affinity="learnt"), dict(object_pool="max"),
                                      dict(use_structural=False, use_semantic=False, use_room=False),
-                                     dict(pano_query="state_action", pano_norm=False), dict(room_dropout=0.5)])
+                                     dict(pano_norm=False), dict(room_dropout=0.5)])
 def test_folded_panoramic_attention_equals_direct_formula(variant):
     cfg = tiny_cfg(**variant)
     m = Speaker(cfg)
     b = random_batch(cfg, 3, 4, 6, seed=1, ragged=True)
     pano = m.encoder.pano
     h_a = torch.randn(3, 4, cfg.enc_hidden)
-    a = torch.randn(3, 4, cfg.action_emb)
     for training in (False, True):
         m.train(training)
         torch.manual_seed(5)
-        g_fold, alpha = pano(h_a, b, a)
+        g_fold, alpha = pano(h_a, b)
         torch.manual_seed(5)  # same feature-dropout masks
-        g_direct = pano.forward_direct(h_a, b, a)
+        g_direct = pano.forward_direct(h_a, b)
         assert torch.allclose(g_fold, g_direct, atol=1e-5), (training, (g_fold - g_direct).abs().max())
         assert torch.allclose(alpha.sum(-1), torch.ones(3, 4))
 
@@ -133,31 +132,24 @@ def test_pano_diagnostics_detect_a_dead_gate():
     assert m.encoder.diagnostics(b)["pano_g_std"] < 1e-6
 
 
-@pytest.mark.parametrize("reading", [dict(temporal_values="action", va_input="fused"),
-                                     dict(temporal_values="action", va_input="concat"),
-                                     dict(temporal_values="panoramic", va_input="concat")])
-def test_actions_reach_the_decoder_without_the_panoramic_gate(reading):
+def test_actions_reach_the_decoder_without_the_panoramic_gate():
     """With g_t constant (a dead gate) and a uniform step attention, the printed formula
-    c_w = alpha_w h^a still carries the actions to BiLSTM_VA; with values from h^v (the
-    other reading) nothing of the actions reaches the decoder, concat or not."""
-    def outputs(cfg):
-        torch.manual_seed(0)
-        m = Speaker(cfg).eval()
-        with torch.no_grad():
-            m.encoder.pano.gate.weight.zero_()
-            m.encoder.q_a.weight.zero_()
-            m.encoder.q_a.bias.zero_()
-        b = random_batch(cfg, 2, 4, 6, seed=4)
-        b2 = dict(b, actions=torch.flip(b["actions"], [0]))   # same views, other actions
-        return m.encoder(b).ctx, m.encoder(b2).ctx
-    cfg = tiny_cfg(dropout=0.0, feat_dropout=0.0, **reading)
-    x, y = outputs(cfg)
-    if reading["temporal_values"] == "action":
-        assert (x - y).abs().max() > 1e-3
-    else:  # h^v is the same for every path: actions never reach the decoder
-        assert torch.allclose(x, y, atol=1e-6)
-    legacy = outputs(tiny_cfg(dropout=0.0, feat_dropout=0.0, temporal_values="panoramic", va_input="fused"))
-    assert torch.allclose(*legacy, atol=1e-6)
+    c_w = alpha_w h^a still carries the actions to BiLSTM_VA (values from h^v would not:
+    h^v is then the same for every path)."""
+    cfg = tiny_cfg(dropout=0.0, feat_dropout=0.0)
+    torch.manual_seed(0)
+    m = Speaker(cfg).eval()
+    with torch.no_grad():
+        m.encoder.pano.gate.weight.zero_()
+        m.encoder.q_a.weight.zero_()
+        m.encoder.q_a.bias.zero_()
+    b = random_batch(cfg, 2, 4, 6, seed=4)
+    b2 = dict(b, actions=torch.flip(b["actions"], [0]))   # same views, other actions
+    with torch.no_grad():
+        h_v = [m.encoder.lstm_v(m.encoder.panoramic(x)[1])[0] for x in (b, b2)]
+        x, y = m.encoder(b).ctx, m.encoder(b2).ctx
+    assert torch.allclose(*h_v, atol=1e-6)  # the gate is dead: h^v knows nothing of the actions
+    assert (x - y).abs().max() > 1e-3
 
 
 def test_room_dropout_drops_whole_items_in_training_only():
@@ -545,14 +537,26 @@ def test_generate_one_per_path(real):
     assert len(df) == real["paths"]["path_id"].nunique() and (df["decoding"] == "beam3").all()
 
 
+def test_checkpoint_of_another_config_layout_is_refused_naming_the_file(tmp_path):
+    """No layout is converted: a stored config with a switch this version has not (the step
+    attention's values from h^v), or without one it has, is refused with an InputError that
+    names the file and the fields, before any model is built."""
+    from model.train import CKPT_FORMAT, load_speaker
 
-def test_checkpoint_config_without_new_switches_loads_the_model_it_was():
-    """A config dict written before a switch existed rebuilds that model (its state dict
-    loads strictly): a SAS that took the step attention's values from h^v."""
     cfg = tiny_cfg()
-    old = {k: v for k, v in cfg.to_dict().items() if k not in ("temporal_values", "pano_norm")}
-    back = SpeakerConfig.from_dict(old)
-    assert back.temporal_values == "panoramic" and not back.pano_norm
-    assert SpeakerConfig.from_dict(cfg.to_dict()) == cfg
-    old_model = Speaker(tiny_cfg(temporal_values="panoramic", pano_norm=False))
-    Speaker(back).load_state_dict(old_model.state_dict())
+    m = Speaker(cfg)
+    good = {"format": CKPT_FORMAT, "model": m.state_dict(), "model_config": cfg.to_dict(),
+            "train_config": TrainConfig().to_dict(), "vocab": Vocab.build(["walk ahead"], min_count=1).to_json()}
+    torch.save(good, tmp_path / "good.pt")
+    assert load_speaker(tmp_path / "good.pt")[2] == cfg
+    cases = {"removed.pt": ("model_config", {**cfg.to_dict(), "temporal_values": "panoramic"}, "temporal_values"),
+             "added.pt": ("model_config", {k: v for k, v in cfg.to_dict().items() if k != "pano_norm"}, "pano_norm"),
+             "train.pt": ("train_config", {**TrainConfig().to_dict(), "uls_rate": 0.5}, "uls_rate"),
+             "invalid.pt": ("model_config", {**cfg.to_dict(), "arch": "transformer"}, "transformer")}
+    for name, (key, stored, named) in cases.items():
+        torch.save({**good, key: stored}, tmp_path / name)
+        with pytest.raises(InputError, match=rf"{name}: field '{key}': expected .*{named}") as e:
+            load_speaker(tmp_path / name)
+        assert e.value.file == str(tmp_path / name) and e.value.field == key
+    with pytest.raises(ValueError, match=r"unknown field\(s\) \['affinity_self'\]"):
+        SpeakerConfig.from_dict({**cfg.to_dict(), "affinity_self": 1.0})
