@@ -82,11 +82,14 @@ class Score(Stage):
             from tasks.floors import Floors
 
             reqs["floors"] = Floors()
+        from tasks.perception import PrecomputeBoxes
+
+        # landmark grounding: the objects along each path (rendered ground truth on the embedded
+        # world, REVERIE's boxes on real R2R)
+        reqs["boxes"] = PrecomputeBoxes()
         if dataset().name == "synthetic":
-            from tasks.perception import PrecomputeBoxes
             from tasks.world import BuildWorld
 
-            reqs["boxes"] = PrecomputeBoxes()
             reqs["world"] = BuildWorld()
         return reqs
 
@@ -227,27 +230,52 @@ class Score(Stage):
                              "note": "against the human references of the path (pipeline/evaluation/scoring/grounding.py)"})
         return pd.DataFrame(rows)
 
-    @staticmethod
-    def _landmarks(d, gens, refs) -> pd.DataFrame:
+    def _landmarks(self, d, gens, refs) -> pd.DataFrame:
+        """landmark_* rows of every (model, split) of ``gens`` against the objects visible along each
+        path, and once per split (with the first seed's part) the human ceiling: each reference
+        against the other references of its path (pipeline/evaluation/landmarks.py)."""
         from pipeline.evaluation import landmarks
 
-        from tasks.perception import _world_classes
-
-        names = dict(enumerate(["__background__"] + _world_classes(d["world"])))
-        names.pop(0)
-        gt = pd.read_parquet(d["boxes"] / "ground_truth_boxes.parquet")
-        vis = landmarks.visible_classes(gt, names)
         paths = pd.concat([pd.read_parquet(d["import"] / "paths.parquet"),
                            pd.read_parquet(d["r4r"] / "paths.parquet")], ignore_index=True)
-        rows, classes, named = [], sorted(names.values()), {}
+        if "world" in d:
+            from tasks.perception import _world_classes
+
+            names = dict(enumerate(["__background__"] + _world_classes(d["world"])))
+            names.pop(0)
+            gt = pd.read_parquet(d["boxes"] / "ground_truth_boxes.parquet")
+            vis, classes, terms = landmarks.visible_classes(gt, names), sorted(names.values()), None
+            note = "objects visible along the path: ground-truth instance buffers (embedded world)"
+        else:
+            from pipeline.perception import reverie
+            from tasks.perception import PrecomputeBoxes
+
+            det = pd.read_parquet(d["boxes"] / "detections.parquet", columns=["scan", "viewpoint", "class_name"])
+            mapping = reverie.read_category_mapping(PrecomputeBoxes().reverie_paths()["category_mapping"])
+            classes, terms, key_of = landmarks.reverie_vocabulary(mapping, det)
+            vis = landmarks.visible_keys(det, key_of)
+            note = ("objects visible along the path: REVERIE boxes of its viewpoints, categories and their raw-label "
+                    "synonyms (walls, floors, ceilings, doors left out)")
+        metrics = ("landmark_precision", "landmark_recall", "landmark_ref_precision", "mentions_per_instruction")
+        rows, named = [], {}
         for (m, s), g in gens.groupby(["model", "split"]):
             p = paths[paths.split == s]
             if s not in named:  # the references' mentions are the same for every model
-                named[s] = landmarks.reference_mentions(refs[refs.split == s], classes)
-            res = landmarks.landmark_scores(g, p, vis, classes, ref_named=named[s])
-            for k in ("landmark_precision", "landmark_recall", "landmark_ref_precision", "mentions_per_instruction"):
-                rows.append({"model": m, "split": s, "metric": k, "value": res[k], "n": res["n"],
-                             "note": "objects visible along the path: ground-truth instance buffers (embedded world)"})
+                named[s] = landmarks.reference_mentions(refs[refs.split == s], classes, terms)
+            res = landmarks.landmark_scores(g, p, vis, classes, ref_named=named[s], terms=terms)
+            rows += [{"model": m, "split": s, "metric": k, "value": res[k], "n": res["n"], "note": note}
+                     for k in metrics]
+        # the human rows once: with the part of the smallest trained seed (Score.build's first), or
+        # with the floors when nothing is trained
+        sd = gens["seed"].iloc[0] if len(gens) else pd.NA
+        trained = [x for m in self.models for x in self.model_seeds(m)]
+        if (not trained and pd.isna(sd)) or (trained and not pd.isna(sd) and int(sd) == min(trained)):
+            for s in sorted(gens["split"].unique()):
+                res = landmarks.human_landmark_scores(refs[refs.split == s], paths[paths.split == s], vis,
+                                                      classes, terms)
+                rows += [{"model": "human", "split": s, "metric": k, "value": res[k], "n": res["n"],
+                          "note": note + "; each reference against the other references of its path"}
+                         for k in metrics]
         return pd.DataFrame(rows)
 
 
