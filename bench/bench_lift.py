@@ -1,4 +1,5 @@
-"""LiftBoxes throughput: boxes/s of pipeline.perception.lift.lift_viewpoint (+ multi-view fusion) on rendered views.
+"""LiftBoxes throughput: boxes/s of pipeline.perception.lift.lift_viewpoint (+ multi-view fusion,
+pipeline.perception.lift_fusion) on rendered views.
 
     .venv/bin/python bench/bench_lift.py [--backend both|open3d|numpy] [--viewpoints 12] [--reps 5]
                                          [--cold] [--reference]
@@ -55,8 +56,9 @@ def _render_jobs(n_viewpoints: int):
     return jobs, (floor, prior), camera.intrinsics(160, 120), camera.view_angles()
 
 
-def _time(impl, jobs, priors, K, angles, backend: str, fuse: bool, reps: int):
-    """Best wall and best CPU seconds of ``reps`` passes over all viewpoints, and the valid fraction."""
+def _time(impl, fusion, jobs, priors, K, angles, backend: str, fuse: bool, reps: int):
+    """Best wall and best CPU seconds of ``reps`` passes over all viewpoints, and the valid fraction
+    (``impl`` lifts the views, ``fusion`` fuses them)."""
     heads, elevs = angles
     best_wall = best_cpu = np.inf
     valid = []
@@ -67,8 +69,8 @@ def _time(impl, jobs, priors, K, angles, backend: str, fuse: bool, reps: int):
             df = impl.lift_viewpoint(depth, boxes, meta.view.to_numpy(), K, heads, elevs, camera_height=height,
                                      backend=backend)
             if fuse:  # with the amodal depth completion where the implementation has it
-                kw = {"depth_prior": priors[1]} if hasattr(impl, "class_depth_prior") else {}
-                df = impl.fuse_viewpoint(pd.concat([meta, df], axis=1), height, priors[0], **kw)
+                kw = {"depth_prior": priors[1]} if hasattr(fusion, "class_depth_prior") else {}
+                df = fusion.fuse_viewpoint(pd.concat([meta, df], axis=1), height, priors[0], **kw)
             valid.append(df.valid.to_numpy())
         best_wall = min(best_wall, time.perf_counter() - t0)
         best_cpu = min(best_cpu, time.process_time() - c0)
@@ -98,30 +100,30 @@ def main():
     backends = ["open3d", "numpy"] if args.backend == "both" else [args.backend]
 
     t0 = time.perf_counter()
-    from pipeline.perception import lift
+    from pipeline.perception import lift, lift_fusion
     t_import = time.perf_counter() - t0
     first = {}
     for b in backends:
         t0 = time.perf_counter()
         depth, boxes, meta, height = jobs[0]
-        lift.fuse_viewpoint(pd.concat([meta, lift.lift_viewpoint(depth, boxes, meta.view.to_numpy(), K, *angles,
-                                                                  backend=b)], axis=1), height, priors[0])
+        lift_fusion.fuse_viewpoint(pd.concat([meta, lift.lift_viewpoint(depth, boxes, meta.view.to_numpy(), K, *angles,
+                                                                         backend=b)], axis=1), height, priors[0])
         first[b] = time.perf_counter() - t0
     print(f"JIT warm-up ({'cold: compiled into an empty cache' if args.cold else 'numba cache as found'}): "
           f"import {t_import:.2f} s, first viewpoint " + ", ".join(f"{b} {t:.2f} s" for b, t in first.items()) +
           f" (load average {os.getloadavg()[0]:.1f})")
 
-    impls = [("numba", lift)]
+    impls = [("numba", lift, lift_fusion)]
     if args.reference:
         sys.path.insert(0, str(repo / "tests"))
         import lift_reference
 
-        impls.append(("reference numpy", lift_reference))
+        impls.append(("reference numpy", lift_reference, lift_reference))
     n_boxes = sum(len(j[1]) for j in jobs)
-    for name, impl in impls:
+    for name, impl, fusion in impls:
         for b in backends:
             for fuse in (False, True):
-                wall, cpu, valid = _time(impl, jobs, priors, K, angles, b, fuse, args.reps)
+                wall, cpu, valid = _time(impl, fusion, jobs, priors, K, angles, b, fuse, args.reps)
                 print(f"{name:>15} backend={b:<6} fuse={str(fuse):<5}: {n_boxes} boxes in {len(jobs)} viewpoints, "
                       f"best wall {wall:.3f} s -> {n_boxes / wall:,.0f} boxes/s, best CPU {cpu:.3f} s -> "
                       f"{n_boxes / cpu:,.0f} boxes/s (valid {valid:.1%}; load average {os.getloadavg()[0]:.1f})")

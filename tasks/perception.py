@@ -509,9 +509,7 @@ class LiftBoxesScan(Stage):
         return {"boxes": boxes, "render": render_shard(self.scan), "import": ImportDataset(), "world": BuildWorld()}
 
     def build(self, out):
-        from pipeline.perception import camera
-        from pipeline.perception import lift
-
+        from pipeline.perception import camera, lift, lift_fusion, lift_quality
         from pipeline.world import render
 
         d = self.input_dirs()
@@ -523,9 +521,9 @@ class LiftBoxesScan(Stage):
         heads, elevs = camera.view_angles()
         # amodal floor completion: classes standing on the floor in the TRAIN houses' ground truth
         gt_objects = pd.read_parquet(d["world"] / "ground_truth" / "objects.parquet")
-        floor = lift.floor_standing_classes(gt_objects, vps, _train_scans_from_config()) if self.fuse_views else []
-        # amodal depth: class thickness of the TRAIN houses for faces seen head-on (see pipeline/perception/lift.py)
-        depth_prior = (lift.class_depth_prior(gt_objects, _train_scans_from_config())
+        floor = lift_fusion.floor_standing_classes(gt_objects, vps, _train_scans_from_config()) if self.fuse_views else []
+        # amodal depth: class thickness of the TRAIN houses for faces seen head-on (pipeline/perception/lift_fusion.py)
+        depth_prior = (lift_fusion.class_depth_prior(gt_objects, _train_scans_from_config())
                        if self.fuse_views and self.amodal_depth else None)
         frames = []
         groups = list(dets.groupby("viewpoint", sort=True))
@@ -543,15 +541,15 @@ class LiftBoxesScan(Stage):
                 sel = np.flatnonzero(views == view)
                 g = gv[gv.view == view]
                 # by class *name*: a user detector's class ids need not be the world's ids
-                match[sel] = lift.match_to_ground_truth(boxes[sel], list(dv["class_name"].to_numpy()[sel]), g,
-                                                        dict(zip(g.object_id, g.class_name)))
+                match[sel] = lift_quality.match_to_ground_truth(boxes[sel], list(dv["class_name"].to_numpy()[sel]), g,
+                                                                dict(zip(g.object_id, g.class_name)))
             per_view = [pd.concat([dv.reset_index(drop=True), res], axis=1).assign(gt_object_id=match)]
             frame = pd.concat(per_view, ignore_index=True)
-            frames.append(lift.fuse_viewpoint(frame, float(height.get(vp, 1.5)), floor, depth_prior=depth_prior)
-                          if self.fuse_views else frame)
+            frames.append(lift_fusion.fuse_viewpoint(frame, float(height.get(vp, 1.5)), floor,
+                                                     depth_prior=depth_prior) if self.fuse_views else frame)
             self.progress(n + 1, len(groups), f"{self.scan} viewpoints")
         cols = ["scan", "viewpoint", "view", "det", "class_id", "class_name", "score", "roi_row"] + lift.OUT_COLUMNS + \
-            ["gt_object_id"] + (lift.FUSED_COLUMNS if self.fuse_views else [])
+            ["gt_object_id"] + (lift_fusion.FUSED_COLUMNS if self.fuse_views else [])
         df = pd.concat(frames, ignore_index=True)[cols] if frames else pd.DataFrame(columns=cols)
         out.write_parquet("objects3d.parquet", df)
 
@@ -593,7 +591,7 @@ class LiftBoxes(ShardedStage):
                               fuse_views=self.fuse_views, amodal_depth=self.amodal_depth) for s in world_scans()]
 
     def merge(self, out, shards):
-        from pipeline.perception import lift
+        from pipeline.perception import lift_fusion, lift_quality
 
         d = self.input_dirs()
         obj = pd.concat([pd.read_parquet(t.path("objects3d.parquet")) for t in shards], ignore_index=True)
@@ -615,13 +613,13 @@ class LiftBoxes(ShardedStage):
         vps = pd.read_parquet(d["import"] / "viewpoints.parquet")
         unseen = _unseen_scans()
         q = {"split": "val_unseen", "backend": PrecomputeBoxes().backend,
-             **lift.lifting_errors(obj[obj.scan.isin(unseen)], gt, vps)}
+             **lift_quality.lifting_errors(obj[obj.scan.isin(unseen)], gt, vps)}
         q["invalid"] = obj.loc[~obj["valid"].astype(bool), "reason"].value_counts().to_dict()
         q["boxes"] = len(obj)
         if self.fuse_views:
-            q["floor_classes"] = lift.floor_standing_classes(gt, vps, _train_scans_from_config())
+            q["floor_classes"] = lift_fusion.floor_standing_classes(gt, vps, _train_scans_from_config())
             if self.amodal_depth:
-                q["depth_prior_m"] = lift.class_depth_prior(gt, _train_scans_from_config())
+                q["depth_prior_m"] = lift_fusion.class_depth_prior(gt, _train_scans_from_config())
         out.write_json("quality.json", q)
 
 

@@ -12,9 +12,9 @@ import numpy as np
 import pandas as pd
 
 from pipeline.perception import camera
-from pipeline.perception.lift import (_EXT, _GAP_BINS, _POS, CENTRAL, CREASE, FUSE_MARGIN, FUSE_OVERLAP, GAP_MIN, GAP_PX,
-                           GRAZE_MIN, KEEP_MIN, OUT_COLUMNS, PLANE_EPS, PLANE_K, PLANE_SUPPORT, PLANES, RING,
-                           TOL_MAX, TOL_MIN, TOL_SCALE)
+from pipeline.perception.lift import (_GAP_BINS, CENTRAL, CREASE, GAP_MIN, GAP_PX, GRAZE_MIN, KEEP_MIN, OUT_COLUMNS,
+                                      PLANE_EPS, PLANE_K, PLANE_SUPPORT, PLANES, RING, TOL_MAX, TOL_MIN, TOL_SCALE)
+from pipeline.perception.lift_fusion import _EXT, _POS, FUSE_MARGIN, FUSE_OVERLAP
 
 
 def blocking_pixels(depth: np.ndarray) -> np.ndarray:

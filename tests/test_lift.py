@@ -3,8 +3,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from pipeline.perception import camera
-from pipeline.perception import lift
+from pipeline.perception import camera, lift, lift_fusion, lift_quality
 
 
 def _render_box_scene(width=160, height=120, box_lo=(-0.4, 2.6, -1.5), box_hi=(0.4, 3.4, -0.7), wall_y=5.0):
@@ -161,7 +160,7 @@ def test_truncated_box_is_flagged_and_fused_with_the_neighbouring_view():
     res = lift.lift_viewpoint(np.stack([d0, d1]), np.stack([b0[1], b1[1]]), [0, 1], K, [h0, h1], [0.0, 0.0])
     assert res.truncated.tolist() == [True, False]
     assert res.extent_x[0] < 0.9 * 1.2  # a lower bound from the cut view
-    fused = lift.fuse_viewpoint(res.assign(view=[0, 1], class_id=7))
+    fused = lift_fusion.fuse_viewpoint(res.assign(view=[0, 1], class_id=7))
     assert fused.object_group.tolist() == [0, 0]
     true_size = 1.2 * 0.4 * 0.75
     assert fused["size"].tolist() == pytest.approx([true_size] * 2, rel=0.3)
@@ -175,7 +174,7 @@ def test_same_class_objects_seen_in_one_view_are_not_fused():
     a, b = ((-0.5, 3.0, -1.5), (0.0, 3.5, -0.6)), ((0.0, 3.0, -1.5), (0.5, 3.5, -0.6))
     depth, _, boxes, K = _raycast([a, b])
     res = lift.lift_viewpoint(depth[None], np.stack([boxes[1], boxes[2]]), [0, 0], K, [0.0], [0.0])
-    fused = lift.fuse_viewpoint(res.assign(view=0, class_id=3))
+    fused = lift_fusion.fuse_viewpoint(res.assign(view=0, class_id=3))
     assert res.valid.all()
     assert fused.object_group.nunique() == 2
     assert fused["size"].tolist() == pytest.approx(res["size"].tolist())
@@ -189,13 +188,13 @@ def test_floor_completion_restores_a_hidden_lower_part():
     res = lift.lift_viewpoint(depth[None], boxes[2][None], [0], K, [0.0], [0.0], camera_height=1.5, min_points=5)
     obj = res.assign(view=0, class_id=5, class_name="stairs")
     assert obj.extent_z[0] < 0.35  # measured: only the visible part above the front step
-    plain = lift.fuse_viewpoint(obj, camera_height=1.5)
-    done = lift.fuse_viewpoint(obj, camera_height=1.5, floor_classes=["stairs"])
+    plain = lift_fusion.fuse_viewpoint(obj, camera_height=1.5)
+    done = lift_fusion.fuse_viewpoint(obj, camera_height=1.5, floor_classes=["stairs"])
     assert not plain.amodal_floor[0] and done.amodal_floor[0]
     assert done.extent_z[0] == pytest.approx(0.5, abs=0.03)
     assert done.pos_z[0] == pytest.approx(-1.25, abs=0.03)
     assert done.size_measured[0] == pytest.approx(plain["size"][0])
-    other = lift.fuse_viewpoint(obj, camera_height=1.5, floor_classes=["chair"])
+    other = lift_fusion.fuse_viewpoint(obj, camera_height=1.5, floor_classes=["chair"])
     assert other.extent_z[0] == pytest.approx(obj.extent_z[0])
 
 
@@ -217,8 +216,8 @@ def test_floor_standing_classes_come_from_the_given_scans():
         "scan": ["a"] * 4 + ["b"] * 2, "class_name": ["chair", "chair", "picture", "lamp", "lamp", "lamp"],
         "cz": [0.45, 0.46, 1.5, 0.9, 0.25, 0.25], "ez": [0.9, 0.92, 0.6, 0.5, 0.5, 0.5]})
     vps = __import__("pandas").DataFrame({"scan": ["a", "b"], "z": [1.5, 1.5], "height": [1.5, 1.5]})
-    assert lift.floor_standing_classes(gt, vps, ["a"]) == ["chair"]  # the lamp of scan a is on a table
-    assert lift.floor_standing_classes(gt, vps, ["b"]) == ["lamp"]
+    assert lift_fusion.floor_standing_classes(gt, vps, ["a"]) == ["chair"]  # the lamp of scan a is on a table
+    assert lift_fusion.floor_standing_classes(gt, vps, ["b"]) == ["lamp"]
 
 
 def test_lifting_errors_reports_all_and_untruncated_boxes():
@@ -229,7 +228,7 @@ def test_lifting_errors_reports_all_and_untruncated_boxes():
     obj = pd.DataFrame({"scan": "s", "viewpoint": "v", "gt_object_id": [1, 2, -1, 2], "valid": [True, True, True, False],
                         "distance": [2.2, 4.0, 1.0, 9.0], "size": [1.0, 0.5, 3.0, 9.0], "truncated": [False, True, False, False],
                         "size_measured": [0.5, 0.5, 3.0, 9.0], "distance_measured": [2.2, 4.0, 1.0, 9.0]})
-    q = lift.lifting_errors(obj, gt, vps)
+    q = lift_quality.lifting_errors(obj, gt, vps)
     assert q["n"] == 2 and q["matched"] == 3 and q["matched_invalid"] == 1
     assert q["median_rel_size_error"] == pytest.approx(0.25)   # errors 0 and 0.5
     assert q["median_rel_distance_error"] == pytest.approx(0.05)
@@ -270,7 +269,7 @@ def _compare_viewpoint(depth, boxes, views, K, heads, elevs, classes, floor=(), 
         _assert_same(new, old, exact=backend == "numpy")
         pd.testing.assert_frame_equal(new_pix, old_pix)
         meta = pd.DataFrame({"view": views, "class_id": classes, "class_name": [f"c{c}" for c in classes]})
-        _assert_same(lift.fuse_viewpoint(pd.concat([meta, new], axis=1), 1.5, floor),
+        _assert_same(lift_fusion.fuse_viewpoint(pd.concat([meta, new], axis=1), 1.5, floor),
                      lift_reference.fuse_viewpoint(pd.concat([meta, old], axis=1), 1.5, floor),
                      exact=backend == "numpy")
     return int(new.valid.sum())
@@ -360,7 +359,7 @@ def test_kernels_work_where_no_cache_can_be_written():
     from pathlib import Path
 
     repo = Path(__file__).resolve().parents[1]
-    code = ("import numpy as np, test_lift\nfrom pipeline import lift\n"
+    code = ("import numpy as np, test_lift\nfrom pipeline.perception import lift\n"
             "assert type(lift._measure._cache).__name__ == 'NullCache', lift._measure._cache\n"
             "d, K, b = test_lift._render_box_scene()\n"
             "r = lift.lift_view(d, b, K, 0.0, 0.0, backend='numpy').iloc[0]\n"
@@ -383,16 +382,16 @@ def test_depth_completion_adds_the_hidden_back_of_a_face_on_object():
                      size=obj.extent_x * obj.extent_y * obj.extent_z)
     gt = pd.DataFrame({"scan": "a", "class_name": ["closet", "closet", "closet", "lamp"],
                        "ex": [1.0, 0.6, 1.4, 0.3], "ey": [0.5, 1.2, 0.6, 0.3]})
-    prior = lift.class_depth_prior(gt, ["a"])
+    prior = lift_fusion.class_depth_prior(gt, ["a"])
     assert prior == {"closet": pytest.approx(0.6), "lamp": pytest.approx(0.3)}
-    assert lift.class_depth_prior(gt, ["b"]) == {}
-    done = lift.fuse_viewpoint(obj, depth_prior=prior)
+    assert lift_fusion.class_depth_prior(gt, ["b"]) == {}
+    done = lift_fusion.fuse_viewpoint(obj, depth_prior=prior)
     assert done.amodal_depth.tolist() == [True, False]  # the lamp is thicker than its prior
     assert done.extent_y[0] == pytest.approx(0.6) and done.extent_x[0] == pytest.approx(1.2)
     assert done.pos_y[0] - done.extent_y[0] / 2 == pytest.approx(2.0)  # front face stays, back goes away
     assert done.size_measured[0] == pytest.approx(obj["size"][0])
     assert done["size"][0] == pytest.approx(1.2 * 0.6 * 2.0)
-    behind = lift.fuse_viewpoint(obj.assign(pos_y=[-2.005, -1.5]), depth_prior=prior)
+    behind = lift_fusion.fuse_viewpoint(obj.assign(pos_y=[-2.005, -1.5]), depth_prior=prior)
     assert behind.pos_y[0] + behind.extent_y[0] / 2 == pytest.approx(-2.0)  # camera on the other side
     with pytest.raises(ValueError, match="class_name"):
-        lift.fuse_viewpoint(obj.drop(columns="class_name"), depth_prior=prior)
+        lift_fusion.fuse_viewpoint(obj.drop(columns="class_name"), depth_prior=prior)

@@ -55,28 +55,9 @@ volume (m^3). ``valid = False`` with a ``reason`` when depth is missing/NaN over
 degenerate/outside the image (``bad_box``). ``truncated`` marks boxes that touch the image
 border (65 % of boxes at 160x120): their single-view extent is a lower bound.
 
-**Across views** (:func:`fuse_viewpoint`). An object cut by one view's border is whole, or cut
-elsewhere, in a neighbouring view; the views share the agent frame, so detections of the
-same class in *different* views whose 3-D boxes overlap are one object and get the union
-box. A view never contributes two boxes to one object (the detector already separated
-them), which keeps touching same-class objects (the steps of a staircase, chairs around a
-table) apart.
-
-**Amodal support** (optional, ``floor_classes``). Points only cover what the camera sees; the
-lower part of furniture is often hidden behind what stands in front of it (the steps below,
-a table). Classes that stand on the floor in the training houses (:func:`floor_standing_classes`,
-a statistic of ground truth *of the train split only*) get their box extended down to the
-floor.
-
-**Amodal depth** (optional, ``depth_prior``). Depth only shows the surface facing the camera:
-a picture or a window is coplanar with its wall, a wardrobe seen face-on shows its doors, so
-the extent along the viewing direction is ~0 and the volume with it. Measured on val_unseen
-with detector boxes, that thin axis was the whole size error: face extents within 1-5 %,
-thickness at 0.21-0.72x of the truth (closet, picture, window, refrigerator). Where the
-fused box's thinner horizontal extent is below its class's median thickness in the *train*
-houses (:func:`class_depth_prior`), it is extended to that thickness on the far side (the
-hidden back), the way 3-D detectors use class size priors. ``size_measured`` keeps the fused
-size without either completion so both can be reported.
+**Across views** (:mod:`pipeline.perception.lift_fusion`): detections of one viewpoint's views
+that are one object are fused, with amodal completion; quality against ground truth is
+:mod:`pipeline.perception.lift_quality`.
 
 **Speed.** The rules run as numba kernels over each box's own pixels, about 8x the vectorised
 numpy version they replaced, with the same results (bit-identical with the numpy backend; the
@@ -106,10 +87,6 @@ GRAZE_MIN = 0.2   # the gap grows up to 1 / GRAZE_MIN for faces seen at grazing 
 _GAP_BINS = 256    # histogram bins per box and axis for the gap test
 OUT_COLUMNS = ["cx", "cy", "pos_x", "pos_y", "pos_z", "distance", "size", "extent_x", "extent_y", "extent_z",
                "n_points", "valid", "reason", "truncated", "whole_box"]
-# added by fuse_viewpoint (see there)
-FUSED_COLUMNS = ["size_view", "distance_view", "size_measured", "distance_measured", "object_group", "amodal_floor",
-                 "amodal_depth"]
-_POS, _EXT = ["pos_x", "pos_y", "pos_z"], ["extent_x", "extent_y", "extent_z"]
 
 
 def view_points(depth: np.ndarray, K: np.ndarray, backend: str = "open3d") -> np.ndarray:
@@ -156,7 +133,8 @@ def to_agent_frame(pts_cam: np.ndarray, heading, elevation) -> np.ndarray:
     # batched matmul (einsum without optimisation is ~10x slower here)
     return np.matmul(pts_cam.reshape(V, -1, 3), R.transpose(0, 2, 1)).reshape(pts_cam.shape)
 
-def _njit(fn):
+
+def njit_cached(fn):
     """``numba.njit`` with the compiled code cached on disk (this package's __pycache__, else numba's
     user cache dir), so only the first process of a checkout pays the compile (see
     bench/bench_lift.py). Where no cache location is writable numba cannot cache at all: the kernels
@@ -173,7 +151,7 @@ def _njit(fn):
 # float32 constants and the evaluation order are deliberate. Tunables are passed as arguments
 # (numba freezes module globals at compile time).
 
-@_njit
+@njit_cached
 def _blocking_region(z, v, r0, r1, c0, c1, crease):
     """Rows r0..r1 x columns c0..c1 of view v: the blocking pixels (see blocking_pixels), and the
     inverse depth (float32, 0 where invalid or outside the image) of that window grown by 1 px,
@@ -204,7 +182,7 @@ def _blocking_region(z, v, r0, r1, c0, c1, crease):
     return blk, inv, R0, C0
 
 
-@_njit
+@njit_cached
 def _blocking_map(z, crease):
     V, h, w = z.shape
     out = np.empty((V, h, w), np.bool_)
@@ -221,7 +199,7 @@ def blocking_pixels(depth: np.ndarray) -> np.ndarray:
     return _blocking_map(z.reshape((-1,) + z.shape[-2:]), np.float32(CREASE)).reshape(z.shape)
 
 
-@_njit
+@njit_cached
 def _ring_planes(h, w, blk, r0, c0, inv, R0, C0, x1, y1, x2, y2, ring, fx, fy, cx, cy, crease, support, plane_k):
     """The planes that show in box (x1, y1, x2, y2)'s ring (the ``ring``-px frame around it):
     (n_planes, 3) float32 plane vectors m (camera frame, m . p = 1 on the plane), most supported first.
@@ -299,7 +277,7 @@ def _ring_planes(h, w, blk, r0, c0, inv, R0, C0, x1, y1, x2, y2, ring, fx, fy, c
 
 
 
-@_njit
+@njit_cached
 def _flood_limits(line, off, lo, hi, start, end, size):
     """One image row or column of the flood (rule 1): ``line`` holds its blocking flags at
     index ``coordinate - off``; the box spans [lo, hi), its ring starts at ``start`` / ``end``.
@@ -322,7 +300,7 @@ def _flood_limits(line, off, lo, hi, start, end, size):
                 break
     return a, b
 
-@_njit
+@njit_cached
 def _select_pixels(z, views, x1, y1, x2, y2, good, fx, fy, cx, cy, crease, ring, plane_eps, support, plane_k,
                    planes_on, keep_min):
     """Rule 1 (flood), 1b (ring planes) and the whole-box fallback for every box: the kept pixels
@@ -398,7 +376,7 @@ def _select_pixels(z, views, x1, y1, x2, y2, good, fx, fy, cx, cy, crease, ring,
     return out_y[:pos], out_x[:pos], out_z[:pos], start, count, undo
 
 
-@_njit
+@njit_cached
 def _any_depth(z, v, y1, y2, x1, x2):
     for y in range(y1, y2):
         for x in range(x1, x2):
@@ -407,7 +385,7 @@ def _any_depth(z, v, y1, y2, x1, x2):
     return False
 
 
-@_njit
+@njit_cached
 def _gap_run(counts, nbins):
     """The empty bins closest to the fullest one on either side (-1 / nbins: none)."""
     mode = np.argmax(counts)
@@ -423,7 +401,7 @@ def _gap_run(counts, nbins):
     return left, right
 
 
-@_njit
+@njit_cached
 def _measure(z, views, x1, y1, x2, y2, good, start, count, py, px, pz, rays, cam, R, fx, fy, central, tol_scale,
              tol_min, tol_max, gap_min, gap_px, graze_min, nbins, min_points):
     """Back-projection of the selected pixels (y, x, depth = py, px, pz), rules 2-3 and the extents of
@@ -594,7 +572,7 @@ def _agent_rays(h: int, w: int, K: np.ndarray, headings, elevations) -> np.ndarr
                    .astype(np.float32))
 
 
-@_njit
+@njit_cached
 def _open3d_image(pz, w):
     """The selected pixels' depths laid row-major into a (rows, w) image, 0 where invalid or padding."""
     img = np.zeros(max((len(pz) + w - 1) // w, 1) * w, np.float32)
@@ -693,278 +671,3 @@ def lift_view(depth: np.ndarray, boxes: np.ndarray, K: np.ndarray, heading: floa
     boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
     return lift_viewpoint(np.asarray(depth)[None], boxes, np.zeros(len(boxes), np.int64), K, [heading], [elevation],
                           camera_height, min_points, backend)
-
-
-# ----------------------------------------------------------------------------- measurement
-
-def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """(N,4) x (M,4) xyxy -> (N, M) IoU."""
-    a, b = np.asarray(a, float).reshape(-1, 4), np.asarray(b, float).reshape(-1, 4)
-    ix = np.clip(np.minimum(a[:, None, 2], b[None, :, 2]) - np.maximum(a[:, None, 0], b[None, :, 0]), 0, None)
-    iy = np.clip(np.minimum(a[:, None, 3], b[None, :, 3]) - np.maximum(a[:, None, 1], b[None, :, 1]), 0, None)
-    inter = ix * iy
-    area = lambda x: (x[:, 2] - x[:, 0]) * (x[:, 3] - x[:, 1])  # noqa: E731
-    union = area(a)[:, None] + area(b)[None, :] - inter
-    return np.where(union > 0, inter / np.maximum(union, 1e-9), 0.0)
-
-
-def match_to_ground_truth(det_boxes: np.ndarray, det_classes: list[str], gt: pd.DataFrame,
-                          class_of_object: dict[int, str], iou: float = 0.5) -> np.ndarray:
-    """Object id of the ground-truth box each detection correctly detects (same class, IoU >= iou,
-    greedy in the given order, one detection per object), else -1. ``gt``: gt_boxes_table rows of one view."""
-    out = np.full(len(det_boxes), -1, np.int64)
-    if len(gt) == 0 or len(det_boxes) == 0:
-        return out
-    g = gt[["x1", "y1", "x2", "y2"]].to_numpy(float)
-    gid = gt["object_id"].to_numpy()
-    gcls = np.array([class_of_object.get(int(o), "") for o in gid], dtype=object)
-    m = box_iou(det_boxes, g)
-    used = np.zeros(len(g), bool)
-    for i in range(len(det_boxes)):
-        cand = (m[i] >= iou) & ~used & (gcls == det_classes[i])
-        if cand.any():
-            j = int(np.argmax(np.where(cand, m[i], -1)))
-            out[i], used[j] = gid[j], True
-    return out
-
-
-ERROR_DEFINITION = (
-    "median over correctly detected boxes (a detection matched to a ground-truth object of the same class at "
-    "2-D IoU >= 0.5 with its instance-buffer box) that were lifted (valid): |d - d_gt| / d_gt with d_gt the "
-    "camera-to-centre distance of the object's ground-truth 3-D box, and |s - s_gt| / s_gt with s_gt that box's "
-    "volume. Every box counts, also boxes cut by the image border (fused across views). 'untruncated': only "
-    "boxes not touching the image border; 'measured_only': fused size without the amodal floor completion; "
-    "'single_view': each box's own view, no fusion, no completion.")
-
-
-def _rel_errors(o: pd.DataFrame, dcol: str, scol: str) -> dict:
-    if o.empty:
-        return {"n": 0}
-    gd = np.sqrt((o.gx - o.x) ** 2 + (o.gy - o.y) ** 2 + (o.gz - o.z) ** 2)
-    gs = o.ex * o.ey * o.ez
-    de = np.abs(o[dcol] - gd) / gd
-    se = np.abs(o[scol] - gs) / gs
-    return {"n": int(len(o)), "median_rel_distance_error": float(np.median(de)),
-            "median_rel_size_error": float(np.median(se)),
-            "p90_rel_distance_error": float(np.quantile(de, 0.9)), "p90_rel_size_error": float(np.quantile(se, 0.9))}
-
-
-def lifting_errors(objects3d: pd.DataFrame, gt_objects: pd.DataFrame, viewpoints: pd.DataFrame) -> dict:
-    """Median relative error of distance and size for correctly detected objects (``ERROR_DEFINITION``),
-    plus the same figures on un-truncated boxes, without amodal completion and for single views
-    where ``objects3d`` has the columns for them.
-
-    Ground truth: distance from the camera to the object's box centre, size = its box volume.
-    ``objects3d`` needs gt_object_id (>= 0 where matched); gt_objects: scan, object_id, cx, cy, cz, ex, ey, ez.
-    """
-    matched = objects3d[objects3d["gt_object_id"] >= 0]
-    o = matched[matched["valid"].astype(bool)]
-    if o.empty:
-        return {"n": 0, "note": "no correctly detected objects with valid lifting", "definition": ERROR_DEFINITION}
-    o = o.merge(gt_objects.rename(columns={"object_id": "gt_object_id", "cx": "gx", "cy": "gy", "cz": "gz"}),
-                on=["scan", "gt_object_id"]).merge(viewpoints[["scan", "viewpoint", "x", "y", "z"]],
-                                                   on=["scan", "viewpoint"])
-    q = {"definition": ERROR_DEFINITION, **_rel_errors(o, "distance", "size"),
-         "matched": int(len(matched)), "matched_invalid": int(len(matched) - len(o)),
-         "target": {"distance": 0.10, "size": 0.35}}
-    if "truncated" in o:
-        q["untruncated"] = _rel_errors(o[~o["truncated"].astype(bool)], "distance", "size")
-    if "size_measured" in o:
-        q["measured_only"] = _rel_errors(o, "distance_measured", "size_measured")
-    if "size_view" in o:
-        q["single_view"] = _rel_errors(o, "distance_view", "size_view")
-    return q
-
-
-# ----------------------------------------------------------------------------- multi-view fusion
-
-FUSE_MARGIN = 0.05   # metres added around each 3-D box before testing overlap (thin objects have ~0 depth)
-FUSE_OVERLAP = 0.3   # overlap / smaller box volume (of the margin-grown boxes) that joins two detections
-
-
-def floor_standing_classes(gt_objects: pd.DataFrame, viewpoints: pd.DataFrame, scans=None,
-                           min_fraction: float = 0.9, tol: float = 0.03) -> list[str]:
-    """Class names whose ground-truth boxes rest on the floor (bottom within ``tol`` m of it) in at
-    least ``min_fraction`` of the instances of ``scans`` (pass the *training* scans: this is a learned
-    prior, never taken from the houses it is measured on). The floor of a scan is the median of
-    its viewpoints' z - height."""
-    g = gt_objects if scans is None else gt_objects[gt_objects["scan"].isin(set(scans))]
-    if g.empty:
-        return []
-    floor = (viewpoints["z"] - viewpoints["height"]).groupby(viewpoints["scan"]).median()
-    bottom = g["cz"] - g["ez"] / 2 - g["scan"].map(floor)
-    frac = (bottom < tol).groupby(g["class_name"]).mean()
-    return sorted(frac[frac >= min_fraction].index)
-
-
-def class_depth_prior(gt_objects: pd.DataFrame, scans=None) -> dict[str, float]:
-    """Class name -> median horizontal thickness (the smaller of the two horizontal extents, m) of
-    its ground-truth boxes in ``scans`` (pass the *training* scans: a learned prior, like
-    :func:`floor_standing_classes`)."""
-    g = gt_objects if scans is None else gt_objects[gt_objects["scan"].isin(set(scans))]
-    if g.empty:
-        return {}
-    thick = np.minimum(g["ex"].to_numpy(float), g["ey"].to_numpy(float))
-    med = pd.Series(thick, index=g["class_name"].to_numpy()).groupby(level=0).median()
-    return {str(k): float(v) for k, v in med.items()}
-
-
-def _complete_depth(g_lo: np.ndarray, g_hi: np.ndarray, prior: np.ndarray) -> np.ndarray:
-    """Amodal depth completion of fused object boxes (in place): where the thinner horizontal
-    extent is below the class prior ``prior`` (NaN = none), extend that axis to the prior on the
-    side away from the camera (the hidden back). Returns which groups were extended."""
-    ext = g_hi[:, :2] - g_lo[:, :2]
-    axis = np.argmin(ext, 1)
-    short = ext[np.arange(len(ext)), axis] < prior  # False where prior is NaN
-    for a in (0, 1):
-        k = short & (axis == a)
-        lo_k, hi_k, p_k = g_lo[k, a], g_hi[k, a], prior[k]
-        far_pos = (lo_k + hi_k) >= 0  # centre on the + side of the camera: the hidden back is further +
-        g_hi[k, a] = np.where(far_pos, lo_k + p_k, hi_k)
-        g_lo[k, a] = np.where(far_pos, lo_k, hi_k - p_k)
-    return short
-
-
-def _associate(lo: np.ndarray, hi: np.ndarray, cls: np.ndarray, view: np.ndarray, margin: float,
-               min_overlap: float) -> np.ndarray:
-    """Group labels (0..G-1): greedy merging of same-class boxes of different views by decreasing
-    3-D overlap, never putting two boxes of one view in a group."""
-    cls_code = np.unique(np.asarray(cls), return_inverse=True)[1].astype(np.int64).reshape(-1)
-    view_code = np.unique(np.asarray(view), return_inverse=True)[1].astype(np.int64).reshape(-1)
-    pi, pj, ov = _overlap_pairs(np.ascontiguousarray(lo, np.float64), np.ascontiguousarray(hi, np.float64),
-                                cls_code, view_code, margin, min_overlap)
-    order = np.argsort(-ov, kind="stable")  # decreasing overlap; ties in pair order
-    roots = _merge_groups(pi[order], pj[order], view_code)
-    return np.unique(roots, return_inverse=True)[1]
-
-
-@_njit
-def _overlap_pairs(lo, hi, cls, view, margin, min_overlap):
-    """Same-class pairs i < j of different views (row-major) whose margin-grown boxes overlap by
-    at least ``min_overlap`` of the smaller one, with that overlap."""
-    n = len(lo)
-    a, b = lo - margin, hi + margin
-    vol = np.empty(n)
-    for k in range(n):
-        vol[k] = ((b[k, 0] - a[k, 0]) * (b[k, 1] - a[k, 1])) * (b[k, 2] - a[k, 2])
-    m = n * (n - 1) // 2
-    pi, pj, pov = np.empty(m, np.int64), np.empty(m, np.int64), np.empty(m)
-    c = 0
-    for i in range(n):
-        for j in range(i + 1, n):
-            if cls[i] != cls[j] or view[i] == view[j]:
-                continue
-            inter = 1.0
-            for d in range(3):
-                inter *= max(min(b[i, d], b[j, d]) - max(a[i, d], a[j, d]), 0.0)
-            ov = inter / min(vol[i], vol[j])
-            if ov >= min_overlap:
-                pi[c], pj[c], pov[c] = i, j, ov
-                c += 1
-    return pi[:c], pj[:c], pov[:c]
-
-
-@_njit
-def _merge_groups(pi, pj, view):
-    """Union of the pairs in the given order, skipping a merge that would put two boxes of one view
-    in a group; the group root (smallest member) of every box."""
-    n = len(view)
-    parent = np.arange(n)
-    members = np.zeros((n, view.max() + 1 if n else 1), np.bool_)  # views in each group (at its root)
-    for k in range(n):
-        members[k, view[k]] = True
-    for k in range(len(pi)):
-        ra, rb = pi[k], pj[k]
-        while parent[ra] != ra:
-            ra = parent[ra]
-        while parent[rb] != rb:
-            rb = parent[rb]
-        if ra == rb:
-            continue
-        clash = False
-        for u in range(members.shape[1]):
-            clash |= members[ra, u] & members[rb, u]
-        if clash:
-            continue
-        ra, rb = min(ra, rb), max(ra, rb)
-        parent[rb] = ra
-        for u in range(members.shape[1]):
-            members[ra, u] |= members[rb, u]
-    roots = np.empty(n, np.int64)
-    for k in range(n):
-        r = k
-        while parent[r] != r:
-            r = parent[r]
-        roots[k] = r
-    return roots
-
-
-def fuse_viewpoint(obj: pd.DataFrame, camera_height: float = 1.5, floor_classes=(),
-                   margin: float = FUSE_MARGIN, min_overlap: float = FUSE_OVERLAP,
-                   depth_prior: dict | None = None) -> pd.DataFrame:
-    """Fuse the detections of one viewpoint that are the same physical object seen in
-    neighbouring views, with optional amodal floor completion (see the module doc).
-
-    Needs ``valid``, ``class_id``, ``view``, ``pos_*``, ``extent_*`` (and ``class_name`` with
-    ``floor_classes``). Every valid member of a group gets the union box: ``pos_*``, ``extent_*``,
-    ``distance``, ``size`` are replaced by the fused (and completed) values; ``size_view`` /
-    ``distance_view`` keep the single-view values, ``size_measured`` / ``distance_measured`` the
-    fused values without completion, ``amodal_floor`` marks boxes extended down to the floor,
-    ``amodal_depth`` boxes whose hidden depth was completed from ``depth_prior``
-    (:func:`class_depth_prior`; needs ``class_name``), and
-    ``object_group`` numbers the fused objects within the viewpoint. Invalid rows are
-    left alone (group -1).
-    """
-    valid = obj["valid"].to_numpy(bool)
-    size, dist = obj["size"].to_numpy(float), obj["distance"].to_numpy(float)
-    # plain numpy per column: pandas multi-column selection / concat cost more than the fusion itself
-    pos = np.stack([obj[c].to_numpy(float) for c in _POS], 1)
-    ext = np.stack([obj[c].to_numpy(float) for c in _EXT], 1)
-    cols = {"size_view": size, "distance_view": dist, "size_measured": size.copy(), "distance_measured": dist.copy(),
-            "object_group": np.full(len(obj), -1, np.int64), "amodal_floor": np.zeros(len(obj), bool),
-            "amodal_depth": np.zeros(len(obj), bool)}
-    v = np.flatnonzero(valid)
-    size, dist = size.copy(), dist.copy()
-    if len(v):
-        lo, hi = pos[v] - ext[v] / 2, pos[v] + ext[v] / 2
-        lo_c = lo.copy()
-        if (len(floor_classes) or depth_prior) and "class_name" not in obj:
-            raise ValueError("fuse_viewpoint: floor_classes / depth_prior need a class_name column")
-        if len(floor_classes):
-            names = obj["class_name"].to_numpy(object)[v]
-            floor_set = set(floor_classes)
-            on_floor = np.fromiter((c in floor_set for c in names), bool, len(names))
-            on_floor &= lo[:, 2] > -camera_height
-            lo_c[on_floor, 2] = -camera_height
-            cols["amodal_floor"][v[on_floor]] = True
-        group = _associate(lo_c, hi, obj["class_id"].to_numpy()[v], obj["view"].to_numpy()[v], margin, min_overlap)
-        # a whole-box member (background removal undone, see lift_viewpoint) is the least reliable
-        # measurement: it joins the union only where its object has no other member
-        weak = obj["whole_box"].to_numpy(bool)[v] if "whole_box" in obj else np.zeros(len(v), bool)
-        strong_group = np.bincount(group, ~weak) > 0
-        use = ~weak | ~strong_group[group]
-        fused = {}
-        for name, low in (("measured", lo), ("completed", lo_c)):
-            g_lo = np.full((group.max() + 1, 3), np.inf)
-            g_hi = np.full((group.max() + 1, 3), -np.inf)
-            np.minimum.at(g_lo, group[use], low[use])
-            np.maximum.at(g_hi, group[use], hi[use])
-            if name == "completed" and depth_prior:
-                gname = np.empty(len(g_lo), object)
-                gname[group] = obj["class_name"].to_numpy(object)[v]
-                prior = np.array([depth_prior.get(c, np.nan) for c in gname], float)
-                cols["amodal_depth"][v] = _complete_depth(g_lo, g_hi, prior)[group]
-            fused[name] = ((g_lo + g_hi)[group] / 2, (g_hi - g_lo)[group])
-        fc, fe = fused["completed"]
-        pos[v], ext[v] = fc, fe
-        dist[v], size[v] = np.linalg.norm(fc, axis=1), fe.prod(1)
-        mc, me = fused["measured"]
-        cols["distance_measured"][v] = np.linalg.norm(mc, axis=1)
-        cols["size_measured"][v] = me.prod(1)
-        cols["object_group"][v] = group
-    cols.update({"distance": dist, "size": size})
-    cols.update({c: pos[:, k] for k, c in enumerate(_POS)})
-    cols.update({c: ext[:, k] for k, c in enumerate(_EXT)})
-    data = {c: cols[c] if c in cols else obj[c].array for c in obj.columns}
-    data.update({c: a for c, a in cols.items() if c not in data})
-    return pd.DataFrame(data, index=obj.index)
