@@ -19,6 +19,16 @@ CAMERA_HEIGHT = 1.5
 WALL_HEIGHT = 2.6
 
 
+def snap_mm(v: float) -> float:
+    """A coordinate on the millimetre grid (exact "rests on" / "touches" after a JSON round trip)."""
+    return round(float(v), 3)
+
+
+def snap_extent(v: float) -> float:
+    """Extents snap to 2 mm so that half extents (centre <-> faces) stay on the mm grid."""
+    return round(round(float(v) / 0.002) * 0.002, 3)
+
+
 @dataclass(frozen=True)
 class Box:
     """Axis-aligned box by centre and full extents (metres)."""
