@@ -2,9 +2,9 @@
 
 ``build_report(ReportInputs(...), out_dir)`` writes ``report.md`` (figures as PNG files
 under ``figures/``) and a self-contained ``report.html`` (the same figures as base64 PNG).
-Every input is optional; one that is missing gives its section a line saying why (the
-caller's reason from ``ReportInputs.reasons``, else a default naming what would produce
-it). Every table names the artifact its numbers came from; published numbers are
+Every input is optional (:mod:`pipeline.report.inputs`); one that is missing gives its
+section a line saying why (the caller's reason from ``ReportInputs.reasons``, else a default
+naming what would produce it). Every table names the artifact its numbers came from; published numbers are
 reference rows labelled with their paper table.
 
 Scores arrive on pycocoevalcap's scale (0..1, CIDEr 0..10) and are printed x100, as the
@@ -12,13 +12,10 @@ paper does.
 """
 from __future__ import annotations
 
-import json
 import math
-import os
 import re
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Mapping, Sequence
 
 import numpy as np
 import pandas as pd
@@ -30,140 +27,13 @@ from pipeline.report import maps
 from pipeline.report import published as pub
 from pipeline.report.document import Document, Example, Image, Notes, Table
 from pipeline.report.figures import curve_columns, learning_curve_png
+from pipeline.report.inputs import DEFAULT_REASONS, Loaded, ReportInputs, load_input
 
 SCORE_METRICS = ("SPICE", "CIDEr", "METEOR", "ROUGE-L", "BLEU-4", "BLEU-1")
 ABLATION_METRICS = pub.PAPER_METRICS
 SCALE_NOTE = ("Scores are shown x100: pycocoevalcap reports BLEU, METEOR, ROUGE-L and SPICE in 0..1 and "
               "CIDEr in 0..10, the paper prints them x100 (CIDEr 0.437 is printed 43.7).")
 MAX_ROWS = 30  # rows of a per-item sub-table shown in the report (the source has them all)
-
-# Why an input is usually absent, shown when the caller gives no reason of its own.
-DEFAULT_REASONS = {
-    "scores": "no scores table was given (the Score stage writes it from the generations)",
-    "r4r_scores": "no R4R scores were given and the scores table has no r4r_* splits",
-    "referral": "no referral counts were given (the Score stage counts objects, action phrases and "
-                "non-stopwords of human and generated instructions)",
-    "train_logs": "no speaker training logs were given (TrainSpeaker writes one per model)",
-    "arl_logs": "no ARL training logs were given (TrainARL writes one per reward model)",
-    "detection": "no detection-quality figures were given: they are measured against ground-truth object "
-                 "boxes, which only the embedded world has",
-    "lifting": "no lifting-quality figures were given: they are measured against ground-truth object "
-               "positions and sizes, which only the embedded world has",
-    "path_mixing": "no path-mixing statistics were given (MixPaths writes them)",
-    "r4r_counts": "no R4R counts were given (DeriveR4R writes them)",
-    "alignment": "no alignment accuracy was given: it is measured against human FGR2R chunk_view annotation",
-    "augmentation": "no augmentation-path statistics were given (ExportAugmentation writes them)",
-    "ablation": "no ablation scores were given (the Ablation task trains and scores variants #1-#7)",
-    "bootstrap": "no paired-bootstrap table was given (the Score stage writes bootstrap.parquet unless "
-                 "[Score] bootstrap = 0)",
-    "examples": "no example trajectories were given",
-    "viewpoints": "no viewpoints table was given, so trajectories cannot be drawn",
-    "edges": "no edges table was given, so trajectories cannot be drawn",
-    "rooms": "no ground-truth rooms table (embedded world only); rooms are shown from viewpoint labels where known",
-}
-
-
-@dataclass
-class ReportInputs:
-    """What one run has to report. Each table-like field is a DataFrame, a dict (figures),
-    a path to a .parquet/.csv/.tsv/.json/.jsonl artifact, or None (missing: see ``reasons``).
-
-    scores / r4r_scores / ablation: rows model, split, metric, value, n, note (ablation adds
-    ``ablation`` = "#1".."#7", or maps models through ``ablation_models``). R4R rows are taken
-    from ``r4r_scores`` with the ``splits`` names, else from ``scores`` with splits "r4r_<split>".
-    referral: model ("human" for the references), split, n_instructions and
-    ``pipeline.language.referral.referral_summary`` keys (n_objects_total/_mean, n_actions_*, n_nonstop_*).
-    train_logs / arl_logs: {model: log} with an ``iteration`` column. detection / lifting /
-    alignment / path_mixing / r4r_counts / augmentation: the dicts (or tables) their stages return.
-    examples: dicts with scan, path_id, path, human [texts], generated {model: text}, optional
-    landmarks (x, y, label rows) and split. viewpoints / edges / rooms: for the maps.
-    sources: name -> artifact path, for inputs passed in memory; reasons: name -> why missing.
-    """
-    dataset: str = "r2r"
-    description: str = ""
-    scores: Any = None
-    r4r_scores: Any = None
-    referral: Any = None
-    train_logs: Mapping[str, Any] | None = None
-    arl_logs: Mapping[str, Any] | None = None
-    detection: Any = None
-    lifting: Any = None
-    path_mixing: Any = None
-    r4r_counts: Any = None
-    alignment: Any = None
-    augmentation: Any = None
-    ablation: Any = None
-    bootstrap: Any = None
-    examples: Sequence[Mapping] | None = None
-    viewpoints: Any = None
-    edges: Any = None
-    rooms: Any = None
-    splits: tuple[str, str] = ("val_seen", "val_unseen")
-    ablation_split: str = pub.ABLATION_SPLIT
-    ablation_models: Mapping[str, str] | None = None
-    selection: str | None = None
-    model_labels: Mapping[str, str] = field(default_factory=dict)
-    sources: Mapping[str, str] = field(default_factory=dict)
-    reasons: Mapping[str, str] = field(default_factory=dict)
-
-
-# ----------------------------------------------------------------------------- loading
-
-@dataclass
-class _Input:
-    value: Any          # DataFrame / dict / list, or None when missing
-    source: str         # what the report cites
-    reason: str | None  # why missing
-
-
-def read_artifact(path) -> Any:
-    """A report input file -> DataFrame (tables) or dict/list (JSON figures)."""
-    path = Path(path)
-    suf = path.suffix.lower()
-    if suf == ".parquet":
-        return pd.read_parquet(path)
-    if suf in (".csv", ".tsv"):
-        return pd.read_csv(path, sep="\t" if suf == ".tsv" else ",")
-    if suf == ".jsonl":
-        return pd.read_json(path, lines=True)
-    if suf == ".json":
-        with open(path) as fh:
-            try:
-                obj = json.load(fh)
-            except json.JSONDecodeError as e:
-                raise InputError(path, f"line {e.lineno} column {e.colno}", None, "valid JSON", e.msg) from None
-        return pd.DataFrame(obj) if isinstance(obj, list) and obj and all(isinstance(r, dict) for r in obj) else obj
-    raise InputError(path, None, None, "a .parquet, .csv, .tsv, .json or .jsonl report input", path.suffix)
-
-
-def _is_empty(v) -> bool:
-    if isinstance(v, pd.DataFrame):
-        return v.empty
-    if isinstance(v, (dict, list, tuple)):
-        return len(v) == 0
-    return False
-
-
-def _load(inputs: ReportInputs, name: str, value=None, key: str | None = None) -> _Input:
-    key = key or name
-    value = getattr(inputs, name) if value is None and key == name else value
-    reason = inputs.reasons.get(key)
-    if value is None:
-        return _Input(None, "", reason or DEFAULT_REASONS.get(name, f"no {name} input was given"))
-    if isinstance(value, (str, os.PathLike)):
-        p = Path(value)
-        if not p.exists():
-            return _Input(None, f"`{p}`", reason or f"artifact `{p}` does not exist")
-        obj = read_artifact(p)
-        if _is_empty(obj):
-            return _Input(None, f"`{p}`", reason or f"artifact `{p}` is empty")
-        return _Input(obj, f"`{p}`", None)
-    src = inputs.sources.get(key)
-    source = f"`{src}`" if src else f"in-memory `{key}` input (no artifact path given)"
-    if _is_empty(value):
-        return _Input(None, source, reason or f"{source} is empty")
-    return _Input(value, source, None)
-
 
 # ---------------------------------------------------------------------------- formatting
 
@@ -268,7 +138,7 @@ def _published_rows(table: int, splits_src, metrics, notes: Notes, method_filter
     return rows
 
 
-def _section_scores(doc: Document, inputs: ReportInputs, table: int, inp: _Input, splits, title: str,
+def _section_scores(doc: Document, inputs: ReportInputs, table: int, inp: Loaded, splits, title: str,
                     split_names: Sequence[str]):
     """Table 1 / Table 2 layout: methods x (split x metric), published rows first."""
     metrics = SCORE_METRICS
@@ -315,7 +185,7 @@ def _ablation_id(df: pd.DataFrame, mapping: Mapping[str, str] | None) -> pd.Seri
 def _section_ablation(doc: Document, inputs: ReportInputs):
     title = f"Ablation (paper Table 3 layout): R2R {inputs.ablation_split}"
     doc.h(1, title)
-    inp = _load(inputs, "ablation")
+    inp = load_input(inputs, "ablation")
     notes = Notes()
     ours: dict[str, list] = {}
     if inp.value is None:
@@ -386,7 +256,7 @@ def _section_referral(doc: Document, inputs: ReportInputs):
     title = "Spatial and semantic referrals (the paper's referral table layout)"
     doc.h(1, title)
     doc.p(pub.WITHHELD_REFERRAL)
-    inp = _load(inputs, "referral")
+    inp = load_input(inputs, "referral")
     if inp.value is None:
         doc.missing("Referral counts", inp.reason)
         return
@@ -416,7 +286,7 @@ DIVERSITY_FIELDS = (("mean_length", "Mean length"), ("distinct-1", "Distinct-1")
 def _section_metric_rows(doc: Document, inputs: ReportInputs, title: str, fields, note: str):
     """One row per model and split of the scores table's ``fields`` metrics (Score writes them)."""
     doc.h(1, title)
-    inp = _load(inputs, "scores")
+    inp = load_input(inputs, "scores")
     df = inp.value if isinstance(inp.value, pd.DataFrame) else None
     keys = [k for k, _ in fields]
     if df is None or "metric" not in df or not df["metric"].isin(keys).any():
@@ -460,7 +330,7 @@ def _section_bootstrap(doc: Document, inputs: ReportInputs):
     """Paired-bootstrap differences (Score's bootstrap.parquet): is B's lead over A real?"""
     title = "Differences with confidence intervals (paired bootstrap)"
     doc.h(1, title)
-    inp = _load(inputs, "bootstrap")
+    inp = load_input(inputs, "bootstrap")
     df = inp.value if isinstance(inp.value, pd.DataFrame) else None
     if df is None:
         doc.missing(title, inp.reason or "no bootstrap table ([Score] bootstrap = 0?)")
@@ -566,7 +436,7 @@ def _section_figures(doc: Document, inputs: ReportInputs, name: str, title: str,
     doc.h(2, title)
     if intro:
         doc.p(intro)
-    inp = _load(inputs, name)
+    inp = load_input(inputs, name)
     if inp.value is None:
         doc.missing(title, inp.reason)
         if reference is not None and reference_label:
@@ -596,7 +466,7 @@ def _section_curves(doc: Document, inputs: ReportInputs, name: str, title: str, 
     notes = Notes()
     summary = []
     for model, log in logs.items():
-        inp = _load(inputs, name, value=log, key=f"{name}.{model}")
+        inp = load_input(inputs, name, value=log, key=f"{name}.{model}")
         if inp.value is None:
             doc.missing(f"{title}: {model}", inp.reason)
             continue
@@ -646,7 +516,7 @@ def _section_examples(doc: Document, inputs: ReportInputs, counter: list):
     if not inputs.examples:
         doc.missing("Examples", inputs.reasons.get("examples") or DEFAULT_REASONS["examples"])
         return
-    vp, ed, rooms = _load(inputs, "viewpoints"), _load(inputs, "edges"), _load(inputs, "rooms")
+    vp, ed, rooms = load_input(inputs, "viewpoints"), load_input(inputs, "edges"), load_input(inputs, "rooms")
     no_map = vp.reason if vp.value is None else (ed.reason if ed.value is None else None)
     src = inputs.sources.get("examples")
     doc.p("Maps are top-down views of the house graph (dots: viewpoints coloured by room where known; thin "
@@ -685,7 +555,7 @@ def _section_examples(doc: Document, inputs: ReportInputs, counter: list):
 def _section_all_scores(doc: Document, inputs: ReportInputs):
     doc.h(1, "Appendix: every score row")
     for name in ("scores", "r4r_scores", "ablation"):
-        inp = _load(inputs, name)
+        inp = load_input(inputs, name)
         if name == "r4r_scores" and inp.value is None and _r4r_from_scores(inputs)[0].value is not None:
             continue  # its rows are the scores table's r4r_* splits, listed above
         if inp.value is None:
@@ -714,11 +584,11 @@ def _inputs_overview(doc: Document, inputs: ReportInputs):
     rows = []
     for name in ("scores", "r4r_scores", "ablation", "referral", "detection", "lifting", "alignment",
                  "path_mixing", "r4r_counts", "augmentation", "viewpoints", "edges", "rooms"):
-        inp = _load(inputs, name)
+        inp = load_input(inputs, name)
         if name == "r4r_scores" and inp.value is None and inputs.r4r_scores is None:
             r4r, _ = _r4r_from_scores(inputs)
             if r4r.value is not None:
-                inp = _Input(r4r.value, f"{r4r.source} (its r4r_* splits)", None)
+                inp = Loaded(r4r.value, f"{r4r.source} (its r4r_* splits)", None)
         rows.append([name, "present" if inp.value is not None else "missing",
                      inp.source if inp.value is not None else inp.reason])
     for name in ("train_logs", "arl_logs"):
@@ -733,7 +603,7 @@ def _inputs_overview(doc: Document, inputs: ReportInputs):
 
 def _r4r_sample_note(inputs: ReportInputs) -> str:
     """" (sampled: ...)" when DeriveR4R kept a sample of the paths (its ``max_paths``), else ""."""
-    counts = _load(inputs, "r4r_counts").value
+    counts = load_input(inputs, "r4r_counts").value
     if not isinstance(counts, Mapping):
         return ""
     parts = [f"{k}: {v['total_paths']} of {v['all_paths']} paths" for k, v in sorted(counts.items())
@@ -741,11 +611,11 @@ def _r4r_sample_note(inputs: ReportInputs) -> str:
     return f" (a seeded uniform sample of the R4R paths, DeriveR4R max_paths; {'; '.join(parts)})" if parts else ""
 
 
-def _r4r_from_scores(inputs: ReportInputs) -> tuple[_Input, tuple[str, ...]]:
+def _r4r_from_scores(inputs: ReportInputs) -> tuple[Loaded, tuple[str, ...]]:
     """R4R rows: ``r4r_scores`` with the ``splits`` names, else ``scores`` rows of splits "r4r_<split>"."""
-    r4r = _load(inputs, "r4r_scores")
+    r4r = load_input(inputs, "r4r_scores")
     if r4r.value is None and inputs.r4r_scores is None:
-        base = _load(inputs, "scores")
+        base = load_input(inputs, "scores")
         if base.value is not None:
             prefixed = tuple(f"r4r_{s}" for s in inputs.splits)
             if scores_table(base.value, base.source)["split"].isin(prefixed).any():
@@ -762,7 +632,7 @@ def build_document(inputs: ReportInputs) -> Document:
                                  "checkpoints on val_seen; the paper selected on ValUnseen)") + ".")
     _inputs_overview(doc, inputs)
     s1, s2 = inputs.splits
-    _section_scores(doc, inputs, 1, _load(inputs, "scores"), inputs.splits,
+    _section_scores(doc, inputs, 1, load_input(inputs, "scores"), inputs.splits,
                     f"Table 1 layout: {inputs.dataset} {s1} / {s2}", [s1, s2])
     r4r, splits = _r4r_from_scores(inputs)
     _section_scores(doc, inputs, 2, r4r, splits, f"Table 2 layout: R4R from {inputs.dataset} {s1} / {s2}"
