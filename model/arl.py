@@ -85,6 +85,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from pipeline.config import Config
 from pipeline.errors import InputError
 
 from model.checkpoint import (atomic_parquet, atomic_savefig, atomic_torch_save, check_checkpoint, load_format,
@@ -116,7 +117,7 @@ ARL_RESUME_SAFE = frozenset({"iterations", "val_every", "ckpt_every", "log_every
 
 
 @dataclass(frozen=True)
-class ARLConfig:
+class ARLConfig(Config):
     """ARL fine-tuning settings. Defaults: a small CPU run; :meth:`paper` the paper's scale."""
 
     reward: RewardConfig = field(default_factory=RewardConfig)
@@ -185,6 +186,15 @@ class ARLConfig:
             object.__setattr__(self, "reward", RewardConfig.from_dict(self.reward))
 
     @classmethod
+    def cpu(cls, arch: str = "gru", **overrides) -> "ARLConfig":
+        """The ``cpu`` profile, sized for the embedded DAG on 2 cores: 400 alternating iterations
+        after at most 300 of reward pre-training, batch 8, the default reward model."""
+        kw = dict(reward=RewardConfig(arch=arch), iterations=400, alternate_every=100, batch_size=8, policy_lr=1e-4,
+                  reward_lr=5e-4, tf_weight=1.0, reward_pretrain=300, reward_pretrain_min=50, reward_eval_every=50,
+                  val_every=200, val_max_paths=120)
+        return cls(**{**kw, **overrides})
+
+    @classmethod
     def paper(cls, arch: str = "gru", **overrides) -> "ARLConfig":
         """Paper scale: batch 8, alternation every 100 iterations, AdamW, samples up to the
         longest target (R2R: 80 tokens). The paper gives no ARL iteration count, learning
@@ -196,27 +206,6 @@ class ARLConfig:
         kw.update(overrides)
         return cls(**kw)
 
-    def replace(self, **kw) -> "ARLConfig":
-        return dataclasses.replace(self, **kw)
-
-    def to_dict(self) -> dict[str, Any]:
-        d = dataclasses.asdict(self)
-        d["betas"] = list(d["betas"])
-        d["reward"] = self.reward.to_dict()
-        return d
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "ARLConfig":
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(d) - names
-        if unknown:
-            raise ValueError(f"ARLConfig: unknown field(s) {sorted(unknown)}")
-        kw = dict(d)
-        if "betas" in kw:
-            kw["betas"] = tuple(kw["betas"])
-        if isinstance(kw.get("reward"), dict):
-            kw["reward"] = RewardConfig.from_dict(kw["reward"])
-        return cls(**kw)
 
 
 def phase_of(iteration: int, cfg: ARLConfig) -> str:

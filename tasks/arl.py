@@ -17,9 +17,6 @@ from tasks.speaker import (VARIANTS, SpeakerData, TrainSpeaker, set_torch_thread
                            torch_threads_param)
 
 
-# the CPU profile: sized for the embedded DAG on 2 cores (the paper profile: ARLConfig.paper)
-CPU_ARL = dict(iterations=400, alternate_every=100, batch_size=8, policy_lr=1e-4, reward_lr=5e-4, tf_weight=1.0,
-               reward_pretrain=300, reward_pretrain_min=50, reward_eval_every=50, val_every=200, val_max_paths=120)
 # ARLConfig fields a user may set for this stage; unset (None) takes the profile's value
 TUNABLE = {"iterations": int, "alternate_every": int, "batch_size": int, "policy_lr": float, "reward_lr": float,
            "pg_weight": float, "tf_weight": float, "reward_pretrain": int, "reward_pretrain_target": float,
@@ -35,8 +32,8 @@ _HELP = {"alternate_every": "switch policy/reward training every N iterations",
 class TrainARL(Stage):
     """ARL fine-tuning of a TrainSpeaker variant with a CNN or GRU reward model.
 
-    ``profile`` picks the defaults (``cpu``: sized for the embedded DAG; ``paper``:
-    :meth:`model.arl.ARLConfig.paper`); every other parameter, when set, overrides the
+    ``profile`` picks the defaults (``cpu``: :meth:`model.arl.ARLConfig.cpu`, sized for the
+    embedded DAG; ``paper``: :meth:`model.arl.ARLConfig.paper`); every other parameter, when set, overrides the
     profile's value under either profile, and unset takes it."""
 
     stage = "arl"
@@ -55,12 +52,11 @@ class TrainARL(Stage):
 
     def config(self) -> model_arl.ARLConfig:
         from model import arl as model_arl
-        from model import reward as model_reward
 
         if self.profile == "paper":
             base = model_arl.ARLConfig.paper(arch=self.reward)
-        else:
-            base = model_arl.ARLConfig(reward=model_reward.RewardConfig(arch=self.reward), **CPU_ARL)
+        else:  # the profiles live beside each other in model/arl.py
+            base = model_arl.ARLConfig.cpu(arch=self.reward)
         return base.replace(**{k: getattr(self, k) for k in TUNABLE if getattr(self, k) is not None})
 
     def work_dir(self):
