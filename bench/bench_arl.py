@@ -1,7 +1,7 @@
 """ARL iteration time relative to a teacher-forcing (TF) iteration.
 
-    .venv/bin/python bench/bench_arl.py                       # small CPU and paper configs, batch 8
-    .venv/bin/python bench/bench_arl.py --profiles small --reps 5 --sample-lens 30 60
+    .venv/bin/python bench/bench_arl.py                       # the cpu and paper profiles, batch 8
+    .venv/bin/python bench/bench_arl.py --profiles cpu --reps 5 --sample-lens 30 60
 
 An iteration = forward + backward + AdamW step on a random batch shaped like R2R
 (``model.data.random_batch``: 7 steps, 36 views, 80-token instructions):
@@ -14,8 +14,9 @@ An iteration = forward + backward + AdamW step on a random batch shaped like R2R
   instructions (CNN and GRU);
 * ARL mean - (policy + reward) / 2, the cost per iteration under alternation.
 
-Profiles: ``small`` = ``SpeakerConfig()`` / ``RewardConfig()`` (CPU default), ``paper`` =
-``SpeakerConfig.paper()`` / ``RewardConfig.paper()``. Median of ``--reps`` after 2 warm-ups,
+Profiles: ``cpu`` = ``SpeakerConfig.cpu()`` / ``TrainConfig.cpu()`` / ``RewardConfig()`` (the
+embedded DAG's), ``paper`` = ``SpeakerConfig.paper()`` / ``TrainConfig.paper()`` /
+``RewardConfig.paper()``. Median of ``--reps`` after 2 warm-ups,
 ``torch.set_num_threads(--threads)``; the 1-minute load average is printed since other
 processes on a shared machine inflate the numbers. ``--device cuda`` times on a GPU.
 """
@@ -66,8 +67,8 @@ def to_device(batch, device):
 
 
 def bench_profile(name, reps, sample_lens, batch_size, device):
-    mcfg = SpeakerConfig() if name == "small" else SpeakerConfig.paper()
-    tcfg = TrainConfig() if name == "small" else TrainConfig.paper()
+    mcfg = SpeakerConfig.cpu() if name == "cpu" else SpeakerConfig.paper()
+    tcfg = TrainConfig.cpu() if name == "cpu" else TrainConfig.paper()
     torch.manual_seed(0)
     model = Speaker(mcfg).to(device).train()
     batch = to_device(random_batch(mcfg, batch_size=batch_size, n_steps=7, n_tokens=80, seed=0), device)
@@ -90,7 +91,7 @@ def bench_profile(name, reps, sample_lens, batch_size, device):
     print(f"\n[{name}] speaker {model.num_parameters() / 1e6:.2f}M params, batch {batch_size}, device {device}")
     print(f"  TF iteration (LM+ULS+TAL)                       median {tf_med * 1e3:8.1f} ms  (min {tf_min * 1e3:.1f})")
     for arch in ("cnn", "gru"):
-        rcfg = (RewardConfig(arch=arch) if name == "small" else RewardConfig.paper(arch)).replace(glove=None)
+        rcfg = (RewardConfig(arch=arch) if name == "cpu" else RewardConfig.paper(arch)).replace(glove=None)
         table = 50 if rcfg.emb_dim != 50 else None  # same shapes as the GloVe-initialised model
         rm = RewardModel(rcfg, mcfg.vocab_size, visual_dim(mcfg.view_dim), table_dim=table).to(device)
         ropt = torch.optim.AdamW(rm.parameters(), lr=5e-4)
@@ -127,7 +128,7 @@ def bench_profile(name, reps, sample_lens, batch_size, device):
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--profiles", nargs="+", default=["small", "paper"], choices=["small", "paper"])
+    ap.add_argument("--profiles", nargs="+", default=["cpu", "paper"], choices=["cpu", "paper"])
     ap.add_argument("--reps", type=int, default=5)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--batch", type=int, default=8)
