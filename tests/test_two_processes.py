@@ -153,10 +153,10 @@ def test_two_local_schedulers_on_one_root(tmp_path, single_run):
     procs = [_luigi(tmp_path, "--local-scheduler") for _ in range(2)]
     logs = [p.communicate(timeout=600)[0] for p in procs]
     assert [p.returncode for p in procs] == [0, 0], "\n".join(x[-3000:] for x in logs)
-    joined = "\n".join(logs)
-    # started together, both schedule the same incomplete stages: the lock decided who builds
-    assert "waiting for pid" in joined or "not rebuilding" in joined, "the two runs did not overlap"
     _check_shared_tree(tmp_path, logs, single_run)
+    joined = "\n".join(logs)
+    # started together, both scheduled the same incomplete stages: the lock decided who builds
+    assert "waiting for pid" in joined or "not rebuilding" in joined, "the two runs did not overlap"
 
 
 def _free_port() -> int:
