@@ -67,6 +67,8 @@ val_every = 4
 ckpt_every = 4
 [TrainARL]
 iterations = 6
+reward_pretrain = 10
+reward_pretrain_min = 5
 alternate_every = 3
 val_every = 3
 [MixPaths]
