@@ -22,6 +22,7 @@ from __future__ import annotations
 import hashlib
 import io
 import json
+import os
 import sys
 import zipfile
 from pathlib import Path
@@ -40,11 +41,22 @@ VOLATILE = frozenset({"seconds", "cpu_seconds", "images_per_s", "iters_per_s", "
 _SKIP_NAMES = {"manifest.parquet", ".manifest.lock"}
 
 
+def _subdirs(p: Path) -> list[Path]:
+    """Visible sub-directories; [] when ``p`` vanished meanwhile (not ``Path.glob``: a running
+    DAG renames ``.tmp-*`` directories while we look, and glob raises on one that vanished)."""
+    try:
+        with os.scandir(p) as it:
+            return [Path(e.path) for e in it if not e.name.startswith(".") and e.is_dir()]
+    except (FileNotFoundError, NotADirectoryError):
+        return []
+
+
 def stage_markers(ds_dir: Path) -> list[Path]:
     """Every committed ``_stage.json`` (``<stage>/`` and ``<stage>_shards/<shard>/``)."""
-    ds_dir = Path(ds_dir)
-    out = [p for p in ds_dir.glob(f"*/{MARKER}") if not p.parent.name.startswith(".")]
-    out += [p for p in ds_dir.glob(f"*/*/{MARKER}") if not any(s.startswith(".") for s in p.parts[-3:-1])]
+    out = []
+    for d in _subdirs(Path(ds_dir)):
+        out += [d / MARKER] if (d / MARKER).is_file() else []
+        out += [s / MARKER for s in _subdirs(d) if (s / MARKER).is_file()]
     return sorted(out)
 
 
