@@ -53,7 +53,6 @@ file, and an object id missing from objpos.json (kept as a 2-D detection, ``vali
 """
 from __future__ import annotations
 
-import json
 import os
 from pathlib import Path
 from typing import Iterable
@@ -61,6 +60,7 @@ from typing import Iterable
 import numpy as np
 import pandas as pd
 
+from pipeline.dataset.connectivity import load_json
 from pipeline.errors import InputError
 from pipeline.perception import camera
 
@@ -150,16 +150,6 @@ def scan_files(bbox_dir, scan: str, names: Iterable[str] | None = None) -> dict[
     return dict(sorted(out.items()))
 
 
-def _load_json(file: Path):
-    try:
-        with open(file, "rb") as fh:
-            return json.load(fh)
-    except json.JSONDecodeError as e:
-        raise InputError(file, f"line {e.lineno} column {e.colno}", None, "valid JSON", e.msg) from None
-    except UnicodeDecodeError as e:
-        raise InputError(file, f"byte {e.start}", None, "UTF-8 text", e.reason) from None
-
-
 def read_scan_boxes(bbox_dir, scan: str, viewpoints: pd.DataFrame, names: Iterable[str] | None = None
                     ) -> tuple[pd.DataFrame, dict]:
     """Every box of one scan's BBox files -> (boxes, counts).
@@ -182,7 +172,7 @@ def read_scan_boxes(bbox_dir, scan: str, viewpoints: pd.DataFrame, names: Iterab
         if vp not in graph:
             raise InputError(file, vp, "file name", f"{scan}_<viewpoint of the {scan} connectivity graph>.json",
                              file.name)
-        data = _load_json(file)
+        data = load_json(file)
         if not isinstance(data, dict) or list(data) != [vp]:
             got = list(data)[:3] if isinstance(data, dict) else type(data).__name__
             raise InputError(file, "top level", None, f"one key, the file's viewpoint {vp}", got)
@@ -386,7 +376,7 @@ def read_objpos(path, scans: Iterable[str] | None = None) -> dict[str, tuple[np.
     path = Path(path)
     if not path.is_file():
         raise InputError(path, None, None, "REVERIE objpos.json ({scan: {object_id: [x, y, z]}})", "no such file")
-    data = _load_json(path)
+    data = load_json(path)
     if not isinstance(data, dict):
         raise InputError(path, "top level", None, "an object {scan: {object_id: [x, y, z]}}", type(data).__name__)
     out = {}
