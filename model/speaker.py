@@ -604,26 +604,6 @@ class Speaker(nn.Module):
         logits, attn, _ = self.decode(b["tokens_in"], self.encode(b))
         return logits, attn
 
-    def forward_student(self, b: dict, mode: str = "sample", generator: torch.Generator | None = None,
-                        enc: Encoded | None = None):
-        """Student forcing: the previous *predicted* token (sampled or argmax) is the next input."""
-        enc = self.encode(b) if enc is None else enc
-        cfg = self.cfg
-        tok = b["tokens_in"][:, 0]
-        state, logits_all, attn_all = enc.state, [], []
-        banned = torch.tensor([cfg.pad_id, cfg.unk_id, cfg.bos_id])
-        for _ in range(b["tokens_in"].shape[1]):
-            logits, attn, state = self.step(tok, enc, state)
-            logits_all.append(logits)
-            attn_all.append(attn)
-            with torch.no_grad():
-                masked = logits.detach().index_fill(-1, banned, NEG_INF)
-                if mode == "sample":
-                    tok = torch.multinomial(torch.softmax(masked, -1), 1, generator=generator).squeeze(1)
-                else:
-                    tok = masked.argmax(-1)
-        return torch.stack(logits_all, 1), torch.stack(attn_all, 1)
-
 
 def build_speaker(cfg: SpeakerConfig) -> Speaker:
     return Speaker(cfg)
