@@ -907,7 +907,9 @@ def train_arl(cfg: ARLConfig, speaker_checkpoint: str | Path, train_ds: SpeakerD
                 progress(it, total(), rec)
     finally:
         bar.close()
-    if not last_path.exists() or not log_path.exists() or not plot_path.exists():
+    # start == it: resumed at the end, so the log and plot on disk may predate the last
+    # checkpoint (a kill between saving last.pt and writing them): write them from the full log
+    if start == it or not last_path.exists() or not log_path.exists() or not plot_path.exists():
         write_outputs(it)
     if not sets and (not best_path.exists() or start < it):  # no val set: best = final
         best = {"value": None, "iteration": it}

@@ -478,7 +478,9 @@ def train_speaker(cfg: TrainConfig, model_cfg: SpeakerConfig, train_ds: SpeakerD
         bar.close()
     if not last_path.exists():  # iterations == 0
         atomic_torch_save(snapshot(it), last_path)
-    if not curve_path.exists():
+    # start == it: resumed at the end, so the curve on disk may predate the last checkpoint
+    # (a kill between saving last.pt and plotting): draw it from the full log
+    if not curve_path.exists() or start == it:
         plot_learning_curve(pd.DataFrame(log), curve_path, f"{model_cfg.arch} speaker")
     if not sets and (not best_path.exists() or start < it):  # no val set: best = final
         atomic_torch_save(snapshot(it), best_path)

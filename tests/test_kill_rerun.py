@@ -152,3 +152,87 @@ def test_a_kill_during_the_manifest_write_is_repaired_by_a_run_of_a_wrapper_targ
     assert "ran successfully" not in out
     assert set(pq.read_table(ds / "manifest.parquet").column("path").to_pylist()) == committed
     assert verify.debris(ds) == [] and verify.problems(ds) == []
+
+
+# ----------------------------------------------------------------------------- training killed at its end
+# A kill between saving a training's final last.pt and writing what is drawn from its log (the
+# speaker's learning curve; ARL's log table and plot) left those from the checkpoint before,
+# and the resumed run, which has no iteration left to do, copied them into the artifact.
+
+import pytest  # noqa: E402
+
+
+class Killed(Exception):
+    pass
+
+
+@pytest.fixture(scope="module")
+def resume_data():
+    import torch
+
+    from model.data import SpeakerDataset
+    from test_arl import _tables
+
+    torch.set_num_threads(1)
+    paths, instr, edges, viewpoints, provider, vocab = _tables(2)
+    val_paths = paths["path_id"].unique()[:4]
+    mk = lambda i, name: SpeakerDataset(paths, i, edges, viewpoints, provider, vocab, max_len=40, name=name)  # noqa: E731
+    return {"train": mk(instr[~instr["path_id"].isin(val_paths)], "train"),
+            "val": mk(instr[instr["path_id"].isin(val_paths)], "val_seen")}
+
+
+def test_speaker_killed_after_its_last_checkpoint_redraws_the_curve_on_resume(resume_data, tmp_path, monkeypatch):
+    from model import train as mt
+    from model.config import TrainConfig
+    from test_arl import MODEL
+
+    cfg = TrainConfig(iterations=6, batch_size=4, val_every=3, ckpt_every=3, val_max_paths=4, val_max_instructions=8,
+                      uls_len=6, decode_max_len=12, progress_bar=False, log_every=1)
+    d = resume_data
+    mt.train_speaker(cfg, MODEL, d["train"], d["val"], tmp_path / "full")
+    real = mt.plot_learning_curve
+
+    def plot(log, path, title=""):
+        if int(log["iteration"].max()) == cfg.iterations:
+            raise Killed()  # last.pt at the final iteration is on disk, the curve is the one of iteration 3
+        real(log, path, title)
+
+    monkeypatch.setattr(mt, "plot_learning_curve", plot)
+    with pytest.raises(Killed):
+        mt.train_speaker(cfg, MODEL, d["train"], d["val"], tmp_path / "killed")
+    monkeypatch.undo()
+    assert mt.load_checkpoint(tmp_path / "killed" / "last.pt")["iteration"] == cfg.iterations
+    res = mt.train_speaker(cfg, MODEL, d["train"], d["val"], tmp_path / "killed")
+    assert res.resumed_from == cfg.iterations
+    assert (tmp_path / "killed" / "learning_curve.png").read_bytes() == (tmp_path / "full" / "learning_curve.png").read_bytes()
+
+
+def test_arl_killed_after_its_last_checkpoint_rewrites_log_and_plot_on_resume(resume_data, tmp_path, monkeypatch):
+    import pandas as pd
+
+    from model import arl as ma
+    from model.config import TrainConfig
+    from model.train import train_speaker
+    from test_arl import MODEL, acfg
+
+    d = resume_data
+    spk = train_speaker(TrainConfig(iterations=2, batch_size=4, val_every=10, ckpt_every=10, uls_len=6,
+                                    decode_max_len=12, progress_bar=False), MODEL, d["train"], None,
+                        tmp_path / "tf").last_checkpoint
+    cfg = acfg(iterations=3, alternate_every=3, ckpt_every=2, val_every=3)
+    full = ma.train_arl(cfg, spk, d["train"], d["val"], tmp_path / "full")
+    real = ma.atomic_parquet
+
+    def write_log(df, path):
+        if int(df["iteration"].max()) == len(full["log"]) - 1:
+            raise Killed()  # last.pt of the final iteration is on disk, the log is the one of iteration 2
+        return real(df, path)
+
+    monkeypatch.setattr(ma, "atomic_parquet", write_log)
+    with pytest.raises(Killed):
+        ma.train_arl(cfg, spk, d["train"], d["val"], tmp_path / "killed")
+    monkeypatch.undo()
+    res = ma.train_arl(cfg, spk, d["train"], d["val"], tmp_path / "killed")
+    assert res["resumed_from"] == len(full["log"]) - 1
+    got, want = (pd.read_parquet(r["log_path"]).drop(columns="sec_per_it") for r in (res, full))
+    pd.testing.assert_frame_equal(got, want)
