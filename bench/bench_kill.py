@@ -13,7 +13,7 @@ the trial are killed (``os.killpg(SIGKILL)``: the luigi process and its forked w
 at a moment aimed at one stage kind (a stage's ``.tmp-*`` build directory appearing, a training
 checkpoint written, the manifest lock held, two shard builds at once under ``--workers 2``, a
 stage's marker committed (its scratch-dir removal and manifest update pending), or a uniform
-time); half the runs use ``--workers 2``.
+time), the aims taken in turn in a seeded order across trials; half the runs use ``--workers 2``.
 What was running is read from the tree at the kill: the ``.tmp-*`` directories present, the
 manifest lock held. After every kill no ``_stage.json`` may list missing or unreadable outputs.
 A last run completes the target; then the trial fails unless
@@ -350,8 +350,27 @@ def aims_for(ref: dict, todo: set[str]) -> list[str]:
     return kinds + fixed
 
 
+class AimCycle:
+    """Aims in a seeded order, taken in turn across trials so that every kind gets its share
+    of the kills; an aim with nothing left to build in the run at hand is passed over."""
+
+    def __init__(self, ref: dict, seed: int):
+        self.order = aims_for(ref, set(ref["stages"]))
+        random.Random(seed).shuffle(self.order)
+        self.i = 0
+
+    def __call__(self, ref: dict, todo: set[str]) -> str:
+        ok = set(aims_for(ref, todo))
+        for _ in range(len(self.order)):
+            aim = self.order[self.i % len(self.order)]
+            self.i += 1
+            if aim in ok:
+                return aim
+        return "uniform"
+
+
 def trial(i: int, work: Path, target: str, extra: str, ref: dict, kills: int, seed: int,
-          aims: list[tuple[str, int]] | None = None) -> dict:
+          aims: list[tuple[str, int]] | None = None, cycle: AimCycle | None = None) -> dict:
     """Trial ``i``: ``kills`` killed runs at seeded aims (or the given (aim, workers) list), then
     a run to completion; the record lists the kills and every failure found."""
     rng = random.Random(seed * 1_000_003 + i)
@@ -370,7 +389,7 @@ def trial(i: int, work: Path, target: str, extra: str, ref: dict, kills: int, se
         if aims is not None:
             aim, workers = aims[k]
         else:
-            aim = rng.choice(aims_for(ref, todo))
+            aim = cycle(ref, todo) if cycle is not None else rng.choice(aims_for(ref, todo))
             workers = 2 if aim == "two shards at once" else rng.choice([1, 2])
         before = committed(ds)
         ckpts = work_checkpoints(ds)
@@ -416,7 +435,7 @@ def _note_resume(ds: Path, before: set[str], ckpts: dict[str, int], expect: dict
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--trials", type=int, default=10)
-    ap.add_argument("--kills", type=int, default=2, help="killed runs per trial before the run that completes")
+    ap.add_argument("--kills", type=int, default=3, help="killed runs per trial before the run that completes")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--target", default="TrainSpeaker", help="luigi task to build (All: the whole DAG)")
     ap.add_argument("--work", type=Path, default=Path("/tmp/bench_kill"), help="trial roots go here")
@@ -436,8 +455,9 @@ def main(argv=None) -> int:
     print(f"reference: {args.target} on the tiny world, {len(ref['stages'])} stages, {len(ref['digest'])} "
           f"artifacts, {ref['wall']:.0f} s", flush=True)
     records = []
+    cycle = AimCycle(ref, args.seed)
     for i in range(args.trials):
-        r = trial(i, args.work, args.target, extra, ref, args.kills, args.seed)
+        r = trial(i, args.work, args.target, extra, ref, args.kills, args.seed, cycle=cycle)
         records.append(r)
         kills = "; ".join(f"{k['aim']} @{k['at_s']}s w{k['workers']} -> {', '.join(k['running'])}" for k in r["kills"])
         print(f"trial {i}: {len(r['kills'])} kills [{kills}] resumed {r['resumed'] or '-'}: "
