@@ -355,23 +355,42 @@ def package_versions(import_names: Iterable[str], dists: Iterable[str] = ()) -> 
 
     names = sorted(set(import_names))
     wanted = set(dists)
-    if names:
+    for n in names:
+        # most distributions are named like their import; scanning every installed RECORD
+        # (packages_distributions) costs seconds, so it is the fallback only
+        guess = [d for d in (IMPORT_DISTS.get(n, n), n.replace("_", "-")) if _dist_version(d) is not None]
+        if guess:
+            wanted.add(guess[0])
+            continue
         if _PKG_DISTS is None:
             _PKG_DISTS = metadata.packages_distributions()
-        for n in names:
-            wanted.update(_PKG_DISTS.get(n, [n]))
-    out = {}
-    for d in sorted(wanted):
-        if d not in _DIST_VERSIONS:
-            try:
-                _DIST_VERSIONS[d] = metadata.version(d)
-            except metadata.PackageNotFoundError:
-                _DIST_VERSIONS[d] = None
-        out[d] = _DIST_VERSIONS[d]
-    return out
+        wanted.update(_PKG_DISTS.get(n, [n]))
+    return {d: _dist_version(d) for d in sorted(wanted)}
+
+
+# import names whose distribution is named otherwise (others are found by their own name)
+IMPORT_DISTS = {"PIL": "pillow", "open3d": "open3d-cpu", "yaml": "PyYAML", "sklearn": "scikit-learn"}
+
+
+def _dist_version(dist: str) -> str | None:
+    from importlib import metadata
+
+    if dist not in _DIST_VERSIONS:
+        try:
+            _DIST_VERSIONS[dist] = metadata.version(dist)
+        except metadata.PackageNotFoundError:
+            _DIST_VERSIONS[dist] = None
+    return _DIST_VERSIONS[dist]
 
 
 _FILE_HASH: dict[str, str] = {}
+
+
+def _segment(lines: list[str], node: ast.stmt) -> str:
+    """The whole source lines of a top-level statement, decorators included (cheap, unlike
+    ``ast.get_source_segment``, which splits the whole file on every call)."""
+    first = min([node.lineno] + [d.lineno for d in getattr(node, "decorator_list", [])])
+    return "\n".join(lines[first - 1:node.end_lineno])
 
 
 def clear_code_caches() -> None:
@@ -390,9 +409,7 @@ def module_file_hash(name: str) -> str:
             tree, src = _parsed(path)
             mod = sys.modules.get(name)
             lines = src.splitlines()
-            # whole lines of each kept statement (decorators included)
-            kept = ["\n".join(lines[min([n.lineno] + [d.lineno for d in getattr(n, "decorator_list", [])]) - 1:
-                                   n.end_lineno]) for n in tree.body
+            kept = [_segment(lines, n) for n in tree.body
                     if not (isinstance(n, ast.ClassDef) and _is_task_class(mod, n.name))]
             data = "\n".join(kept).encode()
         else:
@@ -434,10 +451,11 @@ def stage_source(cls: type) -> str:
         return _STAGE_SRC[cls]
 
     mod = sys.modules[cls.__module__]
-    src = Path(inspect.getfile(mod)).read_text()
+    tree, src = _parsed(Path(inspect.getfile(mod)).resolve())
+    lines = src.splitlines()
     keep = []
     skip = set(getattr(cls, "source_exclude", ()))
-    for node in ast.parse(src).body:
+    for node in tree.body:
         if isinstance(node, ast.ClassDef):
             other = getattr(mod, node.name, None)
             if isinstance(other, type) and issubclass(other, luigi.Task) and other not in cls.__mro__:
@@ -446,7 +464,7 @@ def stage_source(cls: type) -> str:
             targets = node.targets if isinstance(node, ast.Assign) else [node.target]
             if any(isinstance(t, ast.Name) and t.id in skip for t in targets):
                 continue
-        keep.append(ast.get_source_segment(src, node) or "")
+        keep.append(_segment(lines, node))
     _STAGE_SRC[cls] = "\n".join(keep)
     return _STAGE_SRC[cls]
 
