@@ -351,21 +351,22 @@ def aims_for(ref: dict, todo: set[str]) -> list[str]:
 
 
 class AimCycle:
-    """Aims in a seeded order, taken in turn across trials so that every kind gets its share
-    of the kills; an aim with nothing left to build in the run at hand is passed over."""
+    """Aims in seeded rounds across trials, so that every kind gets its share of the kills: a
+    kill takes the first aim of the round that still has a stage to build in the run at hand;
+    the others wait for a later kill (stages of the DAG's start for a trial's first kill)."""
 
     def __init__(self, ref: dict, seed: int):
-        self.order = aims_for(ref, set(ref["stages"]))
-        random.Random(seed).shuffle(self.order)
-        self.i = 0
+        self.all = aims_for(ref, set(ref["stages"]))
+        self.rng = random.Random(seed)
+        self.pending: list[str] = []
 
     def __call__(self, ref: dict, todo: set[str]) -> str:
+        if not self.pending:
+            self.pending = self.rng.sample(self.all, len(self.all))
         ok = set(aims_for(ref, todo))
-        for _ in range(len(self.order)):
-            aim = self.order[self.i % len(self.order)]
-            self.i += 1
+        for k, aim in enumerate(self.pending):
             if aim in ok:
-                return aim
+                return self.pending.pop(k)
         return "uniform"
 
 
