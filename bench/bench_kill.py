@@ -46,6 +46,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from dag import verify  # noqa: E402
+from dag.stage import pid_alive  # noqa: E402
 
 # The runs use a copy of the source taken when the bench starts (``--work``/src): the checkout
 # may change while it runs, and a changed stage module changes fingerprints between the
@@ -142,19 +143,11 @@ def _live_tmp_dirs(ds: Path) -> list[tuple[Path, str]]:
                 name = d.name[len(".tmp-"):]
                 name = name[len("old-"):] if name.startswith("old-") else name
                 stage, pid, _ = name.rsplit("-", 2)
-                if pid.isdigit() and _alive(int(pid)):
+                if pid.isdigit() and pid_alive(int(pid)):
                     out.append((d, str((parent / stage).relative_to(ds))))
     return out
 
 
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-        return True
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
 
 
 def building(ds: Path) -> list[str]:

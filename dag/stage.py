@@ -843,7 +843,7 @@ def _tmp_dirs(final: Path) -> list[tuple[Path, int]]:
 def _clean_stale_tmp(final: Path) -> None:
     """Remove temp dirs of earlier killed runs of this stage (their pid no longer exists)."""
     for d, pid in _tmp_dirs(final):
-        if pid != os.getpid() and _pid_alive(pid):
+        if pid != os.getpid() and pid_alive(pid):
             continue
         shutil.rmtree(d, ignore_errors=True)
 
@@ -954,7 +954,7 @@ def _after_complete(task: Stage) -> None:
         f.close()
 
 
-def _pid_alive(pid: int) -> bool:
+def pid_alive(pid: int) -> bool:
     try:
         os.kill(pid, 0)
         return True
