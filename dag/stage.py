@@ -99,29 +99,10 @@ class dataset(luigi.Config):  # noqa: N801  (luigi maps the class name to the [d
 
 # ----------------------------------------------------------------------------- fingerprints
 
-_CODE_CACHE: dict[str, str] = {}
-
 # Top-level packages whose source is part of fingerprints. ``dag`` (this framework) is not:
 # see the module docstring.
 PROJECT_PACKAGES = ("pipeline", "model", "tasks")
 REPO_ROOT = Path(__file__).resolve().parents[1]
-
-
-def code_fingerprint(modules: Iterable[ModuleType]) -> str:
-    """sha256 over the source files of the given modules (packages: every .py inside)."""
-    h = hashlib.sha256()
-    for mod in sorted(set(modules), key=lambda m: m.__name__):
-        key = mod.__name__
-        if key not in _CODE_CACHE:
-            files = _module_files(mod)
-            mh = hashlib.sha256()
-            for f in files:
-                mh.update(f.name.encode())
-                mh.update(f.read_bytes())
-            _CODE_CACHE[key] = mh.hexdigest()
-        h.update(key.encode())
-        h.update(_CODE_CACHE[key].encode())
-    return h.hexdigest()
 
 
 # ----------------------------------------------------------------------------- code closure
@@ -396,7 +377,7 @@ def _segment(lines: list[str], node: ast.stmt) -> str:
 def clear_code_caches() -> None:
     """Forget parsed sources, closures and hashes (for tools and tests that edit source files
     within one process; a new process always starts empty)."""
-    for c in (_FILE_INFO, _MODFILE, _DEPS, _CLOSURE, _FILE_HASH, _STAGE_SRC, _CODE_CACHE):
+    for c in (_FILE_INFO, _MODFILE, _DEPS, _CLOSURE, _FILE_HASH, _STAGE_SRC):
         c.clear()
 
 
@@ -467,13 +448,6 @@ def stage_source(cls: type) -> str:
         keep.append(_segment(lines, node))
     _STAGE_SRC[cls] = "\n".join(keep)
     return _STAGE_SRC[cls]
-
-
-def _module_files(mod: ModuleType) -> list[Path]:
-    path = Path(inspect.getfile(mod))
-    if path.name == "__init__.py":
-        return sorted(path.parent.rglob("*.py"))
-    return [path]
 
 
 def _jsonable(v: Any) -> Any:
