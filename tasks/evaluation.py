@@ -114,7 +114,8 @@ class Score(Stage):
         floor = self._floor_generations(d).assign(seed=pd.NA) if self.floors else None
         # every table is computed per (model, seed); floors (nothing trained) once, seed missing
         parts = [g for _, g in learnt.groupby("seed", sort=True)] + ([floor] if floor is not None else [])
-        first = learnt[learnt.seed == self.model_seeds("")[0]]
+        seed0 = self.model_seeds("")[0]  # the bootstrap's seed: the first of `seeds`
+        first = learnt[learnt.seed == seed0]
         with scoring.Scorer(tokenizer=self.tokenizer, corenlp_dir=self.corenlp_dir or None) as scorer:
             # trained models first, floors after them: the report lists rows in this order
             scores = pd.concat([score_generations(g, refs, scorer, self.progress).assign(seed=g["seed"].iloc[0])
@@ -122,7 +123,7 @@ class Score(Stage):
             if self.bootstrap > 0:
                 both = pd.concat([first] + ([floor] if floor is not None else []), ignore_index=True)
                 out.write_parquet("bootstrap.parquet", self._bootstrap(both, refs, scorer)
-                                  .assign(seed=self.model_seeds("")[0]))
+                                  .assign(seed=seed0))
         # referral analysis: human references (from ParseActions) and every model
         model = nlp.load_nlp(self.spacy_model)
         gens = pd.concat(parts, ignore_index=True)
