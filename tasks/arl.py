@@ -89,8 +89,3 @@ class TrainARL(Stage):
                                         "best_value": res["best_value"], "best_iteration": res["best_iteration"],
                                         "pretrain": res["pretrain"], "sample_max_len": res["sample_max_len"],
                                         "resumed_from": res["resumed_from"], "glove_hits": res.get("glove_hits")})
-
-    def run(self):
-        super().run()
-        shutil.rmtree(self.work_dir(), ignore_errors=True)
-

@@ -234,7 +234,3 @@ class TrainSpeaker(Stage):
             "vocab_size": len(vocab), "train_items": len(train), "n_truncated": int(train.n_truncated),
             "best_metric": res.best_metric, "best_value": res.best_value, "best_iteration": res.best_iteration,
             "resumed_from": res.resumed_from, "provider_has": data.provider.has, "dims": data.provider.dims})
-
-    def run(self):
-        super().run()
-        shutil.rmtree(self.work_dir(), ignore_errors=True)
