@@ -67,7 +67,7 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from pipeline.atomic import atomic_write
+from pipeline.atomic import atomic_text, atomic_write
 
 log = logging.getLogger("luigi-interface")
 
@@ -116,7 +116,7 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 # downstream stage through its input fingerprints, so only their module-level helpers and the
 # imports those helpers use are followed. Third-party packages count by installed version.
 
-_FILE_INFO: dict[Path, tuple[ast.Module, str]] = {}
+_FILE_INFO: dict[Path, tuple[dict, str]] = {}
 _DEPS: dict[tuple[str, type | None], tuple[set[str], set[str]]] = {}
 _MODFILE: dict[tuple[Path, str], Path | None] = {}
 _EXTRA_FILES: dict[str, Path] = {}
@@ -124,11 +124,92 @@ _CLOSURE: dict[type, tuple[tuple[str, ...], tuple[str, ...]]] = {}
 _DIST_VERSIONS: dict[str, str | None] = {}
 _PKG_DISTS: dict[str, list[str]] | None = None
 
+# Parsing ~200 source files costs most of a no-op ``All``; what the closure needs from a file
+# is a small summary that depends on its text alone, so summaries are kept on disk, keyed by
+# the sha256 of the text and the Python version (``<root>/.cache/code-summaries.json``).
+_SUMMARY_VERSION = 1
+_DISK: dict[str, dict] | None = None
+_DISK_DIRTY: list[bool] = [False]
 
-def _parsed(path: Path) -> tuple[ast.Module, str]:
+
+def _summary_cache_file() -> Path:
+    return dataset().dataset_dir().parent / ".cache" / "code-summaries.json"
+
+
+def _disk_cache() -> dict[str, dict]:
+    global _DISK
+    if _DISK is None:
+        _DISK = {}
+        try:
+            doc = json.loads(_summary_cache_file().read_text())
+            if doc.get("version") == [_SUMMARY_VERSION, sys.version]:
+                _DISK = doc["summaries"]
+        except (OSError, ValueError, KeyError, TypeError):
+            pass  # no cache or an unreadable one: parse, and write a new one
+    return _DISK
+
+
+def save_code_cache() -> None:
+    """Write new file summaries to the disk cache (atomic; at exit, and after a closure)."""
+    if not _DISK_DIRTY[0] or _DISK is None:
+        return
+    try:
+        path = _summary_cache_file()
+        path.parent.mkdir(parents=True, exist_ok=True)
+        atomic_text(path, json.dumps({"version": [_SUMMARY_VERSION, sys.version], "summaries": _DISK}))
+        _DISK_DIRTY[0] = False
+    except OSError as e:  # a read-only root only costs the next process its parse
+        log.debug("code summary cache not written: %s", e)
+
+
+import atexit  # noqa: E402
+
+atexit.register(save_code_cache)
+
+
+def _import_info(node: ast.Import | ast.ImportFrom) -> list:
+    names = [[a.name, a.asname] for a in node.names]
+    if isinstance(node, ast.Import):
+        return ["import", None, 0, names]
+    return ["from", node.module, node.level, names]
+
+
+def _summarise(src: str, path: Path) -> dict:
+    """What the closure reads from one file: per top-level statement its kind, name, line
+    span, the names it uses and the imports nested in it; ``FINGERPRINT_PACKAGES``."""
+    tree = ast.parse(src, filename=str(path))
+    nodes, fp_pkgs = [], []
+    for n in tree.body:
+        first = min([n.lineno] + [d.lineno for d in getattr(n, "decorator_list", [])])
+        item = {"span": [first, n.end_lineno]}
+        if isinstance(n, (ast.Import, ast.ImportFrom)):
+            item.update(kind="import", imp=_import_info(n))
+        else:
+            if isinstance(n, ast.ClassDef):
+                item.update(kind="class", name=n.name)
+            elif isinstance(n, (ast.Assign, ast.AnnAssign)):
+                tg = n.targets if isinstance(n, ast.Assign) else [n.target]
+                item.update(kind="assign", names=[t.id for t in tg if isinstance(t, ast.Name)])
+                if "FINGERPRINT_PACKAGES" in item["names"] and isinstance(n, ast.Assign):
+                    fp_pkgs += list(ast.literal_eval(n.value))
+            else:
+                item.update(kind="other")
+            item["used"] = sorted({sub.id for sub in ast.walk(n) if isinstance(sub, ast.Name)})
+            item["nested"] = [_import_info(sub) for sub in _imports_in([n])]
+        nodes.append(item)
+    return {"nodes": nodes, "fingerprint_packages": fp_pkgs}
+
+
+def _parsed(path: Path) -> tuple[dict, str]:
+    """(summary, source text) of a file; the summary from the disk cache when the text is known."""
     if path not in _FILE_INFO:
         src = path.read_text()
-        _FILE_INFO[path] = (ast.parse(src, filename=str(path)), src)
+        key = hashlib.sha256(src.encode()).hexdigest()
+        cache = _disk_cache()
+        if key not in cache:
+            cache[key] = _summarise(src, path)
+            _DISK_DIRTY[0] = True
+        _FILE_INFO[path] = (cache[key], src)
     return _FILE_INFO[path]
 
 
@@ -145,26 +226,27 @@ def _module_file(name: str) -> Path | None:
     return _MODFILE[key]
 
 
-def _resolve_from(node: ast.ImportFrom, modname: str, is_pkg: bool) -> str:
-    """Absolute module name of ``from <x> import ...`` inside module ``modname``."""
-    if not node.level:
-        return node.module or ""
+def _resolve_from(module: str | None, level: int, modname: str, is_pkg: bool) -> str:
+    """Absolute module name of ``from <level dots><module> import ...`` inside ``modname``."""
+    if not level:
+        return module or ""
     parts = modname.split(".")
     pkg = parts if is_pkg else parts[:-1]
-    pkg = pkg[: len(pkg) - (node.level - 1)]
-    return ".".join(pkg + ([node.module] if node.module else []))
+    pkg = pkg[: len(pkg) - (level - 1)]
+    return ".".join(pkg + ([module] if module else []))
 
 
-def _import_targets(node: ast.AST, modname: str, is_pkg: bool) -> dict[str, str]:
-    """{bound name: module or module.attribute} for one import statement."""
+def _import_targets(imp: list, modname: str, is_pkg: bool) -> dict[str, str]:
+    """{bound name: module or module.attribute} for one import statement (``_import_info``)."""
+    kind, module, level, names = imp
     out: dict[str, str] = {}
-    if isinstance(node, ast.Import):
-        for a in node.names:
-            out[a.asname or a.name.split(".")[0]] = a.name
-    elif isinstance(node, ast.ImportFrom):
-        base = _resolve_from(node, modname, is_pkg)
-        for a in node.names:
-            out[a.asname or a.name] = f"{base}.{a.name}" if a.name != "*" else base
+    if kind == "import":
+        for name, asname in names:
+            out[asname or name.split(".")[0]] = name
+    else:
+        base = _resolve_from(module, level, modname, is_pkg)
+        for name, asname in names:
+            out[asname or name] = f"{base}.{name}" if name != "*" else base
     return out
 
 
@@ -197,15 +279,6 @@ def _imports_in(stmts: list[ast.stmt]) -> Iterable[ast.Import | ast.ImportFrom]:
                 yield from _imports_in(sub)
 
 
-def _used_names(nodes: Iterable[ast.AST]) -> set[str]:
-    used: set[str] = set()
-    for n in nodes:
-        for sub in ast.walk(n):
-            if isinstance(sub, ast.Name):
-                used.add(sub.id)
-    return used
-
-
 def _is_task_class(mod: ModuleType | None, name: str) -> bool:
     obj = getattr(mod, name, None) if mod is not None else None
     return isinstance(obj, type) and issubclass(obj, luigi.Task)
@@ -226,33 +299,32 @@ def _module_deps(name: str, keep_task: type | None = None) -> tuple[set[str], se
 
 def _module_deps_uncached(name: str, keep_task: type | None) -> tuple[set[str], set[str]]:
     path = _module_file(name)
-    tree, _ = _parsed(path)
+    summary, _ = _parsed(path)
     is_pkg = path.name == "__init__.py"
+    nodes = summary["nodes"]
     if not _defines_tasks(name):
-        targets = [t for n in _imports_in(tree.body) for t in _import_targets(n, name, is_pkg).values()]
-        return _split_targets(targets)
+        imps = [n["imp"] for n in nodes if n["kind"] == "import"] + [i for n in nodes for i in n.get("nested", ())]
+        return _split_targets(t for i in imps for t in _import_targets(i, name, is_pkg).values())
     mod = sys.modules.get(name)
     keep_mro = set(keep_task.__mro__) if keep_task is not None else set()
     kept, bindings = [], {}
     skip = set(getattr(keep_task, "source_exclude", ())) if keep_task is not None else set()
-    for node in tree.body:
-        if isinstance(node, (ast.Import, ast.ImportFrom)):
-            bindings.update(_import_targets(node, name, is_pkg))
+    for node in nodes:
+        if node["kind"] == "import":
+            bindings.update(_import_targets(node["imp"], name, is_pkg))
             continue
-        if isinstance(node, ast.ClassDef) and _is_task_class(mod, node.name) \
-                and getattr(mod, node.name) not in keep_mro:
+        if node["kind"] == "class" and _is_task_class(mod, node["name"]) \
+                and getattr(mod, node["name"]) not in keep_mro:
             continue
-        if skip and isinstance(node, (ast.Assign, ast.AnnAssign)):
-            tg = node.targets if isinstance(node, ast.Assign) else [node.target]
-            if any(isinstance(t, ast.Name) and t.id in skip for t in tg):
-                continue
+        if skip and node["kind"] == "assign" and any(t in skip for t in node["names"]):
+            continue
         kept.append(node)
-    used = _used_names(kept)
+    used = {u for node in kept for u in node["used"]}
     targets = [t for k, t in bindings.items() if k in used]
     # imports inside kept functions and classes are dependencies wherever they are used
     for node in kept:
-        for sub in _imports_in([node]):
-            targets += list(_import_targets(sub, name, is_pkg).values())
+        for imp in node["nested"]:
+            targets += list(_import_targets(imp, name, is_pkg).values())
     # a task class imported from another task module is a requirement, not code
     targets = [t for t in targets if not _names_task_class(t)]
     return _split_targets(targets)
@@ -321,11 +393,7 @@ def _closure_runtime_packages(modules: Iterable[str]) -> set[str]:
     e.g. the spaCy model package, which no import statement names."""
     out: set[str] = set()
     for m in modules:
-        tree, _ = _parsed(_module_file(m))
-        for node in tree.body:
-            if isinstance(node, ast.Assign) and any(isinstance(t, ast.Name) and t.id == "FINGERPRINT_PACKAGES"
-                                                    for t in node.targets):
-                out.update(ast.literal_eval(node.value))
+        out.update(_parsed(_module_file(m))[0]["fingerprint_packages"])
     return out
 
 
@@ -367,11 +435,10 @@ def _dist_version(dist: str) -> str | None:
 _FILE_HASH: dict[str, str] = {}
 
 
-def _segment(lines: list[str], node: ast.stmt) -> str:
-    """The whole source lines of a top-level statement, decorators included (cheap, unlike
-    ``ast.get_source_segment``, which splits the whole file on every call)."""
-    first = min([node.lineno] + [d.lineno for d in getattr(node, "decorator_list", [])])
-    return "\n".join(lines[first - 1:node.end_lineno])
+def _segment(lines: list[str], node: dict) -> str:
+    """The whole source lines of a top-level statement, decorators included."""
+    first, last = node["span"]
+    return "\n".join(lines[first - 1:last])
 
 
 def clear_code_caches() -> None:
@@ -387,11 +454,11 @@ def module_file_hash(name: str) -> str:
     if name not in _FILE_HASH:
         path = _module_file(name)
         if _defines_tasks(name):
-            tree, src = _parsed(path)
+            summary, src = _parsed(path)
             mod = sys.modules.get(name)
             lines = src.splitlines()
-            kept = [_segment(lines, n) for n in tree.body
-                    if not (isinstance(n, ast.ClassDef) and _is_task_class(mod, n.name))]
+            kept = [_segment(lines, n) for n in summary["nodes"]
+                    if not (n["kind"] == "class" and _is_task_class(mod, n["name"]))]
             data = "\n".join(kept).encode()
         else:
             data = path.read_bytes()
@@ -432,19 +499,17 @@ def stage_source(cls: type) -> str:
         return _STAGE_SRC[cls]
 
     mod = sys.modules[cls.__module__]
-    tree, src = _parsed(Path(inspect.getfile(mod)).resolve())
+    summary, src = _parsed(Path(inspect.getfile(mod)).resolve())
     lines = src.splitlines()
     keep = []
     skip = set(getattr(cls, "source_exclude", ()))
-    for node in tree.body:
-        if isinstance(node, ast.ClassDef):
-            other = getattr(mod, node.name, None)
+    for node in summary["nodes"]:
+        if node["kind"] == "class":
+            other = getattr(mod, node["name"], None)
             if isinstance(other, type) and issubclass(other, luigi.Task) and other not in cls.__mro__:
                 continue
-        if skip and isinstance(node, (ast.Assign, ast.AnnAssign)):
-            targets = node.targets if isinstance(node, ast.Assign) else [node.target]
-            if any(isinstance(t, ast.Name) and t.id in skip for t in targets):
-                continue
+        if skip and node["kind"] == "assign" and any(t in skip for t in node["names"]):
+            continue
         keep.append(_segment(lines, node))
     _STAGE_SRC[cls] = "\n".join(keep)
     return _STAGE_SRC[cls]
