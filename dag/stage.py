@@ -597,8 +597,16 @@ class Stage(luigi.Task):
         """Path of one of this stage's (committed) outputs."""
         return self.stage_dir() / name
 
+    def _reqs(self) -> dict[str, "Stage"]:
+        """{name: requirement}, once per instance: instantiating a luigi task resolves every
+        parameter against the configuration, and fingerprint / complete / provenance all ask."""
+        r = self.__dict__.get("_reqs_cache")
+        if r is None:
+            r = self.__dict__["_reqs_cache"] = _flatten_requires(self.requires())
+        return r
+
     def input_dirs(self) -> dict[str, Path]:
-        return {k: t.stage_dir() for k, t in _flatten_requires(self.requires()).items()}
+        return {k: t.stage_dir() for k, t in self._reqs().items()}
 
     # ------------------------------------------------------------ identity
     def params_dict(self) -> dict:
@@ -637,7 +645,7 @@ class Stage(luigi.Task):
                 "params": self.params_dict(),
                 "dataset": dataset().as_dict(),
                 "code": self.code_fp(),
-                "inputs": {k: t.fingerprint() for k, t in sorted(_flatten_requires(self.requires()).items())},
+                "inputs": {k: t.fingerprint() for k, t in sorted(self._reqs().items())},
                 "external": external_signature(self.external_inputs()),
             }
             extra = self.fingerprint_extra()
@@ -658,7 +666,7 @@ class Stage(luigi.Task):
         return []
 
     def provenance(self) -> dict:
-        reqs = _flatten_requires(self.requires())
+        reqs = self._reqs()
         return {
             "task": self.get_task_family(),
             "params": self.params_dict(),
@@ -684,7 +692,7 @@ class Stage(luigi.Task):
             m = read_marker(self.stage_dir())
             if m is None or m.get("created", 0) < _PROCESS_START:
                 return True
-        reqs = list(_flatten_requires(self.requires()).values())
+        reqs = list(self._reqs().values())
         if any(t._forced(seen) for t in reqs):
             return True
         if not self.rerun and all(t.__dict__.get("_never_forced") for t in reqs):
@@ -700,7 +708,7 @@ class Stage(luigi.Task):
         key = (self.task_id, self.fingerprint())
         if key in _COMPLETE:
             return True
-        if self._complete_here() and all(t.complete() for t in _flatten_requires(self.requires()).values()):
+        if self._complete_here() and all(t.complete() for t in self._reqs().values()):
             _COMPLETE.add(key)
             _after_complete(self)
             return True
@@ -713,7 +721,7 @@ class Stage(luigi.Task):
             return False
         if not all((sd / o["path"]).exists() for o in m.get("outputs", [])):
             return False
-        for name, t in _flatten_requires(self.requires()).items():
+        for name, t in self._reqs().items():
             im = read_marker(t.stage_dir())
             if im is None or m.get("input_runs", {}).get(name) != im.get("run_id"):
                 return False

@@ -187,6 +187,7 @@ class TrainConfig(Config):
                                       # < 0: PM items are part of one pool, sampled like the rest
     forcing: str = "teacher"          # "teacher" | "student"
     student_mode: str = "sample"      # student forcing: "sample" | "argmax" previous token
+    student_share_max: float = 0.25   # student forcing: share of model tokens, ramped 0 -> this
     # --- validation / checkpoints / logs ---
     val_every: int = 500
     val_max_paths: int | None = None  # decode at most this many paths per val set (None: all)
@@ -207,6 +208,8 @@ class TrainConfig(Config):
             raise ValueError(f"TrainConfig.student_mode: expected 'sample' or 'argmax', got {self.student_mode!r}")
         if self.pm_share > 1.0:
             raise ValueError(f"TrainConfig.pm_share: expected <= 1 (< 0 = one pool), got {self.pm_share}")
+        if not 0.0 <= self.student_share_max <= 1.0:
+            raise ValueError(f"TrainConfig.student_share_max: expected a share in [0, 1], got {self.student_share_max}")
         if self.uls_start < 0:
             raise ValueError(f"TrainConfig.uls_start: expected >= 0, got {self.uls_start}")
         if self.iterations < 0 or self.batch_size < 1:

@@ -20,7 +20,7 @@
 
 Teacher forcing by default; ``forcing="student"`` feeds the model's own previous token
 (sampled or argmax) for L_LM / L_TAL with the probability :func:`student_share` (scheduled
-sampling: a ramp to :data:`STUDENT_SHARE_MAX`), else the reference token; the targets are
+sampling: a ramp to ``TrainConfig.student_share_max``), else the reference token; the targets are
 the reference tokens at every position (:func:`student_forced`).
 """
 from __future__ import annotations
@@ -202,15 +202,15 @@ def student_forced(model: Speaker, enc: Encoded, tokens_in: torch.Tensor, mode: 
 # its prefix. Measured on the embedded world (bench/bench_forcing.py, 300 iterations, the
 # ablation's SAS): teacher-forced val_seen loss 3.61 vs teacher forcing's 1.37, val_seen
 # BLEU-4 0; a linear ramp to share 1 trained until ~0.66 and then fell back (loss 2.15 ->
-# 3.08, BLEU-4 20.7 -> 4.3); a ramp to 0.25 reached TF (loss 1.50, BLEU-4 28.9 vs 28.5).
-STUDENT_SHARE_MAX = 0.25
+# 3.08, BLEU-4 20.7 -> 4.3); a ramp to 0.25 reached TF (loss 1.50, BLEU-4 28.9 vs 28.5), hence
+# the default ``TrainConfig.student_share_max = 0.25``.
 
 
 def student_share(cfg: TrainConfig, iteration: int) -> float:
     """Probability that student forcing feeds the model's own token at ``iteration``: a
-    linear ramp from 0 at the first iteration to :data:`STUDENT_SHARE_MAX` at the last
+    linear ramp from 0 at the first iteration to ``cfg.student_share_max`` at the last
     (scheduled sampling, Bengio et al. 2015)."""
-    return STUDENT_SHARE_MAX * min(iteration / max(cfg.iterations - 1, 1), 1.0)
+    return cfg.student_share_max * min(iteration / max(cfg.iterations - 1, 1), 1.0)
 
 
 def speaker_loss(model: Speaker, batch: dict, cfg: TrainConfig, rng: np.random.Generator | None = None,

@@ -259,9 +259,12 @@ def test_student_forcing_training_lowers_the_loss_on_a_tiny_case():
         losses.append(st["lm"])
     assert np.mean(losses[-5:]) < 0.5 * np.mean(losses[:5]), (losses[:5], losses[-5:])
     assert "sf_agree" in st and 0.0 <= st["sf_agree"] <= 1.0
-    # the default schedule: teacher forcing at the start, STUDENT_SHARE_MAX at the last iteration
-    from model.losses import STUDENT_SHARE_MAX, student_share
+    # the default schedule: teacher forcing at the start, student_share_max at the last iteration
+    from model.losses import student_share
 
     run = TrainConfig(iterations=101, forcing="student")
-    assert student_share(run, 0) == 0.0 and student_share(run, 50) == pytest.approx(STUDENT_SHARE_MAX / 2)
-    assert student_share(run, 100) == pytest.approx(STUDENT_SHARE_MAX) and 0 < STUDENT_SHARE_MAX < 1
+    assert student_share(run, 0) == 0.0 and student_share(run, 50) == pytest.approx(0.25 / 2)
+    assert student_share(run, 100) == pytest.approx(0.25) == run.student_share_max
+    assert student_share(run.replace(student_share_max=1.0), 100) == pytest.approx(1.0)
+    with pytest.raises(ValueError, match="student_share_max"):
+        TrainConfig(student_share_max=1.5)

@@ -16,7 +16,6 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-import networkx as nx
 import numpy as np
 
 from pipeline.config import Config
@@ -454,6 +453,8 @@ def _room_at(rooms: list[Room], x: float, y: float) -> int | None:
 
 def _viewpoints(rng, house: House, cfg: WorldConfig) -> bool:
     """Place viewpoints and edges on `house` (in place); False when the graph cannot be connected."""
+    import networkx as nx
+
     t = cfg.wall_thickness
     obs = Obstacles.of(house)
     target = int(rng.integers(cfg.viewpoints_per_house[0], cfg.viewpoints_per_house[1] + 1))
@@ -583,7 +584,9 @@ def generate_house(rng: np.random.Generator, scan_id: str, config: WorldConfig) 
 
 # ----------------------------------------------------------------------------- paths
 
-def house_graph(house: House) -> nx.Graph:
+def house_graph(house: House) -> "nx.Graph":
+    import networkx as nx  # here, not at the top: the DAG imports this module to plan, not to build
+
     g = nx.Graph()
     g.add_nodes_from(range(len(house.viewpoints)))
     for a, b in house.edges:
@@ -605,6 +608,8 @@ def sample_paths(rng, house: House, counts: dict[str, int], config: WorldConfig)
     Disjoint means no two splits use the same pair of endpoints in either direction. When
     a house has fewer qualifying pairs than asked for, later splits get fewer paths.
     """
+    import networkx as nx
+
     g = house_graph(house)
     lo_n, hi_n = config.path_viewpoints
     lo_d, hi_d = config.path_distance
