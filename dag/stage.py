@@ -768,13 +768,17 @@ class Stage(luigi.Task):
         self.progress(int(round(1000 * frac)), 1000, msg)
 
     def progress(self, done: int, total: int, what: str = "") -> None:
-        """Report progress to Luigi (status message + percentage), throttled to ~2/s."""
+        """Report progress to Luigi (status message + percentage), throttled to ~2/s, and to the
+        log every ~15 s (a ``--local-scheduler`` run has no other place to show it)."""
         now = time.time()
         if done < total and now - self._last_progress < 0.5:
             return
         self._last_progress = now
         pct = 100.0 * done / max(total, 1)
         msg = f"{what} {done}/{total}".strip()
+        if now - self.__dict__.get("_last_progress_log", now - 15.0) >= 15.0:
+            self.__dict__["_last_progress_log"] = now
+            log.info("%s: %s (%.0f %%)", self.get_task_family(), msg, pct)
         try:
             self.set_status_message(msg)
             self.set_progress_percentage(round(pct, 1))

@@ -21,7 +21,10 @@ from dag.stage import Stage, dataset
 from tasks.generate import Generate
 from tasks.speaker import SpeakerData, speaker_requires
 
-DEFAULT_MODELS = ["speaker_follower", "sas", "sas_objattn", "arl_cnn", "arl_gru"]
+# The compared speakers of the default run (3 seeds each) and ARL from SAS; ``sas_objattn`` (our
+# object-level decoder attention, 2.3x SAS's training time) is added by listing it
+# (docs/DECISIONS.md "The default run").
+DEFAULT_MODELS = ["speaker_follower", "sas", "arl_cnn", "arl_gru"]
 
 
 def _references(task_dirs) -> pd.DataFrame:
@@ -107,6 +110,7 @@ class Score(Stage):
         from pipeline.language import referral
 
         d = self.input_dirs()
+        self.__dict__.pop("_landmark_ctx", None)  # shared by this build's parts only
         refs = _references(d)
         learnt = pd.concat([pd.read_parquet(d[f"gen.{m}.seed{s}"] / "generations.parquet")
                             for m in self.models for s in self.model_seeds(m)], ignore_index=True) \
@@ -116,10 +120,29 @@ class Score(Stage):
         parts = [g for _, g in learnt.groupby("seed", sort=True)] + ([floor] if floor is not None else [])
         seed0 = self.model_seeds("")[0]  # the bootstrap's seed: the first of `seeds`
         first = learnt[learnt.seed == seed0]
-        with scoring.Scorer(tokenizer=self.tokenizer, corenlp_dir=self.corenlp_dir or None) as scorer:
-            # trained models first, floors after them: the report lists rows in this order
-            scores = pd.concat([score_generations(g, refs, scorer, self.progress).assign(seed=g["seed"].iloc[0])
-                                for g in parts], ignore_index=True)
+        with scoring.Scorer(tokenizer=self.tokenizer, corenlp_dir=self.corenlp_dir or None) as scorer, \
+                scoring.Scorer(tokenizer=self.tokenizer, corenlp_dir=self.corenlp_dir or None) as scorer2:
+            # Two scorers in two threads: METEOR (most of the time) runs in its Java process,
+            # outside the GIL, and Score is the last stage, alone on the machine. Trained models
+            # first, floors after them: the report lists rows in this order.
+            import queue
+            from concurrent.futures import ThreadPoolExecutor
+
+            free = queue.Queue()
+            for sc in (scorer, scorer2):
+                free.put(sc)
+
+            def score_part(g):  # a scorer is used by one thread at a time
+                sc = free.get()
+                try:
+                    return score_generations(g, refs, sc, self.progress)
+                finally:
+                    free.put(sc)
+
+            with ThreadPoolExecutor(2) as pool:
+                futs = [pool.submit(score_part, g) for g in parts]
+                scores = pd.concat([f.result().assign(seed=g["seed"].iloc[0]) for f, g in zip(futs, parts)],
+                                   ignore_index=True)
             if self.bootstrap > 0:
                 both = pd.concat([first] + ([floor] if floor is not None else []), ignore_index=True)
                 out.write_parquet("bootstrap.parquet", self._bootstrap(both, refs, scorer)
@@ -237,6 +260,39 @@ class Score(Stage):
         against the other references of its path (pipeline/evaluation/landmarks.py)."""
         from pipeline.evaluation import landmarks
 
+        # what every (model, seed) part shares: the paths, the visible objects, the references'
+        # mentions; computed with the first part
+        ctx = self.__dict__.get("_landmark_ctx")
+        if ctx is None:
+            ctx = self.__dict__["_landmark_ctx"] = self._landmark_context(d) + ({},)
+        paths, vis, classes, terms, note, named = ctx
+        metrics = ("landmark_precision", "landmark_recall", "landmark_ref_precision", "mentions_per_instruction")
+        rows = []
+        for (m, s), g in gens.groupby(["model", "split"]):
+            p = paths[paths.split == s]
+            if s not in named:  # the references' mentions are the same for every model
+                named[s] = landmarks.reference_mentions(refs[refs.split == s], classes, terms)
+            res = landmarks.landmark_scores(g, p, vis, classes, ref_named=named[s], terms=terms)
+            rows += [{"model": m, "split": s, "metric": k, "value": res[k], "n": res["n"], "note": note}
+                     for k in metrics]
+        # the human rows once: with the part of the smallest trained seed (Score.build's first), or
+        # with the floors when nothing is trained
+        sd = gens["seed"].iloc[0] if len(gens) else pd.NA
+        trained = [x for m in self.models for x in self.model_seeds(m)]
+        if (not trained and pd.isna(sd)) or (trained and not pd.isna(sd) and int(sd) == min(trained)):
+            for s in sorted(gens["split"].unique()):
+                res = landmarks.human_landmark_scores(refs[refs.split == s], paths[paths.split == s], vis,
+                                                      classes, terms)
+                rows += [{"model": "human", "split": s, "metric": k, "value": res[k], "n": res["n"],
+                          "note": note + "; each reference against the other references of its path"}
+                         for k in metrics]
+        return pd.DataFrame(rows)
+
+    @staticmethod
+    def _landmark_context(d) -> tuple:
+        """(paths, visible objects per viewpoint, classes, terms, note) for the landmark rows."""
+        from pipeline.evaluation import landmarks
+
         paths = pd.concat([pd.read_parquet(d["import"] / "paths.parquet"),
                            pd.read_parquet(d["r4r"] / "paths.parquet")], ignore_index=True)
         if "world" in d:
@@ -257,27 +313,7 @@ class Score(Stage):
             vis = landmarks.visible_keys(det, key_of)
             note = ("objects visible along the path: REVERIE boxes of its viewpoints, categories and their raw-label "
                     "synonyms (walls, floors, ceilings, doors left out)")
-        metrics = ("landmark_precision", "landmark_recall", "landmark_ref_precision", "mentions_per_instruction")
-        rows, named = [], {}
-        for (m, s), g in gens.groupby(["model", "split"]):
-            p = paths[paths.split == s]
-            if s not in named:  # the references' mentions are the same for every model
-                named[s] = landmarks.reference_mentions(refs[refs.split == s], classes, terms)
-            res = landmarks.landmark_scores(g, p, vis, classes, ref_named=named[s], terms=terms)
-            rows += [{"model": m, "split": s, "metric": k, "value": res[k], "n": res["n"], "note": note}
-                     for k in metrics]
-        # the human rows once: with the part of the smallest trained seed (Score.build's first), or
-        # with the floors when nothing is trained
-        sd = gens["seed"].iloc[0] if len(gens) else pd.NA
-        trained = [x for m in self.models for x in self.model_seeds(m)]
-        if (not trained and pd.isna(sd)) or (trained and not pd.isna(sd) and int(sd) == min(trained)):
-            for s in sorted(gens["split"].unique()):
-                res = landmarks.human_landmark_scores(refs[refs.split == s], paths[paths.split == s], vis,
-                                                      classes, terms)
-                rows += [{"model": "human", "split": s, "metric": k, "value": res[k], "n": res["n"],
-                          "note": note + "; each reference against the other references of its path"}
-                         for k in metrics]
-        return pd.DataFrame(rows)
+        return paths, vis, classes, terms, note
 
 
 class Ablation(Stage):

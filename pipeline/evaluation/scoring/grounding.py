@@ -19,6 +19,8 @@ They need no imagery, so they work on real R2R as well as on the embedded world.
 """
 from __future__ import annotations
 
+import functools
+
 import pandas as pd
 
 from pipeline.language.nlp import r2r_tokenize
@@ -42,10 +44,14 @@ ROOMS: dict[str, tuple[str, ...]] = {
 METRICS = ("first_turn", "turn_sequence", "room_precision", "room_recall", "final_room", "stop_word")
 
 
-def _lexicon(rooms: dict[str, tuple[str, ...]]) -> list[tuple[tuple[str, ...], str]]:
-    """(word tuple, category), longest first so "laundry room" wins over "laundry"."""
-    out = [(tuple(w.split()), cat) for cat, ws in rooms.items() for w in ws]
-    return sorted(out, key=lambda x: -len(x[0]))
+def _lexicon(rooms: dict[str, tuple[str, ...]]) -> dict[str, list[tuple[tuple[str, ...], str]]]:
+    """{first word: [(word tuple, category), ...]}, longest first so "laundry room" wins over
+    "laundry"; keyed by the first word so each token costs one lookup, not a lexicon scan."""
+    out = sorted(((tuple(w.split()), cat) for cat, ws in rooms.items() for w in ws), key=lambda x: -len(x[0]))
+    index: dict[str, list[tuple[tuple[str, ...], str]]] = {}
+    for words, cat in out:
+        index.setdefault(words[0], []).append((words, cat))
+    return index
 
 
 def turns(tokens: list[str]) -> list[str]:
@@ -64,7 +70,7 @@ def rooms(tokens: list[str], lexicon) -> list[str]:
     """Room categories named, in order of mention."""
     out, i = [], 0
     while i < len(tokens):
-        for words, cat in lexicon:
+        for words, cat in lexicon.get(tokens[i], ()):
             if tuple(tokens[i:i + len(words)]) == words:
                 out.append(cat)
                 i += len(words)
@@ -72,6 +78,21 @@ def rooms(tokens: list[str], lexicon) -> list[str]:
         else:
             i += 1
     return out
+
+
+def _analyse(text: str, lex) -> tuple[list[str], list[str], list[str]]:
+    """(turns, rooms, last token) of one instruction."""
+    tok = r2r_tokenize(text)
+    return turns(tok), rooms(tok, lex), tok[-1:]
+
+
+_DEFAULT_LEXICON = _lexicon(ROOMS)
+
+
+@functools.lru_cache(maxsize=200_000)
+def _analysed(text: str) -> tuple[list[str], list[str], list[str]]:
+    # Score asks about the same references once per model, seed and split: analyse each once
+    return _analyse(text, _DEFAULT_LEXICON)
 
 
 def grounding_scores(texts: pd.DataFrame, references: pd.DataFrame,
@@ -82,18 +103,16 @@ def grounding_scores(texts: pd.DataFrame, references: pd.DataFrame,
         missing = {"path_id", "text"} - set(df.columns)
         if missing:
             raise ValueError(f"grounding_scores: {name} lacks columns {sorted(missing)} (have {list(df.columns)})")
-    lex = _lexicon(ROOMS if room_words is None else room_words)
+    lex = _DEFAULT_LEXICON if room_words is None else _lexicon(room_words)
     refs: dict = {}
     for pid, t in zip(references.path_id, references.text):
-        tok = r2r_tokenize(str(t))
-        refs.setdefault(pid, []).append((turns(tok), rooms(tok, lex), tok[-1:]))
+        refs.setdefault(pid, []).append(_analysed(str(t)) if room_words is None else _analyse(str(t), lex))
     sums = dict.fromkeys(METRICS, 0.0)
     n = n_rp = n_rr = 0
     for pid, t in zip(texts.path_id, texts.text):
         if pid not in refs:
             raise ValueError(f"grounding_scores: path {pid!r} has a generation but no reference")
-        tok = r2r_tokenize(str(t))
-        ht, hr, hl = turns(tok), rooms(tok, lex), tok[-1:]
+        ht, hr, hl = _analyse(str(t), lex)
         rt = [r[0] for r in refs[pid]]
         sums["first_turn"] += bool(ht) and any(x[:1] == ht[:1] for x in rt)
         sums["turn_sequence"] += any(x == ht for x in rt)
