@@ -250,8 +250,11 @@ def compare(a: dict[str, str], b: dict[str, str]) -> list[str]:
 
 
 def main(argv: list[str]) -> int:
-    if not argv:
-        print("usage: python -m dag.verify <dataset dir, e.g. artifacts/synthetic>", file=sys.stderr)
+    """``python -m dag.verify A`` checks tree A; ``python -m dag.verify A --compare B`` also
+    compares A's artifacts with B's by content (two fresh runs of one commit must agree)."""
+    if not argv or (len(argv) != 1 and (len(argv) != 3 or argv[1] != "--compare")):
+        print("usage: python -m dag.verify <dataset dir, e.g. artifacts/synthetic> [--compare <other dataset dir>]",
+              file=sys.stderr)
         return 2
     ds = Path(argv[0])
     bad, left = problems(ds), debris(ds)
@@ -260,6 +263,13 @@ def main(argv: list[str]) -> int:
     for line in left:
         print("debris:", line)
     print(f"{len(stage_markers(ds))} committed stages, {len(bad)} problems, {len(left)} leftovers")
+    if len(argv) == 3:
+        a, b = digest(ds), digest(Path(argv[2]))
+        diff = compare(a, b)
+        for line in diff:
+            print(line)
+        print(f"compared {len(set(a) | set(b))} artifacts by content: {len(diff)} differ")
+        return 1 if bad or diff else 0
     return 1 if bad else 0
 
 
