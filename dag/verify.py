@@ -35,7 +35,7 @@ MARKER = "_stage.json"
 
 # Keys (JSON, checkpoints) and columns (Parquet) that measure the run, not its result.
 VOLATILE = frozenset({"seconds", "cpu_seconds", "images_per_s", "iters_per_s", "over_time_budget",
-                      "sec_per_it", "resumed_from", "build_seconds"})
+                      "sec_per_it", "resumed_from", "build_seconds", "decode_seconds", "instructions_per_s"})
 # Files whose bytes are not the result: the lock files, the manifest (its rows carry commit
 # times; its consistency is checked by ``problems``).
 _SKIP_NAMES = {"manifest.parquet", ".manifest.lock"}

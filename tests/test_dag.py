@@ -92,7 +92,7 @@ def test_whole_embedded_dag_on_a_tiny_world(tmp_path):
         pd.read_parquet(ds / p)
     assert (ds / "report" / "report.html").stat().st_size > 10_000
     scores = pd.read_parquet(ds / "score" / "scores.parquet")
-    assert {"sas", "sas_objattn", "speaker_follower", "arl_cnn", "arl_gru"} <= set(scores.model)
+    assert {"sas", "speaker_follower", "arl_cnn", "arl_gru"} <= set(scores.model)  # the default models
     learnt = scores[scores.model.isin(["sas", "speaker_follower"]) & (scores.metric == "BLEU-4")]
     assert (learnt.n_seeds == 2).all() and (learnt.seeds == "0,1").all()
     per_seed = pd.read_parquet(ds / "score" / "scores_per_seed.parquet")
