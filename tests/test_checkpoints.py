@@ -9,12 +9,10 @@ import pytest
 import torch
 
 from model.config import SpeakerConfig, TrainConfig
-from model.data import ArrayFeatureProvider, SpeakerDataset
-from model.instruction_vocab import Vocab
 from model.train import load_checkpoint, train_speaker
 from pipeline.errors import InputError
+from speaker_data import fgr2r_speaker_data
 
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 torch.set_num_threads(1)
 MODEL = SpeakerConfig(hidden=16, enc_hidden=16, qkv=8, word_emb=8, action_emb=4, enc_layers=1)
 
@@ -25,24 +23,10 @@ class Killed(Exception):
 
 @pytest.fixture(scope="module")
 def data():
-    if not (DATA / "FGR2R" / "FGR2R_val_seen.json").exists():
-        pytest.skip("shared data absent")
-    from pipeline.dataset.connectivity import read_connectivity
-    from pipeline.dataset.r2r_json import read_fgr2r
-
-    paths, instr = read_fgr2r(DATA / "FGR2R" / "FGR2R_val_seen.json", "val_seen")
-    scans = [paths["scan"].value_counts().sort_index().idxmax()]  # the house with the most paths (11)
-    paths = paths[paths["scan"].isin(scans)].reset_index(drop=True)
-    instr = instr[instr["path_id"].isin(paths["path_id"])].reset_index(drop=True)
-    viewpoints, edges = read_connectivity(DATA / "connectivity", scans=scans)
-    keys = sorted({(s, v) for s, p in zip(paths["scan"], paths["path"]) for v in p})
-    provider = ArrayFeatureProvider.random(keys, {"n_views": 36, "view": 16, "max_objects": 2, "object": 8,
-                                                  "sem": 6}, seed=0)
-    vocab = Vocab.build(instr["text"], min_count=2)
-    val_paths = paths["path_id"].unique()[:3]
-    mk = lambda i, name: SpeakerDataset(paths, i, edges, viewpoints, provider, vocab, max_len=30, name=name)  # noqa: E731
-    return {"train": mk(instr[~instr["path_id"].isin(val_paths)], "train"),
-            "val": mk(instr[instr["path_id"].isin(val_paths)], "val_seen")}
+    # the house with the most val_seen paths (11)
+    return fgr2r_speaker_data(lambda paths: [paths["scan"].value_counts().sort_index().idxmax()],
+                              {"n_views": 36, "view": 16, "max_objects": 2, "object": 8, "sem": 6},
+                              n_val_paths=3, max_len=30)
 
 
 def cfg(**kw):

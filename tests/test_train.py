@@ -1,5 +1,4 @@
 """Speaker training loop: quick metrics, exact resume, checkpoint checks, logs."""
-from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -7,13 +6,13 @@ import pytest
 import torch
 
 from model.config import SpeakerConfig, TrainConfig
-from model.data import ArrayFeatureProvider, SpeakerDataset, collate
+from model.data import SpeakerDataset, collate
 from model.train import (EpochSampler, MixedSampler, load_checkpoint, load_speaker, lr_lambda, quick_bleu4, quick_cider,
                          train_speaker)
 from model.instruction_vocab import Vocab
 from pipeline.errors import InputError
+from speaker_data import fgr2r_speaker_data
 
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 torch.set_num_threads(1)
 
 
@@ -23,25 +22,9 @@ class Killed(Exception):
 
 @pytest.fixture(scope="module")
 def data():
-    if not (DATA / "FGR2R" / "FGR2R_val_seen.json").exists():
-        pytest.skip("shared data absent")
-    from pipeline.dataset.connectivity import read_connectivity
-    from pipeline.dataset.r2r_json import read_fgr2r
-
-    paths, instr = read_fgr2r(DATA / "FGR2R" / "FGR2R_val_seen.json", "val_seen")
-    scans = sorted(paths["scan"].unique())[:2]
-    paths = paths[paths["scan"].isin(scans)].reset_index(drop=True)
-    instr = instr[instr["path_id"].isin(paths["path_id"])].reset_index(drop=True)
-    viewpoints, edges = read_connectivity(DATA / "connectivity", scans=scans)
-    keys = sorted({(s, v) for s, p in zip(paths["scan"], paths["path"]) for v in p})
-    dims = {"n_views": 36, "view": 24, "max_objects": 3, "object": 10, "sem": 12}
-    provider = ArrayFeatureProvider.random(keys, dims, seed=0)
-    vocab = Vocab.build(instr["text"], min_count=2)
-    val_paths = paths["path_id"].unique()[:4]
-    tr_i, va_i = instr[~instr["path_id"].isin(val_paths)], instr[instr["path_id"].isin(val_paths)]
-    mk = lambda i, name: SpeakerDataset(paths, i, edges, viewpoints, provider, vocab, max_len=40, name=name)  # noqa: E731
-    return {"train": mk(tr_i, "train"), "val": mk(va_i, "val_seen"), "vocab": vocab, "provider": provider,
-            "paths": paths, "instr": instr, "edges": edges, "viewpoints": viewpoints}
+    return fgr2r_speaker_data(lambda paths: sorted(paths["scan"].unique())[:2],
+                              {"n_views": 36, "view": 24, "max_objects": 3, "object": 10, "sem": 12},
+                              n_val_paths=4, max_len=40)
 
 
 MODEL = SpeakerConfig(hidden=24, enc_hidden=24, qkv=16, word_emb=16, action_emb=8)
