@@ -1,4 +1,5 @@
 """Helpers for tests that run the real `tasks` DAG with the `luigi` command line in a temp dir."""
+import contextlib
 import os
 import subprocess
 import sys
@@ -59,3 +60,18 @@ def luigi_cmd(tmp: Path, *args: str, local: bool = True, check: bool = True, tim
     if check:
         assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-6000:]
     return p
+
+
+@contextlib.contextmanager
+def luigi_config(path: Path | None):
+    """luigi's configuration with one more file read last (in this process); restored afterwards."""
+    from luigi.configuration import get_config
+
+    cls = type(get_config())
+    saved_paths, saved = list(cls._config_paths), cls._instance
+    cls._config_paths = saved_paths + ([str(path)] if path else [])
+    cls._instance = None
+    try:
+        yield get_config()
+    finally:
+        cls._config_paths, cls._instance = saved_paths, saved

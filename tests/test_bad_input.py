@@ -23,6 +23,7 @@ from typing import Any, Callable
 import h5py
 import numpy as np
 import pytest
+from pipeline_env import luigi_config
 
 from pipeline.errors import InputError
 
@@ -406,21 +407,6 @@ def detector_case(kind: str):
 
 
 # ----------------------------------------------------------------------------- configuration
-@contextlib.contextmanager
-def luigi_config(path: Path | None):
-    """luigi's configuration with one more file read last; restored afterwards."""
-    from luigi.configuration import get_config
-
-    cls = type(get_config())
-    saved_paths, saved = list(cls._config_paths), cls._instance
-    cls._config_paths = saved_paths + ([str(path)] if path else [])
-    cls._instance = None
-    try:
-        yield get_config()
-    finally:
-        cls._config_paths, cls._instance = saved_paths, saved
-
-
 def config_case(section: str, body: str):
     def run(tmp: Path, ctx):
         import tasks  # noqa: F401  (registers the stages whose parameters are checked)

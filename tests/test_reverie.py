@@ -2,7 +2,6 @@
 ViewFeatures backend=objects, knowledge triples on real objects). Reads ../shared/data."""
 from __future__ import annotations
 
-import contextlib
 import json
 import os
 from pathlib import Path
@@ -11,6 +10,7 @@ import h5py
 import numpy as np
 import pandas as pd
 import pytest
+from pipeline_env import luigi_config
 
 from pipeline.dataset import connectivity
 from pipeline.errors import InputError
@@ -317,20 +317,6 @@ def test_triples_on_real_objects(real, graph):
 
 
 # ----------------------------------------------------------------------------- the stages
-
-@contextlib.contextmanager
-def luigi_config(path: Path):
-    from luigi.configuration import get_config
-
-    cls = type(get_config())
-    saved_paths, saved = list(cls._config_paths), cls._instance
-    cls._config_paths = saved_paths + [str(path)]
-    cls._instance = None
-    try:
-        yield get_config()
-    finally:
-        cls._config_paths, cls._instance = saved_paths, saved
-
 
 def _small_r2r(tmp: Path) -> Path:
     """A data tree of the two scans: their graphs (links) and R2R paths (filtered copies)."""

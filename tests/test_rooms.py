@@ -1,7 +1,6 @@
 """Room inference from REVERIE objects (pipeline/knowledge/rooms.py, InferRooms). Reads ../shared/data."""
 from __future__ import annotations
 
-import contextlib
 import functools
 import json
 import os
@@ -11,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
+from pipeline_env import luigi_config
 
 from pipeline.dataset import connectivity
 from pipeline.errors import InputError
@@ -156,20 +156,6 @@ def test_bad_input():
 
 
 # ----------------------------------------------------------------------------- the stage
-
-@contextlib.contextmanager
-def luigi_config(path: Path):
-    from luigi.configuration import get_config
-
-    cls = type(get_config())
-    saved_paths, saved = list(cls._config_paths), cls._instance
-    cls._config_paths = saved_paths + [str(path)]
-    cls._instance = None
-    try:
-        yield get_config()
-    finally:
-        cls._config_paths, cls._instance = saved_paths, saved
-
 
 def _small_r2r(tmp: Path, scans: list[str]) -> Path:
     """A data tree of a few scans: graphs (links), R2R paths and room labels (filtered copies)."""
