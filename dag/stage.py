@@ -46,6 +46,7 @@ artifacts are stored must not silently invalidate every result.
 from __future__ import annotations
 
 import ast
+import atexit
 import fcntl
 import hashlib
 import inspect
@@ -129,7 +130,7 @@ _PKG_DISTS: dict[str, list[str]] | None = None
 # the sha256 of the text and the Python version (``<root>/.cache/code-summaries.json``).
 _SUMMARY_VERSION = 1
 _DISK: dict[str, dict] | None = None
-_DISK_DIRTY: list[bool] = [False]
+_DISK_DIRTY = False  # summaries added since the cache was read
 
 
 def _summary_cache_file() -> Path:
@@ -150,19 +151,18 @@ def _disk_cache() -> dict[str, dict]:
 
 
 def save_code_cache() -> None:
-    """Write new file summaries to the disk cache (atomic; at exit, and after a closure)."""
-    if not _DISK_DIRTY[0] or _DISK is None:
+    """Write new file summaries to the disk cache (atomic; registered to run at exit)."""
+    global _DISK_DIRTY
+    if not _DISK_DIRTY or _DISK is None:
         return
     try:
         path = _summary_cache_file()
         path.parent.mkdir(parents=True, exist_ok=True)
         atomic_text(path, json.dumps({"version": [_SUMMARY_VERSION, sys.version], "summaries": _DISK}))
-        _DISK_DIRTY[0] = False
+        _DISK_DIRTY = False
     except OSError as e:  # a read-only root only costs the next process its parse
         log.debug("code summary cache not written: %s", e)
 
-
-import atexit  # noqa: E402
 
 atexit.register(save_code_cache)
 
@@ -202,13 +202,14 @@ def _summarise(src: str, path: Path) -> dict:
 
 def _parsed(path: Path) -> tuple[dict, str]:
     """(summary, source text) of a file; the summary from the disk cache when the text is known."""
+    global _DISK_DIRTY
     if path not in _FILE_INFO:
         src = path.read_text()
         key = hashlib.sha256(src.encode()).hexdigest()
         cache = _disk_cache()
         if key not in cache:
             cache[key] = _summarise(src, path)
-            _DISK_DIRTY[0] = True
+            _DISK_DIRTY = True
         _FILE_INFO[path] = (cache[key], src)
     return _FILE_INFO[path]
 
@@ -297,6 +298,23 @@ def _module_deps(name: str, keep_task: type | None = None) -> tuple[set[str], se
     return _module_deps(name, keep_task)
 
 
+def _counted_nodes(summary: dict, mod: ModuleType | None, keep_task: type | None) -> list[dict]:
+    """The top-level statements of a task module that count for ``keep_task`` (None: for none of
+    its stages): every statement but the stage classes outside ``keep_task``'s MRO and the
+    assignments it names in ``source_exclude``."""
+    keep_mro = set(keep_task.__mro__) if keep_task is not None else set()
+    skip = set(getattr(keep_task, "source_exclude", ())) if keep_task is not None else set()
+    kept = []
+    for node in summary["nodes"]:
+        if node["kind"] == "class" and _is_task_class(mod, node["name"]) \
+                and getattr(mod, node["name"]) not in keep_mro:
+            continue
+        if skip and node["kind"] == "assign" and any(t in skip for t in node["names"]):
+            continue
+        kept.append(node)
+    return kept
+
+
 def _module_deps_uncached(name: str, keep_task: type | None) -> tuple[set[str], set[str]]:
     path = _module_file(name)
     summary, _ = _parsed(path)
@@ -305,20 +323,11 @@ def _module_deps_uncached(name: str, keep_task: type | None) -> tuple[set[str], 
     if not _defines_tasks(name):
         imps = [n["imp"] for n in nodes if n["kind"] == "import"] + [i for n in nodes for i in n.get("nested", ())]
         return _split_targets(t for i in imps for t in _import_targets(i, name, is_pkg).values())
-    mod = sys.modules.get(name)
-    keep_mro = set(keep_task.__mro__) if keep_task is not None else set()
-    kept, bindings = [], {}
-    skip = set(getattr(keep_task, "source_exclude", ())) if keep_task is not None else set()
+    bindings = {}
     for node in nodes:
         if node["kind"] == "import":
             bindings.update(_import_targets(node["imp"], name, is_pkg))
-            continue
-        if node["kind"] == "class" and _is_task_class(mod, node["name"]) \
-                and getattr(mod, node["name"]) not in keep_mro:
-            continue
-        if skip and node["kind"] == "assign" and any(t in skip for t in node["names"]):
-            continue
-        kept.append(node)
+    kept = [n for n in _counted_nodes(summary, sys.modules.get(name), keep_task) if n["kind"] != "import"]
     used = {u for node in kept for u in node["used"]}
     targets = [t for k, t in bindings.items() if k in used]
     # imports inside kept functions and classes are dependencies wherever they are used
@@ -457,8 +466,7 @@ def module_file_hash(name: str) -> str:
             summary, src = _parsed(path)
             mod = sys.modules.get(name)
             lines = src.splitlines()
-            kept = [_segment(lines, n) for n in summary["nodes"]
-                    if not (n["kind"] == "class" and _is_task_class(mod, n["name"]))]
+            kept = [_segment(lines, n) for n in _counted_nodes(summary, mod, None)]
             data = "\n".join(kept).encode()
         else:
             data = path.read_bytes()
@@ -501,17 +509,7 @@ def stage_source(cls: type) -> str:
     mod = sys.modules[cls.__module__]
     summary, src = _parsed(Path(inspect.getfile(mod)).resolve())
     lines = src.splitlines()
-    keep = []
-    skip = set(getattr(cls, "source_exclude", ()))
-    for node in summary["nodes"]:
-        if node["kind"] == "class":
-            other = getattr(mod, node["name"], None)
-            if isinstance(other, type) and issubclass(other, luigi.Task) and other not in cls.__mro__:
-                continue
-        if skip and node["kind"] == "assign" and any(t in skip for t in node["names"]):
-            continue
-        keep.append(_segment(lines, node))
-    _STAGE_SRC[cls] = "\n".join(keep)
+    _STAGE_SRC[cls] = "\n".join(_segment(lines, n) for n in _counted_nodes(summary, mod, cls))
     return _STAGE_SRC[cls]
 
 
@@ -762,6 +760,7 @@ class Stage(luigi.Task):
         update_manifest(dataset().dataset_dir())
 
     _last_progress = 0.0
+    _last_progress_log = 0.0
 
     def progress_fraction(self, msg: str, frac: float) -> None:
         """Progress callback in the ``(message, fraction)`` style some library functions use."""
@@ -776,8 +775,8 @@ class Stage(luigi.Task):
         self._last_progress = now
         pct = 100.0 * done / max(total, 1)
         msg = f"{what} {done}/{total}".strip()
-        if now - self.__dict__.get("_last_progress_log", now - 15.0) >= 15.0:
-            self.__dict__["_last_progress_log"] = now
+        if now - self._last_progress_log >= 15.0:
+            self._last_progress_log = now
             log.info("%s: %s (%.0f %%)", self.get_task_family(), msg, pct)
         try:
             self.set_status_message(msg)
@@ -846,7 +845,7 @@ class Transaction:
         files = sorted(p for p in self.dir.rglob("*") if p.is_file())
         outputs = [{"path": str(p.relative_to(self.dir)), "rows": artifact_rows(p),
                     "bytes": p.stat().st_size} for p in files]
-        reqs = _flatten_requires(self.task.requires())
+        reqs = self.task._reqs()
         input_runs = {k: (read_marker(t.stage_dir()) or {}).get("run_id") for k, t in reqs.items()}
         marker = {
             **json.loads(self.meta),
