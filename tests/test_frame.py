@@ -4,7 +4,6 @@ Rotating a scene and its path together (every panorama rolled by k heading colum
 heading turned by k * 30 degrees) must leave the batch and the logits unchanged; turning the
 agent alone (same panoramas, other headings) must change them, for every speaker.
 """
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -16,8 +15,8 @@ from model.data import (ArrayFeatureProvider, SpeakerDataset, agent_frame_index,
 from model.instruction_vocab import Vocab
 from model.speaker import DROPPED_KEYS, Speaker
 from pipeline.errors import InputError
+from speaker_data import fgr2r_houses
 
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 torch.set_num_threads(1)
 CASES = ("sas", "speaker_follower", "envdrop", "sas+objects", "sas+learnt")
 DIMS = {"n_views": 36, "view": 24, "max_objects": 3, "object": 10, "sem": 12, "angle": 8}
@@ -29,20 +28,8 @@ STEP = np.deg2rad(30.0)
 def world():
     """One val_seen scan of FGR2R (its real graph and path headings) with random features
     whose angle part is the views' real angle features."""
-    if not (DATA / "FGR2R" / "FGR2R_val_seen.json").exists():
-        pytest.skip("shared data absent")
-    from pipeline.dataset.connectivity import read_connectivity
-    from pipeline.dataset.r2r_json import read_fgr2r
-
-    paths, instr = read_fgr2r(DATA / "FGR2R" / "FGR2R_val_seen.json", "val_seen")
-    scans = sorted(paths["scan"].unique())[:1]
-    paths = paths[paths["scan"].isin(scans)].reset_index(drop=True)
-    instr = instr[instr["path_id"].isin(paths["path_id"])].reset_index(drop=True)
-    viewpoints, edges = read_connectivity(DATA / "connectivity", scans=scans)
-    keys = sorted({(s, v) for s, p in zip(paths["scan"], paths["path"]) for v in p})
-    provider = ArrayFeatureProvider.random(keys, DIMS, seed=0)
-    vocab = Vocab.build(instr["text"], min_count=1)
-    return dict(paths=paths, instr=instr, viewpoints=viewpoints, edges=edges, provider=provider, vocab=vocab)
+    w = fgr2r_houses(lambda paths: sorted(paths["scan"].unique())[:1], DIMS)
+    return {**w, "vocab": Vocab.build(w["instr"]["text"], min_count=1)}
 
 
 def dataset(w, provider=None, paths=None, edges=None):
