@@ -60,6 +60,25 @@ def main() -> None:
         value = result[name].value
         print(f"{metric:<21} {statistics.median(times):7.2f} s  (median of {args.repeat}; "
               f"{name} = {value:.4f})")
+        if metric == "CIDEr":  # ours caches the references' side: first call vs pycocoevalcap's own
+            from pycocoevalcap.cider.cider import Cider
+
+            from pipeline.evaluation.scoring.cider import CIDER
+            from pipeline.language.nlp import r2r_tokenize
+
+            tok = lambda t: " ".join(r2r_tokenize(t))  # noqa: E731
+            gts = {k: [tok(t) for t in v] for k, v in refs.items()}
+            res = {k: [tok(hyps[k])] for k in refs}
+            CIDER.cache.clear()
+            t0 = time.perf_counter()
+            ours = CIDER.compute_score(gts, res)[0]
+            t_ours = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            theirs = Cider().compute_score(gts, res)[0]
+            t_theirs = time.perf_counter() - t0
+            assert ours == theirs
+            print(f"CIDEr first call      {t_ours:7.2f} s  (references' side computed; pycocoevalcap's "
+                  f"Cider {t_theirs:.2f} s, equal value)")
 
     t0 = time.perf_counter()
     with Scorer(["METEOR"]) as scorer:

@@ -84,6 +84,10 @@ class SpeakerConfig(Config):
     use_structural: bool = True       # E_so (objects) in f_cs
     use_semantic: bool = True         # E_sm (per-view obj-rel-obj triple) in f_cs
     use_room: bool = True             # obj-in-room encoding joined per step
+    fuse_action: bool = True          # SAS only: the step's own action state h^a_t also enters the fuse,
+                                      # h~ = tanh(W[c_w ; h^v_t ; h^a_t]); c_w mixes every step's h^a, so
+                                      # without it a step does not know its own move. Our addition
+                                      # (docs/DECISIONS.md); False = the paper's formula (the paper profile)
     decoder_objects: bool = True      # SAS only: the decoder also attends over the path's single objects (E_so
                                       # of every detection, with its view's angle and its step's h^va) beside
                                       # the steps; a learnt sentinel lets it look at none. Our addition (see
@@ -116,7 +120,7 @@ class SpeakerConfig(Config):
     @classmethod
     def cpu(cls, arch: str = "sas", **overrides) -> "SpeakerConfig":
         """The ``cpu`` profile: hidden 128, one-layer BiLSTM_A, our additions on (``pano_norm``,
-        ``tag_synthetic``; ``decoder_objects``, which the ``sas`` variant turns off); feature
+        ``tag_synthetic``, ``fuse_action``; ``decoder_objects``, which the ``sas`` variant turns off); feature
         dims from the provider (:meth:`with_dims`)."""
         kw = dict(arch=arch, word_emb=64, hidden=128, enc_hidden=128, qkv=128, action_emb=16, enc_layers=1)
         return cls(**{**kw, **overrides})
@@ -125,12 +129,13 @@ class SpeakerConfig(Config):
     def paper(cls, arch: str = "sas", vocab_size: int = 992, **overrides) -> "SpeakerConfig":
         """The paper's model: its sizes (SAS: ~14.3M parameters with the R2R vocabulary, 992)
         and its formula as printed, so none of our additions: no LayerNorm before the gate
-        g_t (``pano_norm``), no synthetic-data tag (``tag_synthetic``), the decoder over the
+        g_t (``pano_norm``), no synthetic-data tag (``tag_synthetic``), the fuse without the
+        step's own action (``fuse_action``), the decoder over the
         steps only (``decoder_objects``; True: 18.9M). Pass any of them to turn it on."""
         common = dict(arch=arch, vocab_size=vocab_size, n_views=36, view_dim=2176, angle_dim=128,
                       obj_dim=2048 + 4, obj_geo_dim=4, max_objects=6, sem_dim=3 * 300,
                       word_emb=300, hidden=512, dropout=0.5, feat_dropout=0.3,
-                      pano_norm=False, tag_synthetic=False, decoder_objects=False)
+                      pano_norm=False, tag_synthetic=False, decoder_objects=False, fuse_action=False)
         if arch == "sas":
             common.update(action_emb=64, enc_hidden=512, enc_layers=1, va_layers=1, qkv=768)
         else:  # Fried et al. 2018 / Tan et al. 2019 speakers: hidden 512 throughout

@@ -38,6 +38,11 @@ Reading of the paper where it is loose:
 * ``BiLSTM_VA(c_w, h~)`` is fed h~ (which holds c_w): 14.36M parameters at the paper size,
   the published code's count; [c_w ; h~] (+1.05M) measured the same (val_unseen loss 1.246
   vs 1.245, one seed).
+* ``fuse_action`` (default on; our addition, off in the paper profile): h~ = tanh(W[c_w ; h^v_t ;
+  h^a_t]). c_w is an attention-weighted mixture of *every* step's action state, so with the
+  printed [c_w ; h^v_t] a step's own move reaches the decoder only as far as the step attention
+  happens to pick it: SAS named the first turn less often than Speaker-Follower, and one of three
+  seeds wrote the same first turn whichever way the path turned (docs/DECISIONS.md, bench/probe_turns.py).
 * The view attention's query is Q(h^a_t), as printed (adding the step's action embedding
   measured no better, docs/DECISIONS.md).
 * Objects are pooled per view with a masked **mean** (``object_pool="max"``: masked max)
@@ -331,7 +336,9 @@ class SASEncoder(nn.Module):
         self.q_a = nn.Linear(E, Q)
         self.k_v = nn.Linear(H, Q, bias=False)   # no bias: it would shift every step's score alike
         self.cfg = cfg
-        self.fuse = nn.Linear(E + H, H)  # [c_w ; h^v], c_w = alpha_w h^a
+        # [c_w ; h^v] (+ h^a_t, fuse_action): c_w = alpha_w h^a is a mixture of every step's action
+        # state, so the step's own move reaches h~ only through fuse_action
+        self.fuse = nn.Linear(E + H + (E if cfg.fuse_action else 0), H)
         self.bilstm_va = nn.LSTM(H, E // 2, num_layers=cfg.va_layers, bidirectional=True, batch_first=True,
                                  dropout=cfg.dropout if cfg.va_layers > 1 else 0.0)
         self.init = StateBridge(E, H)
@@ -352,7 +359,7 @@ class SASEncoder(nn.Module):
         s = self.q_a(h_a) @ self.k_v(h_v).transpose(1, 2) / math.sqrt(self.q_a.out_features)
         alpha_w = torch.softmax(s.masked_fill(~mask.unsqueeze(1), NEG_INF), -1)   # (B,T,T)
         c_w = alpha_w @ h_a
-        h_t = torch.tanh(self.fuse(torch.cat([c_w, h_v], -1)))
+        h_t = torch.tanh(self.fuse(torch.cat([c_w, h_v] + ([h_a] if self.cfg.fuse_action else []), -1)))
         h_va, (hn, cn) = run_lstm(self.bilstm_va, self.drop(h_t), n)
         return Encoded(h_va, mask, self.init(final_state(hn, True), final_state(cn, True)),
                        objects=self.path_objects(b) if self.cfg.decoder_objects else None)

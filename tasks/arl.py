@@ -47,8 +47,12 @@ class TrainARL(Stage):
         return dataset().dataset_dir() / f"arl_{self.reward}"
 
     def requires(self):
-        return {**speaker_requires(with_pm=VARIANTS[self.base].get("use_pm", False)),
-                "speaker": TrainSpeaker(variant=self.base)}
+        speaker = TrainSpeaker(variant=self.base)
+        return {**speaker_requires(with_pm=VARIANTS[self.base].get("use_pm", False),
+                                   with_objects=speaker.uses_objects()), "speaker": speaker}
+
+    def uses_objects(self) -> bool:
+        return TrainSpeaker(variant=self.base).uses_objects()
 
     def config(self) -> model_arl.ARLConfig:
         from model import arl as model_arl

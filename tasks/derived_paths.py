@@ -62,7 +62,7 @@ class DeriveR4R(Stage):
                                  description="R2R splits to derive R4R from (train is large: 233k instructions)")
     distance_threshold = luigi.FloatParameter(default=3.0, description="max shortest-path metres from A's end to B's start")
     max_paths = luigi.IntParameter(
-        default=600, description="R4R paths kept per split, a seeded uniform sample (0 = all, as published R4R "
+        default=200, description="R4R paths kept per split, a seeded uniform sample (0 = all, as published R4R "
                                  "numbers; the real-data profile uses 0)")
     seed = luigi.IntParameter(default=0, description="seed of the max_paths sample")
 

@@ -12,6 +12,7 @@ serves every split and model of the run.
 """
 from __future__ import annotations
 
+import itertools
 import json
 
 import luigi
@@ -132,16 +133,24 @@ class Score(Stage):
             for sc in (scorer, scorer2):
                 free.put(sc)
 
+            total = sum(g.groupby(["model", "split"]).ngroups for g in parts)
+            done = itertools.count(1)
+
+            def tick(_n, _of, what):  # one count over every job of both threads
+                self.progress(next(done), total, what)
+
             def score_part(g):  # a scorer is used by one thread at a time
                 sc = free.get()
                 try:
-                    return score_generations(g, refs, sc, self.progress)
+                    return score_generations(g, refs, sc, tick)
                 finally:
                     free.put(sc)
 
+            # one job per (part, model): balanced across the two threads, rows in the parts' order
+            jobs = [m for g in parts for _, m in g.groupby("model", sort=True)]
             with ThreadPoolExecutor(2) as pool:
-                futs = [pool.submit(score_part, g) for g in parts]
-                scores = pd.concat([f.result().assign(seed=g["seed"].iloc[0]) for f, g in zip(futs, parts)],
+                futs = [pool.submit(score_part, g) for g in jobs]
+                scores = pd.concat([f.result().assign(seed=g["seed"].iloc[0]) for f, g in zip(futs, jobs)],
                                    ignore_index=True)
             if self.bootstrap > 0:
                 both = pd.concat([first] + ([floor] if floor is not None else []), ignore_index=True)
@@ -363,7 +372,8 @@ class ExportAugmentation(Stage):
     decoding = luigi.ChoiceParameter(choices=["greedy", "beam"], default="greedy")
 
     def requires(self):
-        return {**speaker_requires(with_pm=False), "model": Generate(variant=self.model).model_task()}
+        model = Generate(variant=self.model).model_task()
+        return {**speaker_requires(with_pm=False, with_objects=model.uses_objects()), "model": model}
 
     def build(self, out):
         from pipeline.dataset import augment

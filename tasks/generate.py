@@ -44,7 +44,8 @@ class Generate(Stage):
         return TrainSpeaker(variant=self.variant, seed=self.seed)
 
     def requires(self):
-        return {**speaker_requires(with_pm=False), "model": self.model_task()}
+        model = self.model_task()
+        return {**speaker_requires(with_pm=False, with_objects=model.uses_objects()), "model": model}
 
     def build(self, out):
         from model import decode as model_decode

@@ -143,7 +143,10 @@ class SpeakerData:
                                          max_steps=max_steps, max_len=max_len, name=name)
 
 
-def speaker_requires(with_pm: bool = True) -> dict:
+def speaker_requires(with_pm: bool = True, with_objects: bool = True) -> dict:
+    """The inputs of a speaker stage. ``with_objects``: the SAS architecture's detections, lifted
+    objects and triples; the view-only baselines train without them (and so start before the
+    detector has finished)."""
     from tasks.derived_paths import DeriveR4R, MixPaths
     from tasks.dataset import ImportDataset
     from tasks.knowledge import KnowledgeTriples
@@ -151,10 +154,14 @@ def speaker_requires(with_pm: bool = True) -> dict:
     from tasks.perception import ViewFeatures
 
     reqs = {"import": ImportDataset(), "align": AlignSubInstructions(), "features": ViewFeatures(),
-            "triples": KnowledgeTriples(), "r4r": DeriveR4R()}
+            "r4r": DeriveR4R()}
     if with_pm:
         reqs["mix"] = MixPaths()
+    if not with_objects:
+        return reqs
     from tasks.perception import LiftBoxes, PrecomputeBoxes
+
+    reqs["triples"] = KnowledgeTriples()
 
     # objects: lifted detections on the embedded world, REVERIE's objects on real R2R
     reqs["objects"] = LiftBoxes()
@@ -185,7 +192,11 @@ class TrainSpeaker(Stage):
         return {"variant_overrides": self.overrides()}
 
     def requires(self):
-        return speaker_requires(with_pm=self.overrides().get("use_pm", False))
+        return speaker_requires(with_pm=self.overrides().get("use_pm", False), with_objects=self.uses_objects())
+
+    def uses_objects(self) -> bool:
+        """Whether this speaker reads objects (the SAS architecture does, the baselines do not)."""
+        return self.configs()[1].arch == "sas"
 
     def configs(self) -> tuple[model_config.TrainConfig, model_config.SpeakerConfig]:
         ov = self.overrides()

@@ -313,6 +313,56 @@ def test_fast_rouge_equals_pycocoevalcap_on_real_r2r(val_unseen):
         rouge_l(gts, {ids[0]: res[ids[0]]})
 
 
+def test_cached_cider_equals_pycocoevalcap_on_real_r2r(val_unseen):
+    """pipeline.evaluation.scoring.cider: pycocoevalcap's CIDEr bit for bit, also when the cached
+    reference side is reused for other hypotheses, and refreshed for other references."""
+    from pycocoevalcap.cider.cider import Cider as Reference
+
+    from pipeline.language.nlp import r2r_tokenize
+    from pipeline.evaluation.scoring.cider import Cider
+
+    tok = lambda t: " ".join(r2r_tokenize(t))  # noqa: E731
+    gts = {p["path_id"]: [tok(t) for t in p["instructions"][1:]] for p in val_unseen}
+    ids = list(gts)
+    ours = Cider(cache_size=1)
+    for shift in (7, 11):  # the second call reuses the references' vectors
+        res = {pid: [tok(val_unseen[(i + shift) % len(ids)]["instructions"][0])] for i, pid in enumerate(ids)}
+        res[ids[0]], res[ids[1]], res[ids[2]] = [""], ["zzz qqq"], [gts[ids[2]][0]]
+        mean, per = ours.compute_score(gts, res)
+        ref_mean, ref_per = Reference().compute_score(gts, res)
+        assert per.tolist() == ref_per.tolist() and mean == ref_mean
+    assert len(ours.cache) == 1
+    fewer = {pid: gts[pid][:1] for pid in ids[:200]}  # other references: other document frequencies
+    res = {pid: [gts[pid][-1]] for pid in fewer}
+    assert ours.compute_score(fewer, res)[1].tolist() == Reference().compute_score(fewer, res)[1].tolist()
+    with pytest.raises(ValueError, match="different paths"):
+        ours.compute_score(gts, {ids[0]: [""]})
+
+
+def test_cached_bleu_equals_pycocoevalcap_on_real_r2r(val_unseen):
+    """pipeline.evaluation.scoring.bleu: pycocoevalcap's Bleu(4), corpus and per-path values, when
+    the cooked references are reused and when the references change."""
+    from pycocoevalcap.bleu.bleu import Bleu as Reference
+
+    from pipeline.language.nlp import r2r_tokenize
+    from pipeline.evaluation.scoring.bleu import Bleu
+
+    tok = lambda t: " ".join(r2r_tokenize(t))  # noqa: E731
+    gts = {p["path_id"]: [tok(t) for t in p["instructions"][1:]] for p in val_unseen}
+    ids = list(gts)
+    ours = Bleu(cache_size=1)
+    for shift in (7, 11):
+        res = {pid: [tok(val_unseen[(i + shift) % len(ids)]["instructions"][0])] for i, pid in enumerate(ids)}
+        res[ids[0]], res[ids[1]] = [""], [gts[ids[1]][0]]
+        assert ours.compute_score(gts, res) == Reference(4).compute_score(gts, res, verbose=0)
+    fewer = {pid: gts[pid][:1] for pid in ids[:200]}
+    res = {pid: [gts[pid][-1]] for pid in fewer}
+    assert ours.compute_score(fewer, res) == Reference(4).compute_score(fewer, res, verbose=0)
+    assert len(ours.cache) == 1
+    with pytest.raises(ValueError, match="different paths"):
+        ours.compute_score(gts, {ids[0]: [""]})
+
+
 def test_diversity_hand_counted():
     from pipeline.evaluation.scoring.diversity import diversity
 

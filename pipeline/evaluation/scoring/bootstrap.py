@@ -63,15 +63,14 @@ def bleu_from_statistics(stats: np.ndarray, n: int = 4) -> np.ndarray:
 
 
 def per_item_rouge_cider(hyps: Sequence[str], refs: Sequence[Sequence[str]]) -> tuple[np.ndarray, np.ndarray]:
-    from pycocoevalcap.cider.cider import Cider
-
+    from pipeline.evaluation.scoring.cider import CIDER
     from pipeline.evaluation.scoring.rouge import rouge_l
 
     ids = list(range(len(hyps)))
     gts = {i: list(r) for i, r in zip(ids, refs)}
     res = {i: [h] for i, h in zip(ids, hyps)}
     _, rouge = rouge_l(gts, res)
-    _, cider = Cider().compute_score(gts, res)
+    _, cider = CIDER.compute_score(gts, res)
     return np.asarray(rouge, float), np.asarray(cider, float)
 
 

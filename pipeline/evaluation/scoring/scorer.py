@@ -302,8 +302,8 @@ class Scorer:
             worker = threading.Thread(target=run_meteor, name="meteor", daemon=True)
             worker.start()
         if any(m in self.metrics for m in BLEU):
-            from pycocoevalcap.bleu.bleu import Bleu
-            bleu, _ = timed("BLEU", lambda: Bleu(4).compute_score(gts, res, verbose=0))
+            from pipeline.evaluation.scoring.bleu import BLEU_SCORER  # pycocoevalcap's values, references cached
+            bleu, _ = timed("BLEU", lambda: BLEU_SCORER.compute_score(gts, res, verbose=0))
             for name, v in zip(BLEU, bleu):
                 values[name] = (float(v), "")
         if "ROUGE-L" in self.metrics:
@@ -314,8 +314,8 @@ class Scorer:
                 rouge_fn = Rouge().compute_score
             values["ROUGE-L"] = (float(timed("ROUGE-L", lambda: rouge_fn(gts, res))[0]), "")
         if "CIDEr" in self.metrics:
-            from pycocoevalcap.cider.cider import Cider
-            values["CIDEr"] = (float(timed("CIDEr", lambda: Cider().compute_score(gts, res))[0]), "")
+            from pipeline.evaluation.scoring.cider import CIDER  # pycocoevalcap's values, references cached
+            values["CIDEr"] = (float(timed("CIDEr", lambda: CIDER.compute_score(gts, res))[0]), "")
         if worker is not None:
             worker.join()
             if "error" in meteor:
