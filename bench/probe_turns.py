@@ -1,8 +1,9 @@
-"""Does a trained speaker's first turn word follow the actions? On val_unseen, mirror every move's
+"""Does a trained speaker's first turn word follow the actions? On val_unseen (or ``--split``), mirror every move's
 relative heading (sin -> -sin in the action encoding E_a, views untouched) and count how often the
 greedy first turn word ("left" / "right", "slight" ignored) flips side.
 
     python bench/probe_turns.py speaker_follower:0 sas:0 sas:1     # variant:seed, from the repo root
+    python bench/probe_turns.py --split val_seen sas:0 sas:1 sas:2  # decide on val_seen
 
 Reads the trained checkpoints of the tree of the current configuration (``[dataset] root``). A
 speaker whose decoder takes the turn side from the actions flips most of them; one that flips
@@ -58,10 +59,16 @@ def probe(variant: str, seed: int, split: str = "val_unseen") -> tuple[int, int]
 
 
 def main(argv: list[str]) -> None:
+    import argparse
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--split", default="val_unseen")
+    ap.add_argument("speakers", nargs="+", help="variant:seed")
+    args = ap.parse_args(argv)
     torch.set_num_threads(1)
-    for variant, seed in ((a, int(b)) for a, b in (x.split(":") for x in argv)):
-        n, f = probe(variant, seed)
-        print(f"{variant} seed {seed}: first turn left/right in {n} val_unseen paths; mirrored actions flip it "
+    for variant, seed in ((a, int(b)) for a, b in (x.split(":") for x in args.speakers)):
+        n, f = probe(variant, seed, args.split)
+        print(f"{variant} seed {seed}: first turn left/right in {n} {args.split} paths; mirrored actions flip it "
               f"in {f} ({100 * f / max(n, 1):.0f} %)", flush=True)
 
 

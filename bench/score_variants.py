@@ -50,7 +50,8 @@ def main():
     with scoring.Scorer(metrics=["BLEU", "METEOR", "ROUGE-L", "CIDEr"]) as sc:
         rows = [score_generations(gens, refs, sc), Score._diversity(gens, refs), Score._grounding(gens, refs)]
     if d["boxes"].exists():  # the embedded world: landmark grounding
-        rows.append(Score._landmarks(d, gens, refs))
+        score = Score()
+        rows.append(score._landmarks(score._landmark_context(d), gens, refs))
     s = pd.concat(rows, ignore_index=True)
     t = s.pivot_table(index=["split", "model"], columns="metric", values="value")
     cols = [c for c in ("BLEU-4", "METEOR", "ROUGE-L", "CIDEr", "landmark_precision", "landmark_recall",

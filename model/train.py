@@ -41,7 +41,7 @@ import torch
 from pipeline.errors import InputError
 from pipeline.evaluation.scoring.bootstrap import bleu_from_statistics, bleu_statistics
 
-from model.checkpoint import (atomic_savefig, atomic_torch_save, check_checkpoint, load_format, rng_states, seed_all,
+from model.checkpoint import (atomic_torch_save, check_checkpoint, load_format, rng_states, seed_all,
                               set_rng_states)
 from model.config import SpeakerConfig, TrainConfig
 from model.data import SpeakerDataset, collate
@@ -335,39 +335,12 @@ def _resolve_metric(name: str, sets: Sequence[str]) -> str | None:
 
 
 def plot_learning_curve(log: pd.DataFrame, path: Path, title: str = "") -> None:
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    """The report's learning-curve figure (one panel per kind of series), written atomically."""
+    from pipeline.atomic import atomic_bytes
+    from pipeline.report.figures import empty_curve_png, learning_curve_png
 
-    fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4))
-    drawn = False
-    for col in ("loss", "lm", "tal", "uls"):
-        if col in log and log[col].notna().any():
-            a.plot(log["iteration"], log[col], label=col)
-            drawn = True
-    for col in [c for c in log.columns if c.endswith(("_loss", "_tal"))]:  # validation losses
-        d = log[["iteration", col]].dropna()
-        if len(d):
-            a.plot(d["iteration"], d[col], "--o", label=col)
-            drawn = True
-    a.set_xlabel("iteration"), a.set_ylabel("loss"), a.grid(alpha=0.3)
-    if drawn:
-        a.legend()
-    drawn = False
-    for col in [c for c in log.columns if c.endswith(("_bleu4", "_cider", "_pano_g_std"))]:
-        d = log[["iteration", col]].dropna()
-        if len(d):
-            b.plot(d["iteration"], d[col], ":x" if col.endswith("_pano_g_std") else "-o", label=col)
-            drawn = True
-    b.set_xlabel("iteration"), b.set_ylabel("validation BLEU-4 / CIDEr (quick); SAS g_t std"), b.grid(alpha=0.3)
-    if drawn:
-        b.legend()
-    fig.suptitle(title)
-    fig.tight_layout()
-    try:
-        atomic_savefig(fig, path)
-    finally:
-        plt.close(fig)
+    logged = "iteration" in log and len(log)
+    atomic_bytes(path, learning_curve_png(log, title, str(path)) if logged else empty_curve_png(title))
 
 
 # ---------------------------------------------------------------------------- training

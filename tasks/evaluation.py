@@ -111,7 +111,6 @@ class Score(Stage):
         from pipeline.language import referral
 
         d = self.input_dirs()
-        self.__dict__.pop("_landmark_ctx", None)  # shared by this build's parts only
         refs = _references(d)
         learnt = pd.concat([pd.read_parquet(d[f"gen.{m}.seed{s}"] / "generations.parquet")
                             for m in self.models for s in self.model_seeds(m)], ignore_index=True) \
@@ -175,6 +174,9 @@ class Score(Stage):
                           .mean().reset_index().assign(n_seeds=ref.groupby(["model", "split"], sort=False)["seed"]
                                                        .count().clip(lower=1).to_numpy()))
         extra = []
+        # what every (model, seed) part's landmark rows share: the paths, the visible objects and
+        # the references' mentions (filled per split by the first part that needs them)
+        landmark_ctx = self._landmark_context(d) if "boxes" in d else None
         for g in parts:
             sd = g["seed"].iloc[0]
             # human rows once (from the first part), not once per seed
@@ -184,7 +186,7 @@ class Score(Stage):
                 rows_d = rows_d[rows_d.model != "human"]
             extra += [rows_d.assign(seed=sd), rows_g.assign(seed=sd)]
             if "boxes" in d:
-                extra.append(self._landmarks(d, g, refs).assign(seed=sd))
+                extra.append(self._landmarks(landmark_ctx, g, refs).assign(seed=sd))
         per_seed = pd.concat([scores] + extra, ignore_index=True)
         per_seed.loc[per_seed.model == "human", "seed"] = pd.NA
         per_seed["seed"] = per_seed["seed"].astype("Int64")
@@ -263,18 +265,13 @@ class Score(Stage):
                              "note": "against the human references of the path (pipeline/evaluation/scoring/grounding.py)"})
         return pd.DataFrame(rows)
 
-    def _landmarks(self, d, gens, refs) -> pd.DataFrame:
+    def _landmarks(self, ctx, gens, refs) -> pd.DataFrame:
         """landmark_* rows of every (model, split) of ``gens`` against the objects visible along each
         path, and once per split (with the first seed's part) the human ceiling: each reference
         against the other references of its path (pipeline/evaluation/landmarks.py)."""
         from pipeline.evaluation import landmarks
 
-        # what every (model, seed) part shares: the paths, the visible objects, the references'
-        # mentions; computed with the first part
-        ctx = self.__dict__.get("_landmark_ctx")
-        if ctx is None:
-            ctx = self.__dict__["_landmark_ctx"] = self._landmark_context(d) + ({},)
-        paths, vis, classes, terms, note, named = ctx
+        paths, vis, classes, terms, note, named = ctx  # from _landmark_context, shared by the parts
         metrics = ("landmark_precision", "landmark_recall", "landmark_ref_precision", "mentions_per_instruction")
         rows = []
         for (m, s), g in gens.groupby(["model", "split"]):
@@ -299,7 +296,8 @@ class Score(Stage):
 
     @staticmethod
     def _landmark_context(d) -> tuple:
-        """(paths, visible objects per viewpoint, classes, terms, note) for the landmark rows."""
+        """(paths, visible objects per viewpoint, classes, terms, note, {}) for the landmark rows;
+        the dict collects each split's reference mentions as :meth:`_landmarks` meets them."""
         from pipeline.evaluation import landmarks
 
         paths = pd.concat([pd.read_parquet(d["import"] / "paths.parquet"),
@@ -322,7 +320,7 @@ class Score(Stage):
             vis = landmarks.visible_keys(det, key_of)
             note = ("objects visible along the path: REVERIE boxes of its viewpoints, categories and their raw-label "
                     "synonyms (walls, floors, ceilings, doors left out)")
-        return paths, vis, classes, terms, note
+        return paths, vis, classes, terms, note, {}
 
 
 class Ablation(Stage):

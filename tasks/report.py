@@ -92,15 +92,17 @@ class Report(Stage):
                            f"(+ R2R angle features). Objects: {boxes} over all 36 views, lifted to 3-D with open3d "
                            "from the rendered depth. Semantic triples: shipped household knowledge + geometry, GloVe "
                            "6B 50d. The published rows used ResNet-152 ImageNet features and a Visual Genome "
-                           "Faster R-CNN on Matterport3D imagery, which this run does not have.")
+                           "Faster R-CNN on Matterport3D imagery, which this run does not have")
         else:
             detection = lifting = rooms = None
-            reasons.update(detection="no Matterport3D imagery here: the R2R run has no detections",
-                           lifting="no depth images: nothing to lift")
+            reasons.update(detection="no Matterport3D imagery here: the R2R objects are REVERIE's annotated "
+                                     "boxes, there is no detector to evaluate",
+                           lifting="REVERIE gives the objects' 3-D centres: nothing is lifted from depth")
             description = (f"Real R2R ({dataset().data_dir}). View features: '{feats.get('backend')}' backend "
-                           "(blind = R2R angle features + graph navigability: no imagery). No detections or "
-                           "object triples; room labels where the Matterport region files cover a viewpoint. "
-                           "The published rows used ResNet-152 features and a VG detector.")
+                           "(no imagery: R2R angle features + what the view's REVERIE objects are). Objects: "
+                           "REVERIE's boxes and 3-D centres of every viewpoint (objects within about 2 m); "
+                           "triples from their geometry and ConceptNet; rooms inferred from the objects. "
+                           "The published rows used ResNet-152 features and a VG detector on the imagery")
         align = _json(d["align"] / "alignment.json") or {}
         ev = align.get("evaluation", {})
         alignment = ev.get("val_seen") or (next(iter(ev.values())) if ev else None)
@@ -118,6 +120,8 @@ class Report(Stage):
             edges=d["import"] / "edges.parquet", rooms=rooms,
             model_labels={m: f"{m} — floor (not learnt)" for m in self.floor_models()},
             sources={"path_mixing": rel(d["mix"] / "stats.parquet"), "alignment": rel(d["align"] / "alignment.json"),
+                     "r4r_counts": rel(d["r4r"] / "counts.json"), "augmentation": rel(d["augment"] / "summary.json"),
+                     **({"rooms": rel(d["world"] / "ground_truth" / "rooms.parquet")} if synthetic else {}),
                      **({"detection": rel(d["boxes"] / "quality.json"), "lifting": rel(d["lift"] / "quality.json")}
                         if synthetic else {}), **sources},
             reasons={**reasons, **({} if "ablation" in d else {

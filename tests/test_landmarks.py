@@ -154,8 +154,9 @@ def test_score_landmark_rows_on_r2r(tmp_path):
     with luigi_config(cfg):
         s = Score()
         assert "boxes" in s.requires() and "world" not in s.requires()
-        rows = s._landmarks(d, gens.assign(seed=1), refs)
-        later = s._landmarks(d, gens.assign(seed=3), refs)
+        ctx = s._landmark_context(d)
+        rows = s._landmarks(ctx, gens.assign(seed=1), refs)
+        later = s._landmarks(ctx, gens.assign(seed=3), refs)
     assert set(rows["model"]) == {"copy", "blind", "human"} and "human" not in set(later["model"])
     assert set(rows["split"]) == {"val_seen", "val_unseen"} and rows["note"].str.contains("REVERIE").all()
     v = rows.set_index(["model", "split", "metric"])["value"]

@@ -45,8 +45,11 @@ def scores_df():
         for split in ("val_seen", "val_unseen"):
             for metric, v in (("BLEU-1", base + 0.4), ("BLEU-4", base + 0.003), ("METEOR", base),
                               ("ROUGE-L", base + 0.2), ("CIDEr", base + 0.15)):
-                rows.append((model, split, metric, v, 340 if split == "val_seen" else 783, ""))
+                n = 340 if split == "val_seen" else 783
+                # the Scorer's note: what every value of the split shares (said once under the table)
+                rows.append((model, split, metric, v, n, f"tokenizer=r2r; {n} paths, {3 * n} references"))
             rows.append((model, split, "SPICE", np.nan, 340 if split == "val_seen" else 783,
+                         f"tokenizer=r2r; {n} paths, {3 * n} references; SPICE not computed: "
                          "SPICE needs the Stanford CoreNLP 3.6.0 jars, not found"))
     return pd.DataFrame(rows, columns=["model", "split", "metric", "value", "n", "note"])
 
@@ -142,10 +145,10 @@ def test_published_rows_labelled(report):
 def test_our_scores_x100_with_reasons(report):
     _, _, mdt, _ = report
     rows = [r for t in md_tables(mdt) for r in t]
-    ours = [r for r in rows if r[0] == "sas_tf" and r[1].startswith("this run (`")]
+    ours = [r for r in rows if r[0] == "sas_tf" and r[1].startswith("this run (")]
     assert ours, "this run's row is missing"
     row = ours[0]
-    assert "scores.parquet" in row[1] and "n = 340 / 783" in row[1]
+    assert "n = 340 / 783" in row[1]
     # columns: SPICE CIDEr METEOR ROUGE-L BLEU-4 BLEU-1 per split; values x100
     assert row[3:8] == ["40.0", "25.0", "45.0", "25.3", "65.0"]
     assert row[2].startswith("n/a [")
@@ -153,6 +156,28 @@ def test_our_scores_x100_with_reasons(report):
     assert f"{marker} SPICE not computed: SPICE needs the Stanford CoreNLP 3.6.0 jars" in mdt
     abl = [r for r in rows if r[0] == "#5" and r[5].startswith("this run")]
     assert abl and abl[0][7] == "43.2"
+
+
+def test_what_every_value_shares_is_one_line(report):
+    """The tokenizer and path counts are said once under the table, not as a marker on each cell."""
+    _, _, mdt, _ = report
+    table1 = mdt.split("## Table 1 layout")[1].split("\n## ")[0]
+    assert table1.count("Every value: val_seen tokenizer r2r; 340 paths, 1020 references; val_unseen") == 1
+    assert not re.search(r"^\[[a-z]\] (CIDEr|METEOR|BLEU-4): tokenizer", table1, re.M)
+    assert mdt.index("## Table 1 layout") < mdt.index("Appendix: inputs of this report")
+
+
+def test_learning_curve_panels():
+    from pipeline.report.figures import curve_panels
+
+    log = pd.DataFrame({"iteration": [0, 1], "loss": [3.0, 2.0], "lm": [1.0, 0.9], "val_seen_loss": [1.2, None],
+                        "val_seen_bleu4": [0.3, None], "heldout_reward_acc": [0.6, None], "reward_human": [0.5, 0.6],
+                        "grad_norm": [1.0, 1.1], "val_seen_pano_g_std": [0.4, None], "sec_per_it": [0.1, 0.1]})
+    panels = dict(curve_panels(log, "log"))
+    assert panels == {"training loss": ["loss", "lm"], "validation loss": ["val_seen_loss"],
+                      "validation metrics": ["val_seen_bleu4"], "reward accuracy": ["heldout_reward_acc"],
+                      "rewards": ["reward_human"], "gradients": ["grad_norm"],
+                      "view attention": ["val_seen_pano_g_std"]}
 
 
 def test_no_cell_without_a_reason(report):

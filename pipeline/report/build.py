@@ -91,15 +91,26 @@ def scores_table(df: pd.DataFrame, source: str) -> pd.DataFrame:
     return out
 
 
+def _split_note(note: str) -> tuple[str, str]:
+    """(what every value of a split shares: tokenizer, paths, references; the rest of the note)."""
+    parts = [x for x in note.split("; ") if x]
+    shared = [x for x in parts if x.startswith("tokenizer=") or re.fullmatch(r"\d+ paths, \d+ references", x)]
+    return "; ".join(shared), "; ".join(x for x in parts if x not in shared)
+
+
 def _score_cell(row, metric: str, notes: Notes, source: str) -> str:
     if row is None:
         return notes.cell("—", f"no row for this model, split and metric in {source} (not scored in this run)")
-    v, note = row["value"], row["note"]
+    v = row["value"]
+    shared, rest = _split_note(row["note"] or "")
+    if shared:  # one line under the table, not a marker on every cell
+        notes.common(f"{row['split']} {shared.replace('tokenizer=', 'tokenizer ')}")
     if _isnan(v):
-        return notes.cell("n/a", f"{metric} not computed: {note}" if note else
+        why = rest.removeprefix(f"{metric} not computed: ")
+        return notes.cell("n/a", f"{metric} not computed: {why}" if why else
                           f"{metric}: no value in {source} and no note recorded")
     shown = f"{100 * v:.1f}"
-    return notes.cell(shown, f"{metric}: {note}") if note else shown
+    return notes.cell(shown, f"{metric}: {rest}") if rest else shown
 
 
 def _n_text(rows: pd.DataFrame, splits) -> str:
@@ -116,8 +127,8 @@ def _comparison_note(inputs: ReportInputs, table: int) -> str:
         return (f"Published rows are the paper's Table {table}, computed from Matterport3D imagery with ResNet-152 "
                 f"features and a Visual Genome detector; this run: {run}.")
     return (f"Published rows are the paper's Table {table} on R2R/R4R (Matterport3D imagery, ResNet-152 + VG "
-            f"detector); this run's rows are on "
-            f"the `{inputs.dataset}` dataset ({run}): the layout is the paper's, the numbers are not comparable.")
+            f"detector); this run's rows are on the `{inputs.dataset}` dataset (described at the top): the "
+            f"layout is the paper's, the numbers are not comparable.")
 
 
 def _published_rows(table: int, splits_src, metrics, notes: Notes, method_filter=None):
@@ -159,8 +170,10 @@ def _section_scores(doc: Document, inputs: ReportInputs, table: int, inp: Loaded
         lookup = {(r["model"], r["split"], r["metric"]): r for r in sc.to_dict("records")}
         for model in dict.fromkeys(sc["model"]):
             mrows = sc[sc["model"] == model]
-            cells = [inputs.model_labels.get(model, model),
-                     f"this run ({inp.source}; n = {_n_text(mrows, splits)} paths)"]
+            k = pd.to_numeric(inp.value.loc[inp.value["model"] == model, "n_seeds"], errors="coerce").max() \
+                if "n_seeds" in inp.value else float("nan")
+            seeds = f"mean of {int(k)} seeds; " if k == k and k > 1 else ""
+            cells = [inputs.model_labels.get(model, model), f"this run ({seeds}n = {_n_text(mrows, splits)} paths)"]
             cells += [_score_cell(lookup.get((model, s, m)), m, notes, inp.source) for s in splits for m in metrics]
             rows.append(cells)
             kinds.append("ours")
@@ -630,7 +643,6 @@ def build_document(inputs: ReportInputs) -> Document:
     doc.p(SCALE_NOTE)
     doc.p("Model selection: " + (inputs.selection or "not stated by the run (the pipeline's default selects "
                                  "checkpoints on val_seen; the paper selected on ValUnseen)") + ".")
-    _inputs_overview(doc, inputs)
     s1, s2 = inputs.splits
     _section_scores(doc, inputs, 1, load_input(inputs, "scores"), inputs.splits,
                     f"Table 1 layout: {inputs.dataset} {s1} / {s2}", [s1, s2])
@@ -659,6 +671,8 @@ def build_document(inputs: ReportInputs) -> Document:
     _section_figures(doc, inputs, "augmentation", "Speaker augmentation paths", "Sampled augmentation paths")
     _section_examples(doc, inputs, counter)
     _section_all_scores(doc, inputs)
+    doc.h(1, "Appendix: inputs of this report")
+    _inputs_overview(doc, inputs)
     return doc
 
 

@@ -19,6 +19,10 @@ class Notes:
 
     def __init__(self):
         self._texts: dict[str, str] = {}
+        self._common: dict[str, None] = {}  # what every value of the table shares: one line, no marker
+
+    def common(self, text: str) -> None:
+        self._common.setdefault(text, None)
 
     def mark(self, text: str) -> str:
         if text not in self._texts:
@@ -30,7 +34,8 @@ class Notes:
         return f"{shown} {self.mark(why)}"
 
     def lines(self) -> list[str]:
-        return [f"[{m}] {t}" for t, m in self._texts.items()]
+        head = [f"Every value: {'; '.join(self._common)}"] if self._common else []
+        return head + [f"[{m}] {t}" for t, m in self._texts.items()]
 
 
 @dataclass
