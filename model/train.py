@@ -337,7 +337,7 @@ def _resolve_metric(name: str, sets: Sequence[str]) -> str | None:
 def plot_learning_curve(log: pd.DataFrame, path: Path, title: str = "") -> None:
     """The report's learning-curve figure (one panel per kind of series), written atomically."""
     from pipeline.atomic import atomic_bytes
-    from pipeline.report.figures import empty_curve_png, learning_curve_png
+    from pipeline.figures import empty_curve_png, learning_curve_png
 
     logged = "iteration" in log and len(log)
     atomic_bytes(path, learning_curve_png(log, title, str(path)) if logged else empty_curve_png(title))

@@ -168,7 +168,7 @@ def test_what_every_value_shares_is_one_line(report):
 
 
 def test_learning_curve_panels():
-    from pipeline.report.figures import curve_panels
+    from pipeline.figures import curve_panels
 
     log = pd.DataFrame({"iteration": [0, 1], "loss": [3.0, 2.0], "lm": [1.0, 0.9], "val_seen_loss": [1.2, None],
                         "val_seen_bleu4": [0.3, None], "heldout_reward_acc": [0.6, None], "reward_human": [0.5, 0.6],

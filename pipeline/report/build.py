@@ -26,7 +26,7 @@ from pipeline.errors import InputError
 from pipeline.report import maps
 from pipeline.report import published as pub
 from pipeline.report.document import Document, Example, Image, Notes, Table
-from pipeline.report.figures import curve_columns, learning_curve_png
+from pipeline.figures import curve_columns, learning_curve_png
 from pipeline.report.inputs import DEFAULT_REASONS, Loaded, ReportInputs, load_input
 
 SCORE_METRICS = ("SPICE", "CIDEr", "METEOR", "ROUGE-L", "BLEU-4", "BLEU-1")
@@ -566,7 +566,7 @@ def _section_examples(doc: Document, inputs: ReportInputs, counter: list):
 # ---------------------------------------------------------------------------- appendix
 
 def _section_all_scores(doc: Document, inputs: ReportInputs):
-    doc.h(1, "Appendix: every score row")
+    doc.h(1, "Appendix: every score value")
     for name in ("scores", "r4r_scores", "ablation"):
         inp = load_input(inputs, name)
         if name == "r4r_scores" and inp.value is None and _r4r_from_scores(inputs)[0].value is not None:
@@ -578,17 +578,36 @@ def _section_all_scores(doc: Document, inputs: ReportInputs):
         if name == "ablation" and "split" not in df:
             df["split"] = inputs.ablation_split
         sc = scores_table(df, inp.source)
+        # one row per model and split, one column per metric (pycocoevalcap scale; the values are
+        # also in the Parquet file): what every value of a split shares is one line under the table
         notes = Notes()
+        metrics = list(dict.fromkeys(sc["metric"]))
+        keys = ["ablation"] if "ablation" in sc else []
+        # a note that every row of a metric carries is marked on the column, not on each cell
+        rests = sc.assign(rest=[_split_note(x or "")[1] for x in sc["note"]]).groupby("metric", sort=False)["rest"]
+        column_note = {m: r.iloc[0] for m, r in rests if r.nunique() == 1 and r.iloc[0]}
+        header = [f"{m} {notes.mark(column_note[m])}" if m in column_note else m for m in metrics]
         rows = []
-        for r in sc.to_dict("records"):
-            why = "not computed: see the note column" if r["note"] else "no value and no note in the source"
-            ok = not _isnan(r["value"])
-            rows.append([r["model"], r["split"], r["metric"],
-                         f"{r['value']:.6g}" if ok else notes.cell("n/a", why),
-                         f"{100 * r['value']:.1f}" if ok else notes.cell("n/a", why),
-                         fmt(r["n"], notes), r["note"] or "none"])
-        doc.table(Table(["Model", "Split", "Metric", "Value (pycocoevalcap scale)", "x100", "n", "Note"], rows,
-                        caption=f"{name}: all rows", source=inp.source, notes=notes.lines()))
+        for key, g in sc.groupby(keys + ["model", "split"], sort=False):
+            by = {r["metric"]: r for r in g.to_dict("records")}
+            cells = []
+            for m in metrics:
+                r = by.get(m)
+                if r is None:
+                    cells.append(notes.cell("—", "no row for this model, split and metric"))
+                    continue
+                shared, rest = _split_note(r["note"] or "")
+                if shared:
+                    notes.common(f"{r['split']} {shared.replace('tokenizer=', 'tokenizer ')}")
+                own = rest if rest and column_note.get(m) != rest else ""
+                if _isnan(r["value"]):
+                    cells.append(notes.cell("n/a", own or rest or "no value and no note in the source"))
+                else:
+                    cells.append(f"{r['value']:.4g}" + (f" {notes.mark(own)}" if own else ""))
+            rows.append([str(k) for k in (key if isinstance(key, tuple) else (key,))] + cells)
+        doc.table(Table([*(k.capitalize() for k in keys), "Model", "Split", *header], rows,
+                        caption=f"{name}: every value (each metric on its own scale: pycocoevalcap 0..1, "
+                                f"CIDEr 0..10, agreement 0..1)", source=inp.source, notes=notes.lines()))
 
 
 # ---------------------------------------------------------------------------- build

@@ -24,14 +24,13 @@ from matplotlib.figure import Figure
 from matplotlib.patches import FancyArrowPatch, Rectangle
 
 from pipeline.atomic import atomic_bytes
+from pipeline.figures import PNG_METADATA  # stable PNG bytes, one definition for every figure
 from pipeline.errors import InputError
 
 VIEWPOINT_COLUMNS = ("scan", "viewpoint", "x", "y")
 EDGE_COLUMNS = ("scan", "src", "dst")
 LANDMARK_COLUMNS = ("x", "y", "label")
 ROOM_RECT_COLUMNS = ("scan", "type", "x0", "y0", "x1", "y1")
-# PNG metadata written by savefig: None removes matplotlib's version tag so bytes are stable.
-PNG_METADATA = {"Software": None}
 
 
 def _need(df: pd.DataFrame, columns: Sequence[str], what: str) -> None:

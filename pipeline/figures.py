@@ -1,4 +1,8 @@
-"""Learning-curve figures (PNG bytes) from training logs.
+"""Learning-curve figures (PNG bytes) from training logs, for the training stages and the report.
+
+Outside ``pipeline.report`` on purpose: the training stages draw their curve with it, and a
+stage's code fingerprint covers every module it imports (a package's ``__init__`` included), so
+the report's code must not be part of a training's fingerprint.
 
 A log is a DataFrame with an ``iteration`` column. Its numeric columns are drawn in panels of
 one kind and one scale each (``curve_panels``): training loss terms, validation losses,
@@ -18,7 +22,8 @@ from matplotlib.figure import Figure
 
 from pipeline.errors import InputError
 
-from pipeline.report.maps import PNG_METADATA
+# PNG metadata written by savefig: None removes matplotlib's version tag so bytes are stable.
+PNG_METADATA = {"Software": None}
 
 # Bookkeeping columns that are not curves.
 NOT_CURVES = frozenset({"iteration", "epoch", "step", "time", "wall_s", "seconds", "lr", "learning_rate",
