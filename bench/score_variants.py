@@ -42,14 +42,15 @@ def main():
         if not ok:
             sys.exit("building the variants failed (see the luigi log above)")
     root = dataset().dataset_dir()
-    d = {k: root / k for k in ("import", "r4r", "world", "boxes")}
+    # the world's ground truth only on the embedded world; REVERIE's boxes on R2R
+    d = {k: root / k for k in ("import", "r4r", "world", "boxes") if (root / k).exists()}
     refs = _references(d)
-    gens = pd.concat([pd.read_parquet(root / f"generate_{v}" / "generations.parquet") for v in args.variants],
-                     ignore_index=True)
+    gens = pd.concat([pd.read_parquet(Generate(variant=v).stage_dir() / "generations.parquet")
+                      for v in args.variants], ignore_index=True)
     gens = gens[gens.split.isin(args.splits)]
     with scoring.Scorer(metrics=["BLEU", "METEOR", "ROUGE-L", "CIDEr"]) as sc:
         rows = [score_generations(gens, refs, sc), Score._diversity(gens, refs), Score._grounding(gens, refs)]
-    if d["boxes"].exists():  # the embedded world: landmark grounding
+    if "boxes" in d:  # landmark grounding against the objects along the path
         score = Score()
         rows.append(score._landmarks(score._landmark_context(d), gens, refs))
     s = pd.concat(rows, ignore_index=True)
