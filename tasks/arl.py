@@ -47,9 +47,8 @@ class TrainARL(Stage):
         return dataset().dataset_dir() / f"arl_{self.reward}"
 
     def requires(self):
-        speaker = TrainSpeaker(variant=self.base)
         return {**speaker_requires(with_pm=VARIANTS[self.base].get("use_pm", False),
-                                   with_objects=speaker.uses_objects()), "speaker": speaker}
+                                   with_objects=self.uses_objects()), "speaker": TrainSpeaker(variant=self.base)}
 
     def uses_objects(self) -> bool:
         return TrainSpeaker(variant=self.base).uses_objects()

@@ -98,13 +98,20 @@ def _split_note(note: str) -> tuple[str, str]:
     return "; ".join(shared), "; ".join(x for x in parts if x not in shared)
 
 
+def _own_note(row, notes: Notes) -> str:
+    """Record the part of a score row's note that its whole split shares (one line under the
+    table); return the row's own part."""
+    shared, rest = _split_note(row["note"] or "")
+    if shared:
+        notes.common(f"{row['split']} {shared.replace('tokenizer=', 'tokenizer ')}")
+    return rest
+
+
 def _score_cell(row, metric: str, notes: Notes, source: str) -> str:
     if row is None:
         return notes.cell("—", f"no row for this model, split and metric in {source} (not scored in this run)")
     v = row["value"]
-    shared, rest = _split_note(row["note"] or "")
-    if shared:  # one line under the table, not a marker on every cell
-        notes.common(f"{row['split']} {shared.replace('tokenizer=', 'tokenizer ')}")
+    rest = _own_note(row, notes)  # what the split shares: one line under the table, not on every cell
     if _isnan(v):
         why = rest.removeprefix(f"{metric} not computed: ")
         return notes.cell("n/a", f"{metric} not computed: {why}" if why else
@@ -596,9 +603,7 @@ def _section_all_scores(doc: Document, inputs: ReportInputs):
                 if r is None:
                     cells.append(notes.cell("—", "no row for this model, split and metric"))
                     continue
-                shared, rest = _split_note(r["note"] or "")
-                if shared:
-                    notes.common(f"{r['split']} {shared.replace('tokenizer=', 'tokenizer ')}")
+                rest = _own_note(r, notes)
                 own = rest if rest and column_note.get(m) != rest else ""
                 if _isnan(r["value"]):
                     cells.append(notes.cell("n/a", own or rest or "no value and no note in the source"))

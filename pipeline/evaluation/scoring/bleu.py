@@ -7,7 +7,7 @@ and each call runs pycocoevalcap's own ``cook_test`` and ``BleuScorer.compute_sc
 """
 from __future__ import annotations
 
-from pipeline.evaluation.scoring.reference_cache import ReferenceCache
+from pipeline.evaluation.scoring.reference_cache import ReferenceCache, corpus_ids
 
 
 def _cook(ref_lists: list[list[str]]) -> list:
@@ -26,12 +26,7 @@ class Bleu:
     def compute_score(self, gts: dict, res: dict, verbose: int = 0):
         from pycocoevalcap.bleu.bleu_scorer import BleuScorer, cook_test
 
-        if gts.keys() != res.keys():
-            raise ValueError("BLEU: hypotheses and references cover different paths")
-        ids = list(gts.keys())
-        for i in ids:
-            if not (isinstance(res[i], list) and len(res[i]) == 1 and isinstance(gts[i], list) and gts[i]):
-                raise ValueError(f"BLEU: path {i!r}: expected one hypothesis and at least one reference")
+        ids = corpus_ids(gts, res, "BLEU")
         crefs = self.cache.get([gts[i] for i in ids])
         scorer = BleuScorer(n=4)
         scorer.crefs = list(crefs)

@@ -16,7 +16,7 @@ from collections import defaultdict
 
 import numpy as np
 
-from pipeline.evaluation.scoring.reference_cache import ReferenceCache
+from pipeline.evaluation.scoring.reference_cache import ReferenceCache, corpus_ids
 
 N = 4
 SIGMA = 6.0
@@ -85,12 +85,7 @@ class Cider:
         self.cache = ReferenceCache(_References, cache_size)
 
     def compute_score(self, gts: dict, res: dict):
-        if gts.keys() != res.keys():
-            raise ValueError("CIDEr: hypotheses and references cover different paths")
-        ids = list(gts.keys())
-        for i in ids:
-            if not (isinstance(res[i], list) and len(res[i]) == 1 and isinstance(gts[i], list) and gts[i]):
-                raise ValueError(f"CIDEr: path {i!r}: expected one hypothesis and at least one reference")
+        ids = corpus_ids(gts, res, "CIDEr")
         refs = self.cache.get([gts[i] for i in ids])
         if len(ids) < refs.max_df:  # pycocoevalcap's own assertion
             raise ValueError("CIDEr: document frequency above the number of paths")

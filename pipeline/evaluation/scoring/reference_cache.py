@@ -10,6 +10,18 @@ from collections import OrderedDict
 from typing import Callable
 
 
+def corpus_ids(gts: dict, res: dict, metric: str) -> list:
+    """The paths of a corpus in order, after checking what pycocoevalcap's scorers assume: the
+    same paths on both sides, one hypothesis and at least one reference each."""
+    if gts.keys() != res.keys():
+        raise ValueError(f"{metric}: hypotheses and references cover different paths")
+    ids = list(gts.keys())
+    for i in ids:
+        if not (isinstance(res[i], list) and len(res[i]) == 1 and isinstance(gts[i], list) and gts[i]):
+            raise ValueError(f"{metric}: path {i!r}: expected one hypothesis and at least one reference")
+    return ids
+
+
 class ReferenceCache:
     def __init__(self, build: Callable[[list[list[str]]], object], size: int = 8):
         self._build = build
