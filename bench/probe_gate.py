@@ -1,6 +1,6 @@
-"""Is SAS's panoramic gate g_t = tanh(W [LN(c_t) ; h^a_t]) alive? On up to 64 paths of a split,
+"""Is SAS's panoramic gate g_t = tanh(W [N(c_t) ; h^a_t]) alive? On up to 64 paths of a split,
 print the gate's pre-activation (mean |value|, share beyond +-3, spread across steps), the spread
-of the views' part W_c LN(c) against the actions' part W_a h^a, and how many units' outputs vary.
+of the views' part W_c N(c) against the actions' part W_a h^a, and how many units' outputs vary.
 
     LUIGI_CONFIG_PATH=configs/r2r.cfg python bench/probe_gate.py sas:0 --split val_seen
 
@@ -50,6 +50,9 @@ def main() -> None:
           f"beyond +-3 {100 * (pre.abs() > 3).float().mean():.0f} %, spread across steps {pre.std(0).mean():.3f} "
           f"(views' part {views.std(0).mean():.3f}, actions' part {acts.std(0).mean():.3f}); "
           f"units whose output varies by > 0.1: {100 * (torch.tanh(pre).std(0) > 0.1).float().mean():.0f} %")
+    nc_ = x[:, :nc]  # the normed context the gate reads: a part common to every step saturates it
+    print(f"normed context: |mean over steps| {nc_.mean(0).abs().mean():.3f}, spread across steps "
+          f"{nc_.std(0).mean():.3f} (pano_norm={mc.pano_norm})")
 
 
 if __name__ == "__main__":

@@ -188,10 +188,12 @@ class ARLConfig(Config):
     @classmethod
     def cpu(cls, arch: str = "gru", **overrides) -> "ARLConfig":
         """The ``cpu`` profile, sized for the embedded DAG on 2 cores: 400 alternating iterations
-        after at most 300 of reward pre-training, batch 8, the default reward model."""
+        after at most 600 of reward pre-training, batch 8, the default reward model. The held-out
+        reward accuracy is measured on every val_seen path: on 64 pairs a weak reward cannot be told
+        from chance (docs/DECISIONS.md "Reward pre-training")."""
         kw = dict(reward=RewardConfig(arch=arch), iterations=400, alternate_every=100, batch_size=8, policy_lr=1e-4,
-                  reward_lr=5e-4, tf_weight=1.0, reward_pretrain=300, reward_pretrain_min=50, reward_eval_every=50,
-                  val_every=200, val_max_paths=120)
+                  reward_lr=5e-4, tf_weight=1.0, reward_pretrain=600, reward_pretrain_min=50, reward_eval_every=50,
+                  val_every=200, val_max_paths=120, val_reward_paths=None)
         return cls(**{**kw, **overrides})
 
     @classmethod

@@ -78,8 +78,9 @@ class SpeakerConfig(Config):
                                       # | "learnt" (36 x 36 logits initialised to it)
     tag_synthetic: bool = True        # a learnt start-state tag on synthetic (path-mixing) items, never used
                                       # when generating: tagged augmentation (Caswell et al. 2019), see speaker.py
-    pano_norm: bool = True            # LayerNorm on the panoramic context c before the tanh gate g_t
-                                      # (False: the paper's formula as printed; see speaker.py)
+    pano_norm: str = "layer"          # norm of the panoramic context c before the tanh gate g_t: "layer"
+                                      # (LayerNorm) | "batch" (standardised over the batch's steps; the R2R
+                                      # profile) | "none" (the paper's formula as printed; see speaker.py)
     object_pool: str = "mean"         # pooling of a view's objects into E_so: "mean" | "max"
     use_structural: bool = True       # E_so (objects) in f_cs
     use_semantic: bool = True         # E_sm (per-view obj-rel-obj triple) in f_cs
@@ -108,6 +109,8 @@ class SpeakerConfig(Config):
             raise ValueError(f"SpeakerConfig.arch: expected one of {ARCHS}, got {self.arch!r}")
         if self.affinity not in ("fixed", "learnt"):
             raise ValueError(f"SpeakerConfig.affinity: expected 'fixed' or 'learnt', got {self.affinity!r}")
+        if self.pano_norm not in ("layer", "batch", "none"):
+            raise ValueError(f"SpeakerConfig.pano_norm: expected 'layer', 'batch' or 'none', got {self.pano_norm!r}")
         if self.object_pool not in ("mean", "max"):
             raise ValueError(f"SpeakerConfig.object_pool: expected 'mean' or 'max', got {self.object_pool!r}")
         if not 0.0 <= self.room_dropout < 1.0:
@@ -135,7 +138,7 @@ class SpeakerConfig(Config):
         common = dict(arch=arch, vocab_size=vocab_size, n_views=36, view_dim=2176, angle_dim=128,
                       obj_dim=2048 + 4, obj_geo_dim=4, max_objects=6, sem_dim=3 * 300,
                       word_emb=300, hidden=512, dropout=0.5, feat_dropout=0.3,
-                      pano_norm=False, tag_synthetic=False, decoder_objects=False, fuse_action=False)
+                      pano_norm="none", tag_synthetic=False, decoder_objects=False, fuse_action=False)
         if arch == "sas":
             common.update(action_emb=64, enc_hidden=512, enc_layers=1, va_layers=1, qkv=768)
         else:  # Fried et al. 2018 / Tan et al. 2019 speakers: hidden 512 throughout

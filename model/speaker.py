@@ -49,15 +49,20 @@ Reading of the paper where it is loose:
   of the raw encodings [f_o, cx, cy, s_o, d_o]; views without objects give zeros.
 * The room encoding is one vector per step: ``W_r e_room`` is the same for all 36 views,
   so it shifts every key equally (no effect on alpha) and enters through the values.
-* ``g_t = tanh(W [LN(c_t) ; h^a_t])``: a LayerNorm on the context (``pano_norm``, default
-  on) is our addition. Without it the gate saturated within the CPU budget (|pre-activation|
-  6.5 on average, 94-100 % of units beyond 3, measured on the embedded world after 1,200
-  iterations): c_t is dominated by the part of the attended views that is the same for
-  every step, tanh turns it into a constant, and g_t then varied across paths by 0.000-0.03
-  (std), so nothing of the views, objects or rooms reached the decoder. With the norm g_t
-  varies (std 0.3-0.65 over our runs) and the view attention sharpens (mean largest weight
-  0.44-0.95 vs 0.1-0.5). ``SASEncoder.diagnostics`` logs both at every validation.
-  ``pano_norm=False`` is the formula as printed (the paper profile).
+* ``g_t = tanh(W [N(c_t) ; h^a_t])``: a norm on the context (``pano_norm``) is our addition.
+  Without one the gate saturated within the CPU budget (|pre-activation| 6.5 on average, 94-100 %
+  of units beyond 3, embedded world, 1,200 iterations): c_t is dominated by the part of the
+  attended views that is the same for every step, tanh turns it into a constant, and g_t then
+  varied across paths by 0.000-0.03 (std), so nothing of the views, objects or rooms reached the
+  decoder. ``"layer"`` (LayerNorm, the embedded profile): g_t varies (std 0.3-0.65) and the view
+  attention sharpens (mean largest weight 0.44-0.95 vs 0.1-0.5). A LayerNorm scales each step's
+  c_t but keeps its part common to every step, and on R2R that part dominates (the 128 angle
+  columns of the attended view, the same at every step in the agent frame: |mean| 0.89 against a
+  spread of 0.15 after the norm): the gate saturated within 50 iterations (84 % of units beyond
+  3, std 0.006) and never recovered. ``"batch"`` (the R2R profile) standardises c_t over the
+  batch's valid steps, which removes that common part by construction: std 0.65-0.94 over the
+  same 300 iterations (docs/DECISIONS.md). ``SASEncoder.diagnostics`` logs both figures at every
+  validation. ``"none"`` is the formula as printed (the paper profile).
 * ``decoder_objects`` (default on for SAS; our addition, off in the paper profile): the paper's
   decoder attends over the trajectory steps h^va only, so an object's identity reaches a word
   through pooling over a view's objects, the 3x3 view affinity, the gate, LSTM_v, the fusion
@@ -251,13 +256,26 @@ class PanoramicRoomObjectAttention(nn.Module):
         self.query = nn.Linear(E, Q)
         self.key = nn.Linear(H, Q, bias=False)   # a key bias shifts every view's score alike: no gradient
         self.gate = nn.Linear(H + E, H)
-        self.norm = nn.LayerNorm(H) if cfg.pano_norm else nn.Identity()
+        self.norm = {"layer": nn.LayerNorm(H), "batch": nn.BatchNorm1d(H), "none": nn.Identity()}[cfg.pano_norm]
         adj = view_adjacency(cfg.n_views)
         if cfg.affinity == "fixed":
             self.register_buffer("affinity_fixed", adj / adj.sum(1, keepdim=True), persistent=False)
             self.affinity_logits = None
         else:
             self.affinity_logits = nn.Parameter(torch.where(adj > 0, 0.0, -4.0))
+
+    def normed(self, c: torch.Tensor, step_mask: torch.Tensor) -> torch.Tensor:
+        """The context the gate reads; ``pano_norm="batch"`` standardises it over the batch's valid
+        steps (running statistics in eval mode), padded steps stay zero."""
+        if not isinstance(self.norm, nn.BatchNorm1d):
+            return self.norm(c)
+        x, bn = c[step_mask], self.norm
+        # one valid step has no spread to standardise by: use the running statistics
+        train = self.training and x.shape[0] > 1
+        out = c.new_zeros(c.shape)
+        out[step_mask] = nn.functional.batch_norm(x, bn.running_mean, bn.running_var, bn.weight, bn.bias,
+                                                  train, bn.momentum, bn.eps)
+        return out
 
     def affinity(self) -> torch.Tensor:
         """(V,V) row-stochastic f_p: values_i = sum_j f_p[i, j] f_cs_j."""
@@ -296,7 +314,7 @@ class PanoramicRoomObjectAttention(nn.Module):
             c = c + w((z if m is None else z * m).squeeze(-2))
         if self.w_room is not None:
             c = c + self.w_room(self.room_input(b, c.dtype))
-        g = torch.tanh(self.gate(torch.cat([self.norm(c), h_a], -1)))
+        g = torch.tanh(self.gate(torch.cat([self.normed(c, b["step_mask"]), h_a], -1)))
         return g, alpha
 
     def room_input(self, b: dict, dtype) -> torch.Tensor:
@@ -321,7 +339,7 @@ class PanoramicRoomObjectAttention(nn.Module):
         alpha = torch.softmax((q * k).sum(-1) / math.sqrt(q.shape[-1]), -1)
         values = torch.einsum("ij,btjd->btid", self.affinity(), f_cs)
         c = (alpha.unsqueeze(-1) * values).sum(-2)
-        return torch.tanh(self.gate(torch.cat([self.norm(c), h_a], -1)))
+        return torch.tanh(self.gate(torch.cat([self.normed(c, b["step_mask"]), h_a], -1)))
 
 
 class SASEncoder(nn.Module):

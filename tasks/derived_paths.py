@@ -63,7 +63,7 @@ class DeriveR4R(Stage):
     distance_threshold = luigi.FloatParameter(default=3.0, description="max shortest-path metres from A's end to B's start")
     max_paths = luigi.IntParameter(
         default=200, description="R4R paths kept per split, a seeded uniform sample (0 = all, as published R4R "
-                                 "numbers; the real-data profile uses 0)")
+                                 "numbers; every profile samples 200)")
     seed = luigi.IntParameter(default=0, description="seed of the max_paths sample")
 
     def requires(self):

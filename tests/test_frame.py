@@ -195,7 +195,7 @@ def test_no_key_biases_and_checkpoints_with_them_are_refused():
 def test_paper_profile_is_the_printed_formula():
     for arch in ("sas", "speaker_follower", "envdrop"):
         cfg = SpeakerConfig.paper(arch)
-        assert not (cfg.pano_norm or cfg.tag_synthetic or cfg.decoder_objects)
+        assert cfg.pano_norm == "none" and not (cfg.tag_synthetic or cfg.decoder_objects)
     m = Speaker(SpeakerConfig.paper())
     assert isinstance(m.encoder.pano.norm, torch.nn.Identity) and m.synthetic_tag is None
-    assert SpeakerConfig.paper(pano_norm=True, tag_synthetic=True).pano_norm
+    assert SpeakerConfig.paper(pano_norm="layer", tag_synthetic=True).pano_norm == "layer"

@@ -103,7 +103,7 @@ def test_view_affinity_grid():
 
 @pytest.mark.parametrize("variant", [dict(), dict(affinity="learnt"), dict(object_pool="max"),
                                      dict(use_structural=False, use_semantic=False, use_room=False),
-                                     dict(pano_norm=False), dict(room_dropout=0.5)])
+                                     dict(pano_norm="none"), dict(pano_norm="batch"), dict(room_dropout=0.5)])
 def test_folded_panoramic_attention_equals_direct_formula(variant):
     cfg = tiny_cfg(**variant)
     m = Speaker(cfg)
