@@ -2,6 +2,9 @@
 
     python -m pipeline.report.results artifacts/synthetic            # print RESULTS.md
     python -m pipeline.report.results artifacts/synthetic --write    # docs/RESULTS.md + README headline
+    python -m pipeline.report.results artifacts/r2r --write          # docs/RESULTS_r2r.md + its headline
+
+One document and one README headline block per dataset (the tree's directory name).
 
 Every figure comes from the artifacts of the tree named (Score's ``scores.parquet`` over seeds,
 ``scores_per_seed.parquet``, ``bootstrap.parquet``, the stages' quality and summary files, the
@@ -17,6 +20,7 @@ import sys
 from pathlib import Path
 
 import pandas as pd
+import pyarrow.parquet as pq
 
 from pipeline.atomic import atomic_text
 
@@ -29,8 +33,17 @@ LABEL = {"landmark_precision": "landmark P", "landmark_recall": "landmark R", "l
 # scores.parquet keeps each metric on its own scale (pycocoevalcap 0..1, CIDEr 0..10, agreement 0..1):
 # the tables print percentages, CIDEr x 100, as the paper does
 SCALE = 100.0
-HEADLINE_BEGIN = "<!-- RESULTS HEADLINE BEGIN (python -m pipeline.report.results --write) -->"
-HEADLINE_END = "<!-- RESULTS HEADLINE END -->"
+
+
+def headline_markers(dataset: str) -> tuple[str, str]:
+    """The README lines around a dataset's headline block (the embedded world's has no name)."""
+    tag = "" if dataset == "synthetic" else f" {dataset}"
+    return (f"<!-- RESULTS HEADLINE{tag} BEGIN (python -m pipeline.report.results --write) -->",
+            f"<!-- RESULTS HEADLINE{tag} END -->")
+
+
+def results_path(repo: Path, dataset: str) -> Path:
+    return repo / "docs" / ("RESULTS.md" if dataset == "synthetic" else f"RESULTS_{dataset}.md")
 
 
 def _json(p: Path) -> dict | None:
@@ -126,6 +139,34 @@ def stage_figures(root: Path) -> list[str]:
     return lines
 
 
+def object_counts(root: Path) -> list[str]:
+    """Boxes, 3-D objects and triples on the viewpoints of each split's paths (R2R: splits share
+    houses, train and val_seen in particular, so a viewpoint may count for both)."""
+    tables = {"boxes": root / "boxes" / "detections.parquet", "3-D objects": root / "lift" / "objects3d.parquet",
+              "triples": root / "triples" / "triples.parquet"}
+    paths_p = root / "import" / "paths.parquet"
+    if not paths_p.exists() or not all(p.exists() for p in tables.values()):
+        return []
+    paths = pd.read_parquet(paths_p, columns=["split", "scan", "path"]).explode("path")
+    keys = {sp: set(zip(g.scan, g.path)) for sp, g in paths.groupby("split")}
+    counts = {}
+    for name, p in tables.items():
+        has_id = name == "boxes" and "object_id" in pq.read_schema(p).names  # REVERIE ids; a detector has none
+        df = pd.read_parquet(p, columns=["scan", "viewpoint"] + (["object_id"] if has_id else []))
+        k = pd.Series(list(zip(df.scan, df.viewpoint)))
+        for sp, ks in keys.items():
+            inside = k.isin(ks).to_numpy()
+            counts[(sp, name)] = int(inside.sum())
+            if has_id:
+                counts[(sp, "distinct objects")] = int(df[inside][["scan", "object_id"]].drop_duplicates().shape[0])
+    names = ["boxes", "distinct objects", "3-D objects", "triples"]
+    names = [n for n in names if any(key[1] == n for key in counts)]
+    lines = ["| split | viewpoints | " + " | ".join(names) + " |", "|---|---|" + "---|" * len(names)]
+    for sp, ks in keys.items():
+        lines.append(f"| {sp} | {len(ks):,} | " + " | ".join(f"{counts.get((sp, n), 0):,}" for n in names) + " |")
+    return lines
+
+
 def stage_times(root: Path) -> list[str]:
     rows = []
     for m in sorted(root.glob("*/_stage.json")):
@@ -198,6 +239,10 @@ def results_markdown(root: Path) -> str:
         ps = per_seed_table(per_seed, split, models) if not per_seed.empty else []
         if ps:
             out += ["Per seed:", "", *ps, ""]
+    objs = object_counts(root)
+    if objs:
+        out += ["## Objects per split", "", "On the viewpoints of each split's paths (`boxes/detections.parquet`, "
+                "`lift/objects3d.parquet`, `triples/triples.parquet`):", "", *objs, ""]
     figs = stage_figures(root)
     if figs:
         out += ["## Stage figures", "", *figs, ""]
@@ -208,21 +253,24 @@ def results_markdown(root: Path) -> str:
 
 
 def write_docs(root: Path, repo: Path) -> None:
-    """docs/RESULTS.md and the README block between the headline markers, both atomically."""
-    atomic_text(repo / "docs" / "RESULTS.md", results_markdown(root))
+    """The dataset's results document and its README block between the headline markers, both
+    atomically."""
+    root = Path(root)
+    begin, end = headline_markers(root.name)
     readme = repo / "README.md"
     text = readme.read_text()
-    if HEADLINE_BEGIN not in text or HEADLINE_END not in text:
-        raise SystemExit(f"{readme}: no headline markers ({HEADLINE_BEGIN!r} ... {HEADLINE_END!r})")
-    new = re.sub(re.escape(HEADLINE_BEGIN) + r".*?" + re.escape(HEADLINE_END),
-                 lambda _: f"{HEADLINE_BEGIN}\n{headline(root)}\n{HEADLINE_END}", text, flags=re.S)
+    if begin not in text or end not in text:
+        raise SystemExit(f"{readme}: no headline markers for {root.name} ({begin!r} ... {end!r})")
+    atomic_text(results_path(repo, root.name), results_markdown(root))
+    new = re.sub(re.escape(begin) + r".*?" + re.escape(end),
+                 lambda _: f"{begin}\n{headline(root)}\n{end}", text, flags=re.S)
     atomic_text(readme, new)
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("artifacts", type=Path, help="a dataset's artifact directory, e.g. artifacts/synthetic")
-    ap.add_argument("--write", action="store_true", help="write docs/RESULTS.md and the README headline")
+    ap.add_argument("--write", action="store_true", help="write the dataset's docs/RESULTS*.md and README headline")
     a = ap.parse_args(argv)
     if not (a.artifacts / "score" / "scores.parquet").exists():
         print(f"{a.artifacts}: no score/scores.parquet (run the DAG first)", file=sys.stderr)
