@@ -88,7 +88,7 @@ import torch.nn.functional as F
 from pipeline.config import Config
 from pipeline.errors import InputError
 
-from model.checkpoint import (atomic_parquet, atomic_savefig, atomic_torch_save, check_checkpoint, load_format,
+from model.checkpoint import (atomic_parquet, atomic_torch_save, check_checkpoint, load_format,
                               rng_states, seed_all, set_rng_states)
 from model.config import SpeakerConfig, TrainConfig
 from model.data import SpeakerDataset, collate
@@ -97,7 +97,8 @@ from model.losses import eval_mode, lm_loss, speaker_loss
 from model.reward import (RewardConfig, RewardModel, pairwise_accuracy, trajectory_visual, visual_dim,
                           words_of_samples, words_of_targets)
 from model.speaker import Encoded, Speaker
-from model.train import CKPT_FORMAT, checked_val_sets, evaluate, load_checkpoint, make_sampler, selection_metric
+from model.train import (CKPT_FORMAT, checked_val_sets, evaluate, load_checkpoint, make_sampler,
+                         plot_learning_curve, selection_metric)
 from model.instruction_vocab import Vocab
 
 ARL_FORMAT = "sas-arl-checkpoint/2"
@@ -259,29 +260,10 @@ def sample_instructions(model: Speaker, enc: Encoded, max_len: int, temperature:
     RNG (default: torch's global one).
     """
     cfg = model.cfg
-    B, dev = enc.ctx.shape[0], enc.ctx.device
-    banned = torch.tensor([cfg.pad_id, cfg.unk_id, cfg.bos_id], device=dev)
-    tok = torch.full((B,), cfg.bos_id, dtype=torch.long, device=dev)
-    state, alive = enc.state, torch.ones(B, dtype=torch.bool, device=dev)
-    toks, lps, hs, ents, valid = [], [], [], [], []
-    for _ in range(max_len):
-        logits, _, state = model.step(tok, enc, state)
-        logp = torch.log_softmax(logits.index_fill(-1, banned, BANNED_LOGIT) / temperature, -1)
-        with torch.no_grad():
-            nxt = (logp.argmax(-1) if greedy else
-                   torch.multinomial(logp.detach().exp(), 1, generator=generator).squeeze(1))
-        lps.append(logp.gather(1, nxt.unsqueeze(1)).squeeze(1))
-        if need_entropy:
-            ents.append(-(logp.exp() * logp).sum(-1))
-        hs.append(state[0][0])
-        valid.append(alive)
-        toks.append(nxt.masked_fill(~alive, cfg.pad_id))
-        alive = alive & (nxt != cfg.eos_id)
-        tok = nxt
-        if not bool(alive.any()):
-            break
-    return Samples(torch.stack(toks, 1), torch.stack(valid, 1), torch.stack(lps, 1), torch.stack(hs, 1),
-                   torch.stack(ents, 1) if need_entropy else None)
+    first = torch.full((enc.ctx.shape[0],), cfg.bos_id, dtype=torch.long, device=enc.ctx.device)
+    u = model.unroll(enc, enc.state, first, max_len, sample=not greedy, temperature=temperature,
+                     banned_logit=BANNED_LOGIT, generator=generator, hidden=True, entropy=need_entropy)
+    return Samples(u.tokens.masked_fill(~u.alive, cfg.pad_id), u.alive, u.logp, u.hidden, u.entropy)
 
 
 def untagged(enc: Encoded) -> Encoded:
@@ -584,63 +566,6 @@ def evaluate_rewards(model: Speaker, reward_model: RewardModel, ds: SpeakerDatas
 
 
 # ---------------------------------------------------------------------------- plot
-def plot_arl(log_df: pd.DataFrame, png_path: str | Path, title: str = "") -> Path:
-    """Rewards (human vs sampled, train and val) with the held-out reward accuracy, losses,
-    the PG / TF gradient ratio, and validation scores over iterations."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    png_path = Path(png_path)
-    log = log_df.sort_values("iteration") if len(log_df) else log_df
-    fig, axes = plt.subplots(1, 4, figsize=(20, 4))
-
-    def smooth(col):
-        d = log[["iteration", col]].dropna()
-        w = max(1, len(d) // 30)
-        return d["iteration"], d[col].rolling(w, min_periods=1).mean()
-
-    def has(col):
-        return col in log and log[col].notna().any()
-
-    a, b, c, d = axes
-    for col, lab in (("reward_human", "human (train)"), ("reward_sampled", "sampled (train)")):
-        if has(col):
-            a.plot(*smooth(col), label=lab)
-    for col in [k for k in log.columns if k.endswith(("_reward_human", "_reward_sampled", "_reward_acc"))
-                or k == "heldout_reward_acc"]:
-        dd = log[["iteration", col]].dropna()
-        a.plot(dd["iteration"], dd[col], marker="o", ls="--", label=col)
-    a.axhline(0.5, color="grey", lw=0.8, ls=":")
-    a.set_title("reward, held-out accuracy (0.5 = chance)"), a.set_xlabel("iteration")
-    for col in ("policy_loss", "baseline_loss", "reward_loss"):
-        if has(col):
-            b.plot(*smooth(col), label=col)
-    if has("tf_loss"):  # larger scale: own axis
-        b2 = b.twinx()
-        b2.plot(*smooth("tf_loss"), color="tab:red", alpha=0.6, label="tf_loss (right)")
-        b2.set_ylabel("tf_loss")
-        b2.legend(fontsize=8, loc="lower right")
-    b.set_title("losses"), b.set_xlabel("iteration")
-    if has("grad_ratio"):
-        c.plot(*smooth("grad_ratio"), label="|grad PG| / |grad TF|")
-        c.set_yscale("log")
-    c.set_title("gradient ratio (policy iterations)"), c.set_xlabel("iteration")
-    for col in [k for k in log.columns if k.endswith(("_bleu4", "_cider"))]:
-        dd = log[["iteration", col]].dropna()
-        d.plot(dd["iteration"], dd[col], marker="o", label=col)
-    d.set_title("validation scores"), d.set_xlabel("iteration")
-    for ax in axes:
-        ax.grid(alpha=0.3)
-        if ax.get_legend_handles_labels()[0]:
-            ax.legend(fontsize=8)
-    fig.suptitle(title)
-    fig.tight_layout()
-    try:
-        atomic_savefig(fig, png_path)
-    finally:
-        plt.close(fig)
-    return png_path
 
 
 # ---------------------------------------------------------------------------- training
@@ -822,7 +747,7 @@ def train_arl(cfg: ARLConfig, speaker_checkpoint: str | Path, train_ds: SpeakerD
         atomic_torch_save(snapshot(it), last_path)
         df = pd.DataFrame(log)
         atomic_parquet(df, log_path)
-        plot_arl(df, plot_path, f"ARL ({cfg.reward.arch} reward), {model_cfg.arch} speaker")
+        plot_learning_curve(df, plot_path, f"ARL ({cfg.reward.arch} reward), {model_cfg.arch} speaker")
 
     if start == 0 and sets and cfg.val_at_start and not log:
         rec = {"iteration": 0, "phase": "init"}

@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from pipeline.atomic import atomic_parquet, atomic_savefig, atomic_write  # noqa: F401 - model.train/arl use them
+from pipeline.atomic import atomic_parquet, atomic_write  # noqa: F401 - model.train/arl use them
 from pipeline.errors import InputError
 
 from model.config import RESUME_SAFE_FIELDS, SpeakerConfig, TrainConfig

@@ -41,23 +41,12 @@ def greedy_decode(model: Speaker, batch: dict, max_len: int = 80, enc: Encoded |
     with eval_mode(model):
         enc = model.encode(batch) if enc is None else enc
         B = enc.ctx.shape[0]
-        eos = model.cfg.eos_id
-        tok = torch.full((B,), model.cfg.bos_id, dtype=torch.long)
-        state, banned = enc.state, _banned(model)
-        done = torch.zeros(B, dtype=torch.bool)
-        score = torch.zeros(B)
-        out = []
-        for _ in range(max_len):
-            logits, _, state = model.step(tok, enc, state)
-            logp = torch.log_softmax(logits.index_fill(-1, banned, NEG_INF), -1)
-            best, tok = logp.max(-1)
-            score = score + best.masked_fill(done, 0.0)
-            tok = tok.masked_fill(done, eos)
-            out.append(tok)
-            done = done | (tok == eos)
-            if bool(done.all()):
-                break
-        return _strip(torch.stack(out, 1), eos), score
+        first = torch.full((B,), model.cfg.bos_id, dtype=torch.long, device=enc.ctx.device)
+        u = model.unroll(enc, enc.state, first, max_len)
+        score = torch.zeros(B, device=enc.ctx.device)
+        for t in range(u.logp.shape[1]):  # step by step: the same float sums as a running total
+            score = score + u.logp[:, t].masked_fill(~u.alive[:, t], 0.0)
+        return _strip(u.tokens, model.cfg.eos_id), score
 
 
 @torch.no_grad()

@@ -95,21 +95,9 @@ def single_thread():
 @torch.no_grad()
 def greedy_continuation(model: Speaker, enc: Encoded, first: torch.Tensor, state, length: int) -> torch.Tensor:
     """Greedy tokens (B, <= length) after feeding ``first`` (B,) from ``state``, eval mode, no grad;
-    stops once every row has produced <EOS>."""
-    cfg = model.cfg
-    banned = torch.tensor([cfg.pad_id, cfg.unk_id, cfg.bos_id])
+    stops once every row has produced <EOS> (later tokens of a finished row do not count)."""
     with eval_mode(model), single_thread():
-        tok, st, encd = first, (state[0].detach(), state[1].detach()), enc.detach()
-        out = []
-        done = torch.zeros(first.shape[0], dtype=torch.bool)
-        for _ in range(length):
-            logits, _, st = model.step(tok, encd, st)
-            tok = logits.index_fill(-1, banned, NEG_INF).argmax(-1)
-            out.append(tok)
-            done |= tok == cfg.eos_id
-            if bool(done.all()):  # nothing after <EOS> counts: stop early
-                break
-    return torch.stack(out, 1)
+        return model.unroll(enc.detach(), (state[0].detach(), state[1].detach()), first, length).tokens
 
 
 def uls_candidates(cont: torch.Tensor, n: int = 4, eos_id: int = EOS) -> tuple[torch.Tensor, torch.Tensor]:

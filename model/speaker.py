@@ -566,6 +566,21 @@ class InstructionDecoder(nn.Module):
 
 
 # ---------------------------------------------------------------------------- speaker
+@dataclass
+class Unrolled:
+    """Tokens chosen one step at a time (:meth:`Speaker.unroll`): ``tokens`` (B,L) (a row goes
+    on choosing after its <EOS>), ``alive`` (B,L) bool (the row had not chosen <EOS> before this
+    step: its token counts), ``logp`` (B,L) the log-probability of each chosen token (with grad
+    when grad is enabled), ``hidden`` (B,L,H) the decoder state that chose it and ``entropy``
+    (B,L) of each step's distribution, when asked for."""
+
+    tokens: torch.Tensor
+    alive: torch.Tensor
+    logp: torch.Tensor
+    hidden: torch.Tensor | None = None
+    entropy: torch.Tensor | None = None
+
+
 class Speaker(nn.Module):
     """Encoder (by ``cfg.arch``) + instruction decoder."""
 
@@ -623,6 +638,38 @@ class Speaker(nn.Module):
     def step(self, tok: torch.Tensor, enc: Encoded, state):
         """One decoding step: tok (B,) -> logits (B,V), attention (B,T), state."""
         return self.decoder.step(tok, enc, state)
+
+    def unroll(self, enc: Encoded, state, first: torch.Tensor, max_len: int, sample: bool = False,
+               temperature: float = 1.0, banned_logit: float = NEG_INF, generator: torch.Generator | None = None,
+               hidden: bool = False, entropy: bool = False) -> Unrolled:
+        """Feed ``first`` (B,) from ``state`` and keep feeding the chosen token: the argmax, or a
+        draw (``sample``, RNG ``generator``) from softmax(logits / temperature), with <PAD>,
+        <UNK> and <BOS> set to ``banned_logit``. Stops once every row has chosen <EOS>, or after
+        ``max_len`` steps. The one decoding loop of greedy decoding, ULS continuations and
+        ARL's samples; runs in whatever mode and grad state the caller set. A finite
+        ``banned_logit`` keeps the entropy (p log p) of banned tokens at 0 instead of NaN."""
+        cfg = self.cfg
+        banned = torch.tensor([cfg.pad_id, cfg.unk_id, cfg.bos_id], device=first.device)
+        tok, alive = first, torch.ones(first.shape[0], dtype=torch.bool, device=first.device)
+        toks, alives, lps, hs, ents = [], [], [], [], []
+        for _ in range(max_len):
+            logits, _, state = self.step(tok, enc, state)
+            logp = torch.log_softmax(logits.index_fill(-1, banned, banned_logit) / temperature, -1)
+            with torch.no_grad():
+                tok = (torch.multinomial(logp.detach().exp(), 1, generator=generator).squeeze(1) if sample
+                       else logp.argmax(-1))
+            toks.append(tok)
+            alives.append(alive)
+            lps.append(logp.gather(1, tok.unsqueeze(1)).squeeze(1))
+            if hidden:
+                hs.append(state[0][0])
+            if entropy:
+                ents.append(-(logp.exp() * logp).sum(-1))
+            alive = alive & (tok != cfg.eos_id)
+            if not bool(alive.any()):
+                break
+        return Unrolled(torch.stack(toks, 1), torch.stack(alives, 1), torch.stack(lps, 1),
+                        torch.stack(hs, 1) if hidden else None, torch.stack(ents, 1) if entropy else None)
 
     def forward(self, b: dict):
         """Teacher forcing over ``b["tokens_in"]``: logits (B,L,V) and decoder attention (B,L,T)."""

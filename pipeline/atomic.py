@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Any, Callable, Iterator
 
 __all__ = ["temp_beside", "replacing", "atomic_write", "atomic_bytes", "atomic_text", "atomic_json",
-           "atomic_parquet", "atomic_savefig"]
+           "atomic_parquet"]
 
 
 def temp_beside(path: str | os.PathLike) -> Path:
@@ -81,9 +81,3 @@ def atomic_json(path: str | os.PathLike, obj: Any, fsync: bool = False, **dumps_
 def atomic_parquet(df, path: str | os.PathLike) -> Path:
     """A pandas DataFrame as Parquet, without its index."""
     return atomic_write(path, lambda tmp: df.to_parquet(tmp, index=False))
-
-
-def atomic_savefig(fig, path: str | os.PathLike, dpi: int = 100, **kw) -> Path:
-    """A matplotlib figure; the format is the target's suffix (the temporary name ends in .tmp)."""
-    fmt = Path(path).suffix.lstrip(".") or "png"
-    return atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=dpi, format=fmt, **kw))

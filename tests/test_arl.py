@@ -6,7 +6,7 @@ import pandas as pd
 import pytest
 import torch
 
-from model.arl import (ARLConfig, Samples, ValueHead, load_arl, load_arl_checkpoint, phase_of, plot_arl, policy_step,
+from model.arl import (ARLConfig, Samples, ValueHead, load_arl, load_arl_checkpoint, phase_of, policy_step,
                        reinforce_loss, reward_model_loss, reward_step, sample_instructions, train_arl)
 from model.config import SpeakerConfig, TrainConfig
 from model.data import ArrayFeatureProvider, SpeakerDataset, collate, random_batch
@@ -315,7 +315,12 @@ def test_checkpoint_from_another_vocabulary_is_rejected(data, speaker_ckpt, tmp_
         train_arl(acfg(), speaker_ckpt, data["train"], {"val_unseen": data["val"]}, tmp_path / "u")
 
 
-def test_plot_arl_from_log(tmp_path):
+def test_arl_log_draws_as_the_learning_curve_panels(tmp_path):
+    """ARL's curve is the training stages' figure (pipeline/figures.py): its series fall in the
+    reward, loss and validation panels, not in "other"."""
+    from pipeline.figures import curve_panels
+    from model.train import plot_learning_curve
+
     rng = np.random.default_rng(0)
     n = 60
     log = pd.DataFrame({"iteration": np.arange(1, n + 1), "phase": ["reward", "policy"] * (n // 2),
@@ -323,8 +328,13 @@ def test_plot_arl_from_log(tmp_path):
                         "policy_loss": rng.random(n), "reward_loss": rng.random(n)})
     log.loc[::20, "val_bleu4"] = rng.random(3)
     log.loc[::20, "val_reward_greedy"] = rng.random(3)
-    p = plot_arl(log, tmp_path / "c.png")
+    p = tmp_path / "c.png"
+    plot_learning_curve(log, p)
     assert p.read_bytes()[:4] == b"\x89PNG" and p.stat().st_size > 5000
+    panels = dict(curve_panels(log, "log"))
+    assert panels["rewards"] == ["reward_human", "reward_sampled", "val_reward_greedy"]
+    assert set(panels["training loss"]) == {"policy_loss", "reward_loss"} and "other" not in panels
+    assert panels["validation metrics"] == ["val_bleu4"]
 
 
 # ---------------------------------------------------------------------------- no free shortcuts, data mix

@@ -560,3 +560,30 @@ def test_checkpoint_of_another_config_layout_is_refused_naming_the_file(tmp_path
         assert e.value.file == str(tmp_path / name) and e.value.field == key
     with pytest.raises(ValueError, match=r"unknown field\(s\) \['affinity_self'\]"):
         SpeakerConfig.from_dict({**cfg.to_dict(), "affinity_self": 1.0})
+
+
+@pytest.mark.parametrize("arch", ["sas", "speaker_follower", "envdrop"])
+def test_unroll_is_the_one_decoding_loop(arch):
+    """Greedy decoding, ULS continuations and ARL samples all come from Speaker.unroll: a row's
+    tokens count up to its first <EOS>, banned tokens never come out, and a draw with a seeded
+    generator repeats."""
+    cfg = tiny_cfg(arch)
+    torch.manual_seed(0)
+    m = Speaker(cfg).eval()
+    b = random_batch(cfg, 5, 4, 8, seed=2, ragged=True)
+    enc = m.encode(b)
+    first = torch.full((5,), BOS, dtype=torch.long)
+    with torch.no_grad():
+        u = m.unroll(enc, enc.state, first, 30)
+        ids, score = greedy_decode(m, b, max_len=30)
+        assert ids == [r[: r.index(EOS)] if EOS in r else r for r in u.tokens.tolist()]
+        assert torch.allclose(score, (u.logp * u.alive).sum(1), atol=1e-5)
+        assert torch.equal(greedy_continuation(m, enc, first, enc.state, 30), u.tokens)
+        # alive: True up to and including each row's first <EOS>, False after it
+        is_eos = u.tokens == EOS
+        assert torch.equal(u.alive, (is_eos.cumsum(1) - is_eos.long()) == 0)
+        draws = [m.unroll(enc, enc.state, first, 30, sample=True, temperature=2.0, banned_logit=-1e9,
+                          generator=torch.Generator().manual_seed(3), entropy=True) for _ in range(2)]
+    assert torch.equal(draws[0].tokens, draws[1].tokens)
+    assert not torch.isin(draws[0].tokens, torch.tensor([PAD, UNK, BOS])).any()
+    assert torch.isfinite(draws[0].entropy).all() and (draws[0].entropy > 0).all()

@@ -206,6 +206,9 @@ def headline(root: Path) -> str:
              f"(commit `{info['commit']}`{' + local changes' if info['dirty'] else ''}, profile {info['profile']}, "
              f"seeds {info['seeds']}); full tables in docs/RESULTS.md.", ""]
     lines += score_table(scores, "val_unseen", MAIN + [g for g in GROUND[:3] if (scores.metric == g).any()], models)
+    objs = object_counts(root) if info["dataset"] != "synthetic" else []  # real data: what the objects cover
+    if objs:
+        lines += ["", "Objects on the viewpoints of each split's paths:", "", *objs]
     return "\n".join(lines)
 
 
