@@ -3,6 +3,7 @@
     .venv/bin/python bench/bench_speaker.py                 # batch 8 and 64, all archs
     .venv/bin/python bench/bench_speaker.py --batches 8 --reps 10 --no-decode
     .venv/bin/python bench/bench_speaker.py --archs sas sas+objects --batches 8 --no-decode
+    .venv/bin/python bench/bench_speaker.py --device cuda [--amp]    # a GPU (model/device.py)
 
 Inputs are random but shaped like R2R: 7 steps x 36 views x 2176-d view features, K = 6
 objects of 2052-d, 80 tokens, vocabulary 992 (``model.data.random_batch``). A training
@@ -34,6 +35,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from model.config import SpeakerConfig, TrainConfig  # noqa: E402
 from model.data import random_batch  # noqa: E402
 from model.decode import beam_search, greedy_decode  # noqa: E402
+from model.device import autocast, resolve, to_device  # noqa: E402
 from model.losses import speaker_loss  # noqa: E402
 from model.speaker import Speaker  # noqa: E402
 
@@ -41,12 +43,12 @@ from model.speaker import Speaker  # noqa: E402
 class Stepper:
     """One (model, objective) pair with its own AdamW; ``step`` times one training step."""
 
-    def __init__(self, arch, objective, tcfg):
-        self.arch, self.objective, self.tcfg = arch, objective, tcfg
+    def __init__(self, arch, objective, tcfg, device, amp=False):
+        self.arch, self.objective, self.tcfg, self.device, self.amp = arch, objective, tcfg, device, amp
         # "sas+objects": SAS with the object-level decoder attention (decoder_objects, the CPU
         # default's decoder; off in the paper profile)
         self.model = Speaker(SpeakerConfig.paper("sas", decoder_objects=True) if arch == "sas+objects"
-                             else SpeakerConfig.paper(arch))
+                             else SpeakerConfig.paper(arch)).to(device)
         self.opt = torch.optim.AdamW(self.model.parameters(), lr=5e-4, fused=True)
         self.rng = np.random.default_rng(0)
         self.i = 0
@@ -55,24 +57,36 @@ class Stepper:
 
     def step(self, batch) -> float:
         self.model.train()
+        sync(self.device)
         t = self.clock()
-        loss, _ = speaker_loss(self.model, batch, self.tcfg, self.rng, self.i)
+        with autocast(self.device, self.amp):
+            loss, _ = speaker_loss(self.model, batch, self.tcfg, self.rng, self.i)
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
         self.opt.step()
+        sync(self.device)
         self.i += 1
         return self.clock() - t
 
 
-def time_decode(model, batch, reps, width=1):
+def sync(device):
+    """GPU work is asynchronous: time it to its end."""
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def time_decode(model, batch, reps, width=1, device=torch.device("cpu"), amp=False):
     """Instructions per second (median over reps) of greedy (width 1) or beam search."""
     times = []
     for _ in range(reps):
+        sync(device)
         t = Stepper.clock()
-        if width == 1:
-            greedy_decode(model, batch, max_len=80)
-        else:
-            beam_search(model, batch, width=width, max_len=80)
+        with autocast(device, amp):
+            if width == 1:
+                greedy_decode(model, batch, max_len=80)
+            else:
+                beam_search(model, batch, width=width, max_len=80)
+        sync(device)
         times.append(Stepper.clock() - t)
     return batch["tokens_in"].shape[0] / float(np.median(times))
 
@@ -85,15 +99,21 @@ def main(argv=None):
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--no-decode", action="store_true")
     ap.add_argument("--decode-batch", type=int, default=64)
+    ap.add_argument("--device", default="cpu", help="auto | cpu | cuda[:N] (model/device.py)")
+    ap.add_argument("--amp", action="store_true", help="bfloat16 autocast (CUDA only)")
     ap.add_argument("--clock", choices=["wall", "cpu"], default="wall",
                     help="cpu: process CPU time (use with --threads 1 on a busy machine: less "
                          "sensitive to other processes than wall time)")
     args = ap.parse_args(argv)
+    dev = resolve(args.device)
     if args.clock == "cpu":
+        if dev.type == "cuda":
+            ap.error("--clock cpu measures the CPU's time: use the wall clock on a GPU")
         Stepper.clock = staticmethod(time.process_time)
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
-    print(f"torch {torch.__version__}, {args.threads} threads, {args.clock} clock, "
+    print(f"torch {torch.__version__}, device {dev}{' (' + torch.cuda.get_device_name(dev) + ')' if dev.type == 'cuda' else ''}"
+          f"{', AMP bf16' if args.amp and dev.type == 'cuda' else ''}, {args.threads} threads, {args.clock} clock, "
           f"load average {os.getloadavg()[0]:.1f}")
 
     full = TrainConfig(use_tal=True, use_uls=True)
@@ -103,11 +123,11 @@ def main(argv=None):
     for arch in args.archs:
         objectives = {"sas": [("LM+TAL+ULS", full), ("LM+TAL", lm_tal)],
                       "sas+objects": [("LM+TAL+ULS", full)]}.get(arch, [("LM", lm_only)])
-        steppers += [Stepper(arch, name, tc) for name, tc in objectives]
+        steppers += [Stepper(arch, name, tc, dev, args.amp) for name, tc in objectives]
     rows = []
     cfg = SpeakerConfig.paper()  # all paper profiles share the feature dims: one batch for all
     for bs in args.batches:
-        batch = random_batch(cfg, bs, 7, 80, seed=bs)
+        batch = to_device(random_batch(cfg, bs, 7, 80, seed=bs), dev)
         for st in steppers:  # warm-up
             st.step(batch), st.step(batch)
         times = {id(st): [] for st in steppers}
@@ -121,15 +141,15 @@ def main(argv=None):
                   flush=True)
         del batch
     if not args.no_decode:
-        batch = random_batch(cfg, args.decode_batch, 7, 80, seed=1)
+        batch = to_device(random_batch(cfg, args.decode_batch, 7, 80, seed=1), dev)
         for st in steppers:
             if st.objective == "LM+TAL":
                 continue
             m = st.model.eval()
             eos_bias = m.decoder.out.bias.data[m.cfg.eos_id].item()
             m.decoder.out.bias.data[m.cfg.eos_id] = -1e4  # never stop early: always 80 tokens
-            g = time_decode(m, batch, max(2, args.reps // 2), width=1)
-            b5 = time_decode(m, batch, max(2, args.reps // 2), width=5)
+            g = time_decode(m, batch, max(2, args.reps // 2), 1, dev, args.amp)
+            b5 = time_decode(m, batch, max(2, args.reps // 2), 5, dev, args.amp)
             m.decoder.out.bias.data[m.cfg.eos_id] = eos_bias
             rows.append((st.arch, m.num_parameters(), args.decode_batch, "decode", g, b5))
             print(f"  {st.arch:17s} decode batch {args.decode_batch}: greedy {g:.1f} instr/s, beam5 {b5:.1f} instr/s",

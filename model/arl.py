@@ -92,7 +92,9 @@ from model.checkpoint import (atomic_parquet, atomic_torch_save, check_checkpoin
                               rng_states, seed_all, set_rng_states)
 from model.config import SpeakerConfig, TrainConfig
 from model.data import SpeakerDataset, collate
+from model import device as devices
 from model.decode import greedy_decode
+from model.device import to_device
 from model.losses import eval_mode, lm_loss, speaker_loss
 from model.reward import (RewardConfig, RewardModel, pairwise_accuracy, trajectory_visual, visual_dim,
                           words_of_samples, words_of_targets)
@@ -275,7 +277,7 @@ def human_rows(batch: dict) -> torch.Tensor:
     """(B,) bool: items whose instruction a person wrote (not path mixing)."""
     syn = batch.get("synthetic")
     n = batch["targets"].shape[0]
-    return torch.ones(n, dtype=torch.bool) if syn is None else ~syn.bool()
+    return torch.ones(n, dtype=torch.bool, device=batch["targets"].device) if syn is None else ~syn.bool()
 
 
 def human_words(batch: dict, cfg: SpeakerConfig) -> tuple[torch.Tensor, torch.Tensor]:
@@ -513,12 +515,13 @@ def load_arl(path: str | Path, vocab: Vocab | None = None
 
 
 # ---------------------------------------------------------------------------- validation
-def _pad(rows: Sequence[Sequence[int]], pad: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+def _pad(rows: Sequence[Sequence[int]], pad: int = 0, device: torch.device | None = None
+         ) -> tuple[torch.Tensor, torch.Tensor]:
     L = max([len(r) for r in rows] + [1])
     out = torch.full((len(rows), L), pad, dtype=torch.long)
     for i, r in enumerate(rows):
         out[i, : len(r)] = torch.as_tensor(list(r), dtype=torch.long)
-    return out, torch.tensor([len(r) for r in rows], dtype=torch.long)
+    return out.to(device), torch.tensor([len(r) for r in rows], dtype=torch.long, device=device)
 
 
 def _spread(n: int, cap: int | None) -> np.ndarray:
@@ -542,12 +545,13 @@ def evaluate_rewards(model: Speaker, reward_model: RewardModel, ds: SpeakerDatas
     idx = idx[_spread(len(idx), max_paths)]
     if not len(idx):
         return {}
-    gen = torch.Generator().manual_seed(int(seed))
+    dev = devices.of(model)
+    gen = torch.Generator(device=dev).manual_seed(int(seed))
     cfg = model.cfg
     r_h, r_s, r_g = [], [], []
     with eval_mode(model), eval_mode(reward_model):
         for s in range(0, len(idx), batch_size):
-            b = collate([ds[int(i)] for i in idx[s:s + batch_size]])
+            b = to_device(collate([ds[int(i)] for i in idx[s:s + batch_size]]), dev)
             vis = trajectory_visual(b)
             wh, lh = human_words(b, cfg)
             r_h.append(reward_model(wh, lh, vis))
@@ -556,7 +560,7 @@ def evaluate_rewards(model: Speaker, reward_model: RewardModel, ds: SpeakerDatas
             r_s.append(reward_model(*words_of_samples(smp.tokens, smp.valid, cfg.pad_id, cfg.eos_id), vis))
             if greedy:
                 ids, _ = greedy_decode(model, b, max_len, enc=untagged(enc))
-                r_g.append(reward_model(*_pad(ids, cfg.pad_id), vis))
+                r_g.append(reward_model(*_pad(ids, cfg.pad_id, dev), vis))
     h, sm = torch.cat(r_h), torch.cat(r_s)
     out = {"reward_acc": pairwise_accuracy(h, sm), "reward_human": float(h.mean()), "reward_sampled": float(sm.mean())}
     if greedy:
@@ -618,8 +622,10 @@ def _grad_norm(grads) -> float:
 
 def train_arl(cfg: ARLConfig, speaker_checkpoint: str | Path, train_ds: SpeakerDataset,
               val_ds: SpeakerDataset | Mapping[str, SpeakerDataset] | Sequence[SpeakerDataset] | None,
-              out_dir: str | Path, progress: Callable[[int, int, dict], None] | None = None) -> dict:
-    """ARL fine-tuning from a TrainSpeaker checkpoint (or resume from ``out_dir/last.pt``).
+              out_dir: str | Path, progress: Callable[[int, int, dict], None] | None = None,
+              device: str = "cpu", amp: bool = False) -> dict:
+    """ARL fine-tuning from a TrainSpeaker checkpoint (or resume from ``out_dir/last.pt``), on
+    ``device`` (``amp``: bfloat16 autocast of the forward passes on CUDA; ``model.device``).
 
     ``progress(iteration, total, record)`` is called after every iteration (``total`` counts
     the pre-training budget until the pre-training ends). Returns a dict: ``model`` (Speaker
@@ -656,6 +662,7 @@ def train_arl(cfg: ARLConfig, speaker_checkpoint: str | Path, train_ds: SpeakerD
     # samples may be as long as the longest human text (words + <EOS>): a shorter cap is a tell
     max_len = cfg.sample_max_len or int(train_ds.items["n_tokens"].max())
     seed_all(cfg.seed)
+    dev = devices.resolve(device)
     model = Speaker(model_cfg)
     model.load_state_dict(init["model"])
     init_fp = state_fingerprint(init["model"])
@@ -674,6 +681,8 @@ def train_arl(cfg: ARLConfig, speaker_checkpoint: str | Path, train_ds: SpeakerD
         reward_model, info = RewardModel.build(cfg.reward, vocab, visual_dim(model_cfg.view_dim, model_cfg.action_dim),
                                                seed=cfg.seed)
         glove_hits = info["glove_hits"]
+    # on the device before the optimisers exist (their state follows the parameters)
+    model, value_head, reward_model = model.to(dev), value_head.to(dev), reward_model.to(dev)
     opt_policy = _adamw(list(model.parameters()), cfg.policy_lr, cfg.betas, cfg.weight_decay)
     opt_value = _adamw(list(value_head.parameters()), cfg.value_lr, cfg.betas, 0.0)
     reward_params = [p for p in reward_model.parameters() if p.requires_grad]
@@ -732,7 +741,7 @@ def train_arl(cfg: ARLConfig, speaker_checkpoint: str | Path, train_ds: SpeakerD
 
     def validate(rec: dict) -> None:
         for name, d in sets.items():
-            rec.update({f"{name}_{k}": v for k, v in evaluate(model, d, tf_val_cfg).items()})
+            rec.update({f"{name}_{k}": v for k, v in evaluate(model, d, tf_val_cfg, amp).items()})
         heldout(rec, greedy=True)
 
     def consider_best(rec: dict, it: int) -> None:
@@ -761,7 +770,7 @@ def train_arl(cfg: ARLConfig, speaker_checkpoint: str | Path, train_ds: SpeakerD
     try:
         while it < total():
             t0 = time.perf_counter()
-            batch = collate([train_ds[int(i)] for i in sampler.next(cfg.batch_size)])
+            batch = to_device(collate([train_ds[int(i)] for i in sampler.next(cfg.batch_size)]), dev)
             phase = "pretrain" if not pre["done"] else phase_of(it - pre["iterations"], cfg)
             model.train()
             value_head.train()
@@ -769,8 +778,9 @@ def train_arl(cfg: ARLConfig, speaker_checkpoint: str | Path, train_ds: SpeakerD
             opt_value.zero_grad(set_to_none=True)
             opt_reward.zero_grad(set_to_none=True)
             if phase == "policy":
-                terms, stats = policy_terms(model, value_head, batch, model_reward_fn(reward_model, batch), cfg,
-                                            tf_train_cfg, train_rng, it, max_len)
+                with devices.autocast(dev, amp):
+                    terms, stats = policy_terms(model, value_head, batch, model_reward_fn(reward_model, batch), cfg,
+                                                tf_train_cfg, train_rng, it, max_len)
                 with torch.no_grad(), eval_mode(reward_model):
                     h = human_rows(batch)
                     if bool(h.any()):
@@ -792,7 +802,8 @@ def train_arl(cfg: ARLConfig, speaker_checkpoint: str | Path, train_ds: SpeakerD
                 opts = [(opt_policy, policy_params), (opt_value, list(value_head.parameters()))]
             else:
                 reward_model.train()
-                loss, stats = reward_step(model, reward_model, batch, cfg, value_head, max_len)
+                with devices.autocast(dev, amp):
+                    loss, stats = reward_step(model, reward_model, batch, cfg, value_head, max_len)
                 loss.backward()
                 opts = [(opt_reward, reward_params), (opt_value, list(value_head.parameters()))]
             for opt, params in opts:

@@ -44,10 +44,13 @@ def rng_states(train_rng: np.random.Generator) -> dict:
     """Every RNG a training iteration draws from, in a form ``torch.load(weights_only=True)`` reads."""
     np_state = np.random.get_state()
     py_state = random.getstate()
-    return {"torch": torch.get_rng_state(),
-            "numpy_global": [np_state[0], torch.from_numpy(np_state[1].astype(np.int64)), *np_state[2:]],
-            "python": [py_state[0], list(py_state[1]), py_state[2]],
-            "train_rng": train_rng.bit_generator.state}
+    out = {"torch": torch.get_rng_state(),
+           "numpy_global": [np_state[0], torch.from_numpy(np_state[1].astype(np.int64)), *np_state[2:]],
+           "python": [py_state[0], list(py_state[1]), py_state[2]],
+           "train_rng": train_rng.bit_generator.state}
+    if torch.cuda.is_available() and torch.cuda.is_initialized():  # a GPU run draws its dropout there
+        out["cuda"] = torch.cuda.get_rng_state_all()
+    return out
 
 
 def set_rng_states(d: dict, train_rng: np.random.Generator) -> None:
@@ -57,6 +60,8 @@ def set_rng_states(d: dict, train_rng: np.random.Generator) -> None:
     p = d["python"]
     random.setstate((p[0], tuple(p[1]), p[2]))
     train_rng.bit_generator.state = d["train_rng"]
+    if "cuda" in d and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(d["cuda"])
 
 
 # ---------------------------------------------------------------------------- reading and checking

@@ -16,15 +16,17 @@ import numpy as np
 import pandas as pd
 import torch
 
+from model import device as devices
 from model.data import collate
+from model.device import to_device
 from model.losses import eval_mode
 from model.speaker import NEG_INF, Encoded, Speaker
 from model.instruction_vocab import Vocab
 
 
-def _banned(model: Speaker) -> torch.Tensor:
+def _banned(model: Speaker, device: torch.device) -> torch.Tensor:
     c = model.cfg
-    return torch.tensor([c.pad_id, c.unk_id, c.bos_id])
+    return torch.tensor([c.pad_id, c.unk_id, c.bos_id], device=device)
 
 
 def _strip(rows: torch.Tensor, eos: int) -> list[list[int]]:
@@ -58,16 +60,17 @@ def beam_search(model: Speaker, batch: dict, width: int = 5, max_len: int = 80, 
         B, W = enc.ctx.shape[0], width
         cfg = model.cfg
         V = cfg.vocab_size
-        encw = enc.index_select(torch.arange(B).repeat_interleave(W))
+        dev = enc.ctx.device
+        encw = enc.index_select(torch.arange(B, device=dev).repeat_interleave(W))
         state = encw.state
-        tok = torch.full((B * W,), cfg.bos_id, dtype=torch.long)
-        sum_lp = torch.zeros(B, W)
+        tok = torch.full((B * W,), cfg.bos_id, dtype=torch.long, device=dev)
+        sum_lp = torch.zeros(B, W, device=dev)
         sum_lp[:, 1:] = NEG_INF                       # all beams start identical: expand only one
-        length = torch.zeros(B, W)
-        finished = torch.zeros(B, W, dtype=torch.bool)
-        hist = torch.zeros(B, W, 0, dtype=torch.long)
-        banned = _banned(model)
-        stay = torch.full((V,), NEG_INF)              # a finished beam continues with <PAD> at no cost
+        length = torch.zeros(B, W, device=dev)
+        finished = torch.zeros(B, W, dtype=torch.bool, device=dev)
+        hist = torch.zeros(B, W, 0, dtype=torch.long, device=dev)
+        banned = _banned(model, dev)
+        stay = torch.full((V,), NEG_INF, device=dev)              # a finished beam continues with <PAD> at no cost
         stay[cfg.pad_id] = 0.0
         for _ in range(max_len):
             logits, _, state = model.step(tok, encw, state)
@@ -83,16 +86,17 @@ def beam_search(model: Speaker, batch: dict, width: int = 5, max_len: int = 80, 
             finished = finished.gather(1, beam) | (word == cfg.eos_id)
             hist = torch.cat([hist.gather(1, beam.unsqueeze(-1).expand(-1, -1, hist.shape[-1])),
                               word.unsqueeze(-1)], -1)
-            flat = (beam + torch.arange(B).unsqueeze(1) * W).reshape(-1)
+            flat = (beam + torch.arange(B, device=dev).unsqueeze(1) * W).reshape(-1)
             state = (state[0][:, flat], state[1][:, flat])
             tok = word.reshape(-1)
             if bool(finished.all()):
                 break
         final = sum_lp / length.clamp(min=1.0) ** length_penalty
         best = final.argmax(-1)
-        rows = hist[torch.arange(B), best]
+        ar = torch.arange(B, device=dev)
+        rows = hist[ar, best]
         rows = rows.masked_fill(rows == cfg.pad_id, cfg.eos_id)
-        return _strip(rows, cfg.eos_id), final[torch.arange(B), best]
+        return _strip(rows, cfg.eos_id), final[ar, best]
 
 
 def decode_batch(model: Speaker, batch: dict, method: str = "greedy", max_len: int = 80, width: int = 5,
@@ -106,17 +110,21 @@ def decode_batch(model: Speaker, batch: dict, method: str = "greedy", max_len: i
 
 def generate(model: Speaker, dataset, vocab: Vocab, method: str = "greedy", batch_size: int = 32,
              max_len: int = 80, width: int = 5, length_penalty: float = 1.0,
-             indices: Sequence[int] | None = None) -> pd.DataFrame:
-    """One instruction per path of a SpeakerDataset -> DataFrame(path_id, instr_id, decoding, text).
+             indices: Sequence[int] | None = None, amp: bool = False) -> pd.DataFrame:
+    """One instruction per path of a SpeakerDataset -> DataFrame(path_id, instr_id, decoding, text),
+    decoded on the model's device (``amp``: bfloat16 autocast there, CUDA only).
 
     ``indices``: items to decode (default: the first instruction of every path).
     """
     idx = dataset.first_item_per_path() if indices is None else np.asarray(indices)
+    dev = devices.of(model)
     rows = []
     for s in range(0, len(idx), batch_size):
         items = [dataset[int(i)] for i in idx[s:s + batch_size]]
-        b = collate(items)
-        for it, ids in zip(items, decode_batch(model, b, method, max_len, width, length_penalty)):
+        b = to_device(collate(items), dev)
+        with devices.autocast(dev, amp):
+            out = decode_batch(model, b, method, max_len, width, length_penalty)
+        for it, ids in zip(items, out):
             rows.append((it["path_id"], it["instr_id"], vocab.decode_text(ids)))
     df = pd.DataFrame(rows, columns=["path_id", "instr_id", "text"])
     df.insert(2, "decoding", method if method == "greedy" else f"beam{width}")

@@ -56,13 +56,13 @@ def tal_loss(attn: torch.Tensor, tal: torch.Tensor, tal_mask: torch.Tensor, step
 def repeated_ngram_mask(seq: torch.Tensor, valid: torch.Tensor, n: int = 4) -> torch.Tensor:
     """(B,S) bool: token t completes an n-gram (tokens t-n+1..t, all valid) seen ending earlier."""
     B, S = seq.shape
-    out = torch.zeros(B, S, dtype=torch.bool)
+    out = torch.zeros(B, S, dtype=torch.bool, device=seq.device)
     if S < n:
         return out
     grams = seq.unfold(1, n, 1)                                   # (B, S-n+1, n): gram ending at t = i+n-1
     ok = valid.unfold(1, n, 1).all(-1)                            # (B, S-n+1)
     same = (grams.unsqueeze(2) == grams.unsqueeze(1)).all(-1)     # (B, G, G): gram i == gram j
-    earlier = torch.ones(same.shape[1], same.shape[1], dtype=torch.bool).tril(-1)
+    earlier = torch.ones(same.shape[1], same.shape[1], dtype=torch.bool, device=seq.device).tril(-1)
     rep = (same & earlier & ok.unsqueeze(1) & ok.unsqueeze(2)).any(-1)
     out[:, n - 1:] = rep
     return out
@@ -130,7 +130,7 @@ def uls_loss(model: Speaker, enc: Encoded, tokens_in: torch.Tensor, state_k, k: 
     n_tok, n_cand = int(valid.sum()), int(cand.sum())
     stats = {"uls_candidates": n_cand / cont.shape[0], "uls_rep_rate": n_cand / max(n_tok, 1)}
     if n_cand == 0:
-        return torch.zeros(()), stats
+        return torch.zeros((), device=cont.device), stats
     last = int(cand.any(0).nonzero().max()) + 1
     inp = torch.cat([tokens_in[:, k:k + 1], cont[:, :last - 1]], 1)    # [w_k, c_1..] -> c_1..c_last
     logits, _, _ = model.decode(inp, enc, state_k)

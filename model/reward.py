@@ -247,8 +247,8 @@ def shuffled_words(words: torch.Tensor, lengths: torch.Tensor, generator: torch.
     """Each row's first ``lengths`` words in a random order (same bag of words): a negative
     that only word order separates from the human instruction."""
     B, L = words.shape
-    keys = torch.rand(B, L, generator=generator)
-    keys = keys.masked_fill(torch.arange(L)[None, :] >= lengths[:, None], float("inf"))
+    keys = torch.rand(B, L, generator=generator, device=words.device)
+    keys = keys.masked_fill(torch.arange(L, device=words.device)[None, :] >= lengths[:, None], float("inf"))
     return words.gather(1, keys.argsort(1))
 
 

@@ -45,6 +45,8 @@ from model.checkpoint import (atomic_torch_save, check_checkpoint, load_format, 
                               set_rng_states)
 from model.config import SpeakerConfig, TrainConfig
 from model.data import SpeakerDataset, collate
+from model.device import autocast, resolve, to_device
+from model import device as devices
 from model.decode import greedy_decode
 from model.losses import eval_mode, lm_loss, speaker_loss, tal_loss
 from model.speaker import Speaker
@@ -264,16 +266,18 @@ def _spread(n: int, cap: int | None) -> np.ndarray:
 
 
 @torch.no_grad()
-def evaluate(model: Speaker, ds: SpeakerDataset, cfg: TrainConfig) -> dict[str, float]:
-    """Teacher-forced loss (LM, TAL) and greedy-decoding BLEU-4 / CIDEr-D on one val set."""
-    with eval_mode(model):
+def evaluate(model: Speaker, ds: SpeakerDataset, cfg: TrainConfig, amp: bool = False) -> dict[str, float]:
+    """Teacher-forced loss (LM, TAL) and greedy-decoding BLEU-4 / CIDEr-D on one val set, on the
+    model's device."""
+    dev = devices.of(model)
+    with eval_mode(model), autocast(dev, amp):
         # Capped val sets take evenly spaced items, not the first N: R2R files are grouped by
         # house, so a prefix covers a few houses only.
         inst = _spread(len(ds), cfg.val_max_instructions)
         lm_sum = tal_sum = 0.0
         tokens = 0
         for s in range(0, len(inst), cfg.val_batch_size):
-            b = collate([ds[int(i)] for i in inst[s:s + cfg.val_batch_size]])
+            b = to_device(collate([ds[int(i)] for i in inst[s:s + cfg.val_batch_size]]), dev)
             logits, attn = model(b)
             k = int((b["targets"] != model.cfg.pad_id).sum())
             lm_sum += lm_loss(logits, b["targets"], model.cfg.pad_id).item() * k
@@ -285,7 +289,7 @@ def evaluate(model: Speaker, ds: SpeakerDataset, cfg: TrainConfig) -> dict[str, 
         hyps, refs, first = [], [], None
         for s in range(0, len(idx), cfg.val_batch_size):
             items = [ds[int(i)] for i in idx[s:s + cfg.val_batch_size]]
-            batch = collate(items)
+            batch = to_device(collate(items), dev)
             first = batch if first is None else first
             ids, _ = greedy_decode(model, batch, cfg.decode_max_len)
             hyps += [ds.vocab.decode(x) for x in ids]
@@ -361,12 +365,14 @@ class TrainResult:
 
 def train_speaker(cfg: TrainConfig, model_cfg: SpeakerConfig, train_ds: SpeakerDataset,
                   val_ds: SpeakerDataset | Mapping[str, SpeakerDataset] | Sequence[SpeakerDataset] | None,
-                  out_dir: str | Path, progress: Callable[[int, int, dict], None] | None = None) -> TrainResult:
+                  out_dir: str | Path, progress: Callable[[int, int, dict], None] | None = None,
+                  device: str = "cpu", amp: bool = False) -> TrainResult:
     """Train (or resume) a speaker; see the module docstring.
 
     The feature dims and ``vocab_size`` of ``model_cfg`` are taken from ``train_ds``
     (provider dims, vocabulary). ``progress(iteration, total, record)`` is called after
     every iteration (record: that iteration's losses, lr and any validation metrics).
+    ``device`` / ``amp``: ``model.device`` (checkpoints load onto the CPU whatever device wrote them).
     """
     from tqdm.auto import tqdm
 
@@ -377,7 +383,8 @@ def train_speaker(cfg: TrainConfig, model_cfg: SpeakerConfig, train_ds: SpeakerD
     sets = checked_val_sets(val_ds, train_ds)
     metric, minimise = selection_metric(cfg.best_metric, sets, VAL_METRICS, "TrainConfig")
     seed_all(cfg.seed)
-    model = Speaker(model_cfg)
+    dev = resolve(device)
+    model = Speaker(model_cfg).to(dev)
     try:
         opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, betas=tuple(cfg.betas),
                                 weight_decay=cfg.weight_decay, fused=True)
@@ -417,9 +424,10 @@ def train_speaker(cfg: TrainConfig, model_cfg: SpeakerConfig, train_ds: SpeakerD
     try:
         while it < cfg.iterations:
             t0 = time.perf_counter()
-            batch = collate([train_ds[int(i)] for i in sampler.next(cfg.batch_size)])
+            batch = to_device(collate([train_ds[int(i)] for i in sampler.next(cfg.batch_size)]), dev)
             model.train()
-            loss, stats = speaker_loss(model, batch, cfg, train_rng, it)
+            with autocast(dev, amp):
+                loss, stats = speaker_loss(model, batch, cfg, train_rng, it)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             if cfg.grad_clip > 0:
@@ -432,7 +440,7 @@ def train_speaker(cfg: TrainConfig, model_cfg: SpeakerConfig, train_ds: SpeakerD
             validated = bool(sets) and (it % cfg.val_every == 0 or it == cfg.iterations)
             if validated:
                 for name, d in sets.items():
-                    rec.update({f"{name}_{k}": v for k, v in evaluate(model, d, cfg).items()})
+                    rec.update({f"{name}_{k}": v for k, v in evaluate(model, d, cfg, amp).items()})
             if validated or it % cfg.log_every == 0 or it == 1 or it == cfg.iterations:
                 log.append(rec)
             if validated:

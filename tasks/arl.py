@@ -13,8 +13,8 @@ import shutil
 import luigi
 
 from dag.stage import Stage, dataset
-from tasks.speaker import (VARIANTS, SpeakerData, TrainSpeaker, set_torch_threads, speaker_requires,
-                           torch_threads_param)
+from tasks.speaker import VARIANTS, SpeakerData, TrainSpeaker, speaker_requires
+from tasks.torch_params import amp_param, device_fingerprint, device_param, set_torch_threads, torch_threads_param
 
 
 # ARLConfig fields a user may set for this stage; unset (None) takes the profile's value
@@ -42,9 +42,14 @@ class TrainARL(Stage):
     profile = luigi.ChoiceParameter(choices=["cpu", "paper"], default="cpu")
     locals().update({k: _OPTIONAL[t](default=None, description=_HELP.get(k, "")) for k, t in TUNABLE.items()})
     threads = torch_threads_param()
+    device = device_param()
+    amp = amp_param()
 
     def stage_dir(self):
         return dataset().dataset_dir() / f"arl_{self.reward}"
+
+    def fingerprint_extra(self) -> dict:
+        return device_fingerprint(self)
 
     def requires(self):
         return {**speaker_requires(with_pm=VARIANTS[self.base].get("use_pm", False),
@@ -81,7 +86,8 @@ class TrainARL(Stage):
         train = data.dataset(splits, vocab, "train")
         val = {s: data.dataset([s], vocab, s) for s in ("val_seen", "val_unseen") if (data.paths.split == s).any()}
         res = model_arl.train_arl(self.config(), ckpt, train, val, self.work_dir(),
-                                  progress=lambda it, total, rec: self.progress(it, total, "iterations"))
+                                  progress=lambda it, total, rec: self.progress(it, total, "iterations"),
+                                  device=self.device, amp=self.amp)
         shutil.copy2(res["speaker_checkpoint"], out.path("best.pt"))
         shutil.copy2(res["last_checkpoint"], out.path("arl_last.pt"))
         if res.get("plot"):

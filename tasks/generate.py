@@ -11,8 +11,8 @@ import luigi
 import pandas as pd
 
 from dag.stage import Stage, dataset
-from tasks.speaker import (SpeakerData, TrainSpeaker, evaluation_splits, set_torch_threads, speaker_requires,
-                           torch_threads_param)
+from tasks.speaker import SpeakerData, TrainSpeaker, evaluation_splits, speaker_requires
+from tasks.torch_params import amp_param, device_fingerprint, device_param, set_torch_threads, torch_threads_param
 
 
 class Generate(Stage):
@@ -29,9 +29,14 @@ class Generate(Stage):
     max_len = luigi.IntParameter(default=80)
     batch_size = luigi.IntParameter(default=32)
     threads = torch_threads_param()
+    device = device_param()
+    amp = amp_param()
 
     def stage_dir(self):
         return dataset().dataset_dir() / f"generate_{self.variant}_seed{self.seed}"
+
+    def fingerprint_extra(self) -> dict:
+        return device_fingerprint(self)
 
     def model_task(self):
         if self.variant.startswith("arl_"):
@@ -50,10 +55,12 @@ class Generate(Stage):
     def build(self, out):
         from model import decode as model_decode
         from model import train as model_train
+        from model.device import resolve
 
         set_torch_threads(self.threads)
         ckpt = self.input_dirs()["model"] / "best.pt"
         model, vocab, mc = model_train.load_speaker(ckpt)
+        model = model.to(resolve(self.device))
         data = SpeakerData(self, use_pm=False, use_structural=mc.use_structural and mc.arch == "sas",
                            use_semantic=(mc.use_semantic or mc.use_room) and mc.arch == "sas")
         splits = evaluation_splits(data.paths) + sorted(s for s in data.paths.split.unique() if s.startswith("r4r_"))
@@ -61,7 +68,7 @@ class Generate(Stage):
         for n, split in enumerate(splits):
             ds = data.dataset([split], vocab, split)
             g = model_decode.generate(model, ds, vocab, self.decoding, self.batch_size, self.max_len,
-                                      self.beam_width, self.length_penalty)
+                                      self.beam_width, self.length_penalty, amp=self.amp)
             frames.append(g.assign(model=self.variant, seed=self.seed, split=split))
             self.progress(n + 1, len(splits), f"decoded {split}")
         gen = pd.concat(frames, ignore_index=True)[["model", "seed", "split", "path_id", "instr_id", "decoding", "text"]]

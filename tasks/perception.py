@@ -13,6 +13,7 @@ import pandas as pd
 
 from dag.stage import ShardedStage, Stage, dataset
 from tasks.dataset import ImportDataset
+from tasks.torch_params import device_fingerprint, device_param
 
 FEATURE_BACKENDS = ["descriptor", "resnet152", "tsv", "h5", "blind", "objects"]
 
@@ -249,7 +250,10 @@ class PrecomputeBoxesScan(Stage):
     jitter_px = luigi.FloatParameter(default=0.0)
     miss_rate = luigi.FloatParameter(default=0.0)
     threads = luigi.IntParameter(default=1, significant=False)
+    device = device_param()
 
+    def fingerprint_extra(self) -> dict:
+        return device_fingerprint(self) if self.backend == "detector" else {}
 
     def requires(self):
         from tasks.world import BuildWorld
@@ -263,6 +267,7 @@ class PrecomputeBoxesScan(Stage):
         return [Path(self.checkpoint)] if self.checkpoint else []
 
     def build(self, out):
+        from model.device import resolve
         from pipeline.perception import detection
         from pipeline.world import render
 
@@ -275,7 +280,7 @@ class PrecomputeBoxesScan(Stage):
         torch.set_num_threads(self.threads)
         if self.backend == "detector":
             ckpt = Path(self.checkpoint) if self.checkpoint else d["detector"] / "detector.pt"
-            model, meta = detection.load_detector(ckpt)
+            model, meta = detection.load_detector(ckpt, device=resolve(self.device))
             names = list(meta["class_names"])
         gt_names = [detection.BACKGROUND] + _world_classes(d["world"])
         coo = _class_of_object(d["world"], gt_names)
@@ -354,6 +359,7 @@ class PrecomputeBoxes(ShardedStage):
     threads = luigi.IntParameter(default=1, significant=False,
                                  description="torch threads per shard: 1 thread is 2x faster than 2 on a shared "
                                              "2-core CPU; use --workers 2 to run two scans at once")
+    device = device_param()
 
 
     def upstream(self):
@@ -388,7 +394,8 @@ class PrecomputeBoxes(ShardedStage):
 
         return [PrecomputeBoxesScan(scan=s, backend=self.backend, checkpoint=self.checkpoint, top_k=self.top_k,
                                     score_threshold=self.score_threshold, batch_size=self.batch_size,
-                                    jitter_px=self.jitter_px, miss_rate=self.miss_rate, threads=self.threads)
+                                    jitter_px=self.jitter_px, miss_rate=self.miss_rate, threads=self.threads,
+                                    device=self.device)
                 for s in world_scans()]
 
     def merge(self, out, shards):

@@ -24,6 +24,7 @@ import pandas as pd
 
 from model import config as model_config
 from dag.stage import Stage, dataset
+from tasks.torch_params import amp_param, device_fingerprint, device_param, set_torch_threads, torch_threads_param
 
 # variant -> overrides of TrainConfig / SpeakerConfig fields, plus "use_pm" (train on path-mixing pairs)
 def _sas(**kw) -> dict:
@@ -78,23 +79,6 @@ def _config_params() -> dict:
 
 def evaluation_splits(paths: pd.DataFrame) -> list[str]:
     return [s for s in ("val_seen", "val_unseen", "test") if (paths["split"] == s).any()]
-
-
-def torch_threads_param():
-    """``threads``: torch intra-op threads of one training/decoding task. Not significant: it
-    changes speed, not the model (up to float reduction order, see docs/DESIGN.md "Determinism").
-    1 by default because two OpenMP threads on a shared 2-core CPU run 2-7x slower than one
-    (measured); run independent trainings side by side with ``--workers 2`` instead."""
-    return luigi.IntParameter(default=1, significant=False,
-                              description="torch threads (1 = fastest on a shared 2-core CPU; use --workers 2)")
-
-
-def set_torch_threads(n: int) -> None:
-    import torch
-
-    if n < 1:
-        raise ValueError(f"threads must be >= 1, got {n}")
-    torch.set_num_threads(n)
 
 
 class SpeakerData:
@@ -180,6 +164,8 @@ class TrainSpeaker(Stage):
     seed = luigi.IntParameter(default=0, description="training seed (initial weights, batch order, dropout); "
                                                      "Score trains one speaker per seed of its `seeds`")
     threads = torch_threads_param()
+    device = device_param()
+    amp = amp_param()
     locals().update(_config_params())
 
     def stage_dir(self):
@@ -189,7 +175,7 @@ class TrainSpeaker(Stage):
         return VARIANTS[self.variant]
 
     def fingerprint_extra(self) -> dict:
-        return {"variant_overrides": self.overrides()}
+        return {"variant_overrides": self.overrides(), **device_fingerprint(self)}
 
     def requires(self):
         return speaker_requires(with_pm=self.overrides().get("use_pm", False), with_objects=self.uses_objects())
@@ -235,7 +221,8 @@ class TrainSpeaker(Stage):
         val = {s: data.dataset([s], vocab, s) for s in ("val_seen", "val_unseen") if (data.paths.split == s).any()}
         work = self.work_dir()
         res = model_train.train_speaker(tc, mc, train, val, work,
-                                        progress=lambda it, total, rec: self.progress(it, total, "iterations"))
+                                        progress=lambda it, total, rec: self.progress(it, total, "iterations"),
+                                        device=self.device, amp=self.amp)
         for name in ("best.pt", "last.pt", "learning_curve.png"):
             shutil.copy2(work / name, out.path(name))
         out.write_parquet("train_log.parquet", res.train_log)

@@ -1,0 +1,44 @@
+"""Luigi parameters of the torch stages: threads, device and AMP (no stages here, so a stage that
+imports this module does not take another stage's code into its fingerprint)."""
+from __future__ import annotations
+
+import luigi
+
+
+def torch_threads_param():
+    """``threads``: torch intra-op threads of one training/decoding task. Not significant: it
+    changes speed, not the model (up to float reduction order, see docs/DESIGN.md "Determinism").
+    1 by default because two OpenMP threads on a shared 2-core CPU run 2-7x slower than one
+    (measured); run independent trainings side by side with ``--workers 2`` instead."""
+    return luigi.IntParameter(default=1, significant=False,
+                              description="torch threads (1 = fastest on a shared 2-core CPU; use --workers 2)")
+
+
+def set_torch_threads(n: int) -> None:
+    import torch
+
+    if n < 1:
+        raise ValueError(f"threads must be >= 1, got {n}")
+    torch.set_num_threads(n)
+
+
+def device_param():
+    """``device``: auto (CUDA when torch sees a GPU, else the CPU) | cpu | cuda[:N] (model/device.py)."""
+    return luigi.Parameter(default="auto", significant=False,
+                           description="auto | cpu | cuda[:N]: where the stage's torch work runs (auto: a GPU "
+                                       "when torch sees one)")
+
+
+def amp_param():
+    return luigi.BoolParameter(default=False, significant=False,
+                               description="bfloat16 autocast of the forward passes on CUDA (no effect on the CPU)")
+
+
+def device_fingerprint(task) -> dict:
+    """What of ``device`` / ``amp`` a stage's output depends on: the resolved device type (a GPU
+    draws its dropout masks and samples from another generator than the CPU) and whether AMP
+    is on there. The same on every CPU machine, so a CPU tree stays complete under ``auto``."""
+    from model.device import resolve
+
+    kind = resolve(task.device).type
+    return {"device": kind, "amp": bool(getattr(task, "amp", False)) and kind == "cuda"}
