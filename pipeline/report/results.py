@@ -114,7 +114,13 @@ def per_seed_table(per_seed: pd.DataFrame, split: str, models: list[str]) -> lis
 def stage_figures(root: Path) -> list[str]:
     lines = []
     det = _json(root / "boxes" / "quality.json")
-    if det:
+    if det and det.get("backend") == "reverie":  # imported annotations: what was read, not a detector's quality
+        c = det.get("counts", {})
+        lines.append(f"- Boxes (REVERIE, {c.get('files', 0):,} viewpoint files): {c.get('detections', 0):,} kept "
+                     f"(top {det.get('top_k', 6)} per view; {c.get('boxes_beyond_top_k', 0):,} beyond it), "
+                     f"{c.get('objects', 0):,} objects, {det.get('classes')} classes; skipped: "
+                     f"{c.get('boxes_unmapped', 0)} unmapped names, {c.get('boxes_outside_view', 0)} boxes outside the view.")
+    elif det:
         lines.append(f"- Boxes ({det.get('backend')}), {det.get('split')}: precision {det.get('precision', float('nan')):.3f}, "
                      f"recall {det.get('recall', float('nan')):.3f}, mAP {det.get('mAP', float('nan')):.3f} at IoU "
                      f"{det.get('iou')} ({det.get('n_det')} detections, {det.get('n_gt')} ground-truth boxes).")
@@ -123,7 +129,13 @@ def stage_figures(root: Path) -> list[str]:
         lines.append(f"- Detector training: {tr['iterations']} iterations in {tr['seconds']:.0f} s, loss "
                      f"{tr['loss_first']:.3f} → {tr['loss_last']:.3f}.")
     lift = _json(root / "lift" / "quality.json")
-    if lift and "median_distance_error" in lift:
+    if lift and lift.get("backend") == "reverie":
+        dist = lift.get("distance_m", {})
+        lines.append(f"- 3-D objects (REVERIE centres): {lift.get('boxes', 0):,} boxes, median distance "
+                     f"{dist.get('median', float('nan')):.2f} m (max {dist.get('max', float('nan')):.2f} m), "
+                     f"{100 * lift.get('centre_within_view_fov', float('nan')):.1f} % of centres inside their view; "
+                     f"sizes estimated from the box and the distance.")
+    elif lift and "median_distance_error" in lift:
         lines.append(f"- Lifting: median relative distance error {lift['median_distance_error'] * 100:.2f} %, size "
                      f"error {lift.get('median_size_error', float('nan')) * 100:.1f} % over {lift.get('boxes')} boxes.")
     for d in sorted(root.glob("train_*_seed*")):
