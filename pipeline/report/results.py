@@ -216,7 +216,7 @@ def headline(root: Path) -> str:
     models = [m for m in _models(scores, info["models"]) if m != "human"]
     lines = [f"{info['dataset']} val_unseen, mean over seeds with the 95 % t-interval of the mean "
              f"(commit `{info['commit']}`{' + local changes' if info['dirty'] else ''}, profile {info['profile']}, "
-             f"seeds {info['seeds']}); full tables in docs/RESULTS.md.", ""]
+             f"seeds {info['seeds']}); full tables in docs/{results_path(Path('.'), info['dataset']).name}.", ""]
     lines += score_table(scores, "val_unseen", MAIN + [g for g in GROUND[:3] if (scores.metric == g).any()], models)
     objs = object_counts(root) if info["dataset"] != "synthetic" else []  # real data: what the objects cover
     if objs:
