@@ -159,23 +159,21 @@ def object_counts(root: Path) -> list[str]:
     paths_p = root / "import" / "paths.parquet"
     if not paths_p.exists() or not all(p.exists() for p in tables.values()):
         return []
-    paths = pd.read_parquet(paths_p, columns=["split", "scan", "path"]).explode("path")
-    keys = {sp: set(zip(g.scan, g.path)) for sp, g in paths.groupby("split")}
-    counts = {}
+    keys = (pd.read_parquet(paths_p, columns=["split", "scan", "path"]).explode("path")
+            .rename(columns={"path": "viewpoint"}).drop_duplicates())
+    splits = sorted(keys["split"].unique())
+    cols: dict[str, pd.Series] = {"viewpoints": keys.groupby("split").size()}
     for name, p in tables.items():
         has_id = name == "boxes" and "object_id" in pq.read_schema(p).names  # REVERIE ids; a detector has none
-        df = pd.read_parquet(p, columns=["scan", "viewpoint"] + (["object_id"] if has_id else []))
-        k = pd.Series(list(zip(df.scan, df.viewpoint)))
-        for sp, ks in keys.items():
-            inside = k.isin(ks).to_numpy()
-            counts[(sp, name)] = int(inside.sum())
-            if has_id:
-                counts[(sp, "distinct objects")] = int(df[inside][["scan", "object_id"]].drop_duplicates().shape[0])
-    names = ["boxes", "distinct objects", "3-D objects", "triples"]
-    names = [n for n in names if any(key[1] == n for key in counts)]
+        rows = pd.read_parquet(p, columns=["scan", "viewpoint"] + (["object_id"] if has_id else []))
+        on = keys.merge(rows, on=["scan", "viewpoint"])  # one row per (split, record)
+        cols[name] = on.groupby("split").size()
+        if has_id:
+            cols["distinct objects"] = on[["split", "scan", "object_id"]].drop_duplicates().groupby("split").size()
+    names = [n for n in ("boxes", "distinct objects", "3-D objects", "triples") if n in cols]
     lines = ["| split | viewpoints | " + " | ".join(names) + " |", "|---|---|" + "---|" * len(names)]
-    for sp, ks in keys.items():
-        lines.append(f"| {sp} | {len(ks):,} | " + " | ".join(f"{counts.get((sp, n), 0):,}" for n in names) + " |")
+    for sp in splits:
+        lines.append(f"| {sp} | " + " | ".join(f"{int(cols[n].get(sp, 0)):,}" for n in ["viewpoints", *names]) + " |")
     return lines
 
 
@@ -209,7 +207,7 @@ def _models(scores: pd.DataFrame, order=None) -> list[str]:
         (["human"] if (scores.model == "human").any() else [])
 
 
-def headline(root: Path) -> str:
+def headline(root: Path, objs: list[str] | None = None) -> str:
     """The README's headline: val_unseen main metrics and grounding, with run facts."""
     info = run_info(root)
     scores = pd.read_parquet(root / "score" / "scores.parquet")
@@ -218,13 +216,16 @@ def headline(root: Path) -> str:
              f"(commit `{info['commit']}`{' + local changes' if info['dirty'] else ''}, profile {info['profile']}, "
              f"seeds {info['seeds']}); full tables in docs/{results_path(Path('.'), info['dataset']).name}.", ""]
     lines += score_table(scores, "val_unseen", MAIN + [g for g in GROUND[:3] if (scores.metric == g).any()], models)
-    objs = object_counts(root) if info["dataset"] != "synthetic" else []  # real data: what the objects cover
+    if info["dataset"] == "synthetic":  # real data only: what the objects cover
+        objs = []
+    elif objs is None:
+        objs = object_counts(root) if objs is None else objs
     if objs:
         lines += ["", "Objects on the viewpoints of each split's paths:", "", *objs]
     return "\n".join(lines)
 
 
-def results_markdown(root: Path) -> str:
+def results_markdown(root: Path, objs: list[str] | None = None) -> str:
     root = Path(root)
     info = run_info(root)
     scores = pd.read_parquet(root / "score" / "scores.parquet")
@@ -254,7 +255,7 @@ def results_markdown(root: Path) -> str:
         ps = per_seed_table(per_seed, split, models) if not per_seed.empty else []
         if ps:
             out += ["Per seed:", "", *ps, ""]
-    objs = object_counts(root)
+    objs = object_counts(root) if objs is None else objs
     if objs:
         out += ["## Objects per split", "", "On the viewpoints of each split's paths (`boxes/detections.parquet`, "
                 "`lift/objects3d.parquet`, `triples/triples.parquet`):", "", *objs, ""]
@@ -276,9 +277,10 @@ def write_docs(root: Path, repo: Path) -> None:
     text = readme.read_text()
     if begin not in text or end not in text:
         raise SystemExit(f"{readme}: no headline markers for {root.name} ({begin!r} ... {end!r})")
-    atomic_text(results_path(repo, root.name), results_markdown(root))
+    objs = object_counts(root)  # both documents show it: read the tables once
+    atomic_text(results_path(repo, root.name), results_markdown(root, objs))
     new = re.sub(re.escape(begin) + r".*?" + re.escape(end),
-                 lambda _: f"{begin}\n{headline(root)}\n{end}", text, flags=re.S)
+                 lambda _: f"{begin}\n{headline(root, objs)}\n{end}", text, flags=re.S)
     atomic_text(readme, new)
 
 
