@@ -94,7 +94,6 @@ from model.config import SpeakerConfig, TrainConfig
 from model.data import SpeakerDataset, collate
 from model import device as devices
 from model.decode import greedy_decode
-from model.device import to_device
 from model.losses import eval_mode, lm_loss, speaker_loss
 from model.reward import (RewardConfig, RewardModel, pairwise_accuracy, trajectory_visual, visual_dim,
                           words_of_samples, words_of_targets)
@@ -551,7 +550,7 @@ def evaluate_rewards(model: Speaker, reward_model: RewardModel, ds: SpeakerDatas
     r_h, r_s, r_g = [], [], []
     with eval_mode(model), eval_mode(reward_model):
         for s in range(0, len(idx), batch_size):
-            b = to_device(collate([ds[int(i)] for i in idx[s:s + batch_size]]), dev)
+            b = devices.to_device(collate([ds[int(i)] for i in idx[s:s + batch_size]]), dev)
             vis = trajectory_visual(b)
             wh, lh = human_words(b, cfg)
             r_h.append(reward_model(wh, lh, vis))
@@ -770,7 +769,7 @@ def train_arl(cfg: ARLConfig, speaker_checkpoint: str | Path, train_ds: SpeakerD
     try:
         while it < total():
             t0 = time.perf_counter()
-            batch = to_device(collate([train_ds[int(i)] for i in sampler.next(cfg.batch_size)]), dev)
+            batch = devices.to_device(collate([train_ds[int(i)] for i in sampler.next(cfg.batch_size)]), dev)
             phase = "pretrain" if not pre["done"] else phase_of(it - pre["iterations"], cfg)
             model.train()
             value_head.train()

@@ -190,6 +190,9 @@ class TrainConfig(Config):
     uls_every: int = 1                # apply ULS every k-th iteration (2 ~ the reference code's rate 0.5)
     uls_start: int = 0                # first iteration with ULS: > 0 fine-tunes an LM-trained model with
                                       # it, as Welleck et al. 2020 apply sequence-level UL (see losses.py)
+    word_dropout: float = 0.0         # share of the decoder's input words replaced by <UNK> (Bowman et al.
+                                      # 2016): the language model alone cannot predict the next word, so the
+                                      # speaker must read its path (docs/DECISIONS.md "Word dropout on R2R")
     # --- data mix ---
     pm_share: float = -1.0            # share of each batch drawn from the path-mixing items (split "pm");
                                       # < 0: PM items are part of one pool, sampled like the rest
@@ -218,6 +221,8 @@ class TrainConfig(Config):
             raise ValueError(f"TrainConfig.pm_share: expected <= 1 (< 0 = one pool), got {self.pm_share}")
         if not 0.0 <= self.student_share_max <= 1.0:
             raise ValueError(f"TrainConfig.student_share_max: expected a share in [0, 1], got {self.student_share_max}")
+        if not 0.0 <= self.word_dropout < 1.0:
+            raise ValueError(f"TrainConfig.word_dropout: expected a share in [0, 1), got {self.word_dropout}")
         if self.uls_start < 0:
             raise ValueError(f"TrainConfig.uls_start: expected >= 0, got {self.uls_start}")
         if self.iterations < 0 or self.batch_size < 1:

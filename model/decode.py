@@ -18,15 +18,9 @@ import torch
 
 from model import device as devices
 from model.data import collate
-from model.device import to_device
 from model.losses import eval_mode
 from model.speaker import NEG_INF, Encoded, Speaker
 from model.instruction_vocab import Vocab
-
-
-def _banned(model: Speaker, device: torch.device) -> torch.Tensor:
-    c = model.cfg
-    return torch.tensor([c.pad_id, c.unk_id, c.bos_id], device=device)
 
 
 def _strip(rows: torch.Tensor, eos: int) -> list[list[int]]:
@@ -69,7 +63,7 @@ def beam_search(model: Speaker, batch: dict, width: int = 5, max_len: int = 80, 
         length = torch.zeros(B, W, device=dev)
         finished = torch.zeros(B, W, dtype=torch.bool, device=dev)
         hist = torch.zeros(B, W, 0, dtype=torch.long, device=dev)
-        banned = _banned(model, dev)
+        banned = model.banned_ids(dev)
         stay = torch.full((V,), NEG_INF, device=dev)              # a finished beam continues with <PAD> at no cost
         stay[cfg.pad_id] = 0.0
         for _ in range(max_len):
@@ -121,7 +115,7 @@ def generate(model: Speaker, dataset, vocab: Vocab, method: str = "greedy", batc
     rows = []
     for s in range(0, len(idx), batch_size):
         items = [dataset[int(i)] for i in idx[s:s + batch_size]]
-        b = to_device(collate(items), dev)
+        b = devices.to_device(collate(items), dev)
         with devices.autocast(dev, amp):
             out = decode_batch(model, b, method, max_len, width, length_penalty)
         for it, ids in zip(items, out):

@@ -31,7 +31,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from model.config import TrainConfig
+from model.config import SpeakerConfig, TrainConfig
 from model.speaker import NEG_INF, Encoded, Speaker
 from model.instruction_vocab import EOS, PAD
 
@@ -151,7 +151,7 @@ def student_forced(model: Speaker, enc: Encoded, tokens_in: torch.Tensor, mode: 
     disagreement."""
     cfg = model.cfg
     B, L = tokens_in.shape
-    banned = torch.tensor([cfg.pad_id, cfg.unk_id, cfg.bos_id], device=tokens_in.device)
+    banned = model.banned_ids(tokens_in.device)
     tok, state = tokens_in[:, 0], enc.state
     logits_all, attn_all, fed = [], [], [tok]
     for t in range(L):
@@ -201,6 +201,17 @@ def student_share(cfg: TrainConfig, iteration: int) -> float:
     return cfg.student_share_max * min(iteration / max(cfg.iterations - 1, 1), 1.0)
 
 
+def word_dropout(tokens_in: torch.Tensor, share: float, cfg: SpeakerConfig, rng: np.random.Generator) -> torch.Tensor:
+    """Replace a ``share`` of the real words among the decoder inputs (B,L) by <UNK>; <BOS>,
+    <EOS> and padding stay. The targets are unchanged, so at a dropped position the next word
+    must come from the path rather than from the words before it. Drawn from the training
+    loop's numpy RNG: the same bits on every device, and resumed from a checkpoint."""
+    drop = torch.from_numpy(rng.random(tuple(tokens_in.shape)) < share).to(tokens_in.device)
+    special = torch.tensor([cfg.pad_id, cfg.unk_id, cfg.bos_id, cfg.eos_id], device=tokens_in.device)
+    drop &= ~torch.isin(tokens_in, special)
+    return tokens_in.masked_fill(drop, cfg.unk_id)
+
+
 def speaker_loss(model: Speaker, batch: dict, cfg: TrainConfig, rng: np.random.Generator | None = None,
                  iteration: int = 0, generator: torch.Generator | None = None, share: float | None = None
                  ) -> tuple[torch.Tensor, dict]:
@@ -210,6 +221,9 @@ def speaker_loss(model: Speaker, batch: dict, cfg: TrainConfig, rng: np.random.G
     :func:`student_share`)."""
     enc = model.encode(batch)
     tokens_in, targets = batch["tokens_in"], batch["targets"]
+    if cfg.word_dropout > 0:
+        tokens_in = word_dropout(tokens_in, cfg.word_dropout, model.cfg,
+                                 rng if rng is not None else np.random.default_rng(iteration))
     n_words = (targets != PAD).sum(1) - 1                     # words per item (the <EOS> target excluded)
     do_uls = (cfg.use_uls and cfg.lambda_uls > 0 and iteration >= cfg.uls_start
               and iteration % max(cfg.uls_every, 1) == 0)

@@ -639,6 +639,11 @@ class Speaker(nn.Module):
         """One decoding step: tok (B,) -> logits (B,V), attention (B,T), state."""
         return self.decoder.step(tok, enc, state)
 
+    def banned_ids(self, device: torch.device) -> torch.Tensor:
+        """Token ids a speaker never writes: <PAD>, <UNK> and <BOS>."""
+        c = self.cfg
+        return torch.tensor([c.pad_id, c.unk_id, c.bos_id], device=device)
+
     def unroll(self, enc: Encoded, state, first: torch.Tensor, max_len: int, sample: bool = False,
                temperature: float = 1.0, banned_logit: float = NEG_INF, generator: torch.Generator | None = None,
                hidden: bool = False, entropy: bool = False) -> Unrolled:
@@ -649,7 +654,7 @@ class Speaker(nn.Module):
         ARL's samples; runs in whatever mode and grad state the caller set. A finite
         ``banned_logit`` keeps the entropy (p log p) of banned tokens at 0 instead of NaN."""
         cfg = self.cfg
-        banned = torch.tensor([cfg.pad_id, cfg.unk_id, cfg.bos_id], device=first.device)
+        banned = self.banned_ids(first.device)
         tok, alive = first, torch.ones(first.shape[0], dtype=torch.bool, device=first.device)
         toks, alives, lps, hs, ents = [], [], [], [], []
         for _ in range(max_len):

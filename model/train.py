@@ -45,7 +45,6 @@ from model.checkpoint import (atomic_torch_save, check_checkpoint, load_format, 
                               set_rng_states)
 from model.config import SpeakerConfig, TrainConfig
 from model.data import SpeakerDataset, collate
-from model.device import autocast, resolve, to_device
 from model import device as devices
 from model.decode import greedy_decode
 from model.losses import eval_mode, lm_loss, speaker_loss, tal_loss
@@ -270,14 +269,14 @@ def evaluate(model: Speaker, ds: SpeakerDataset, cfg: TrainConfig, amp: bool = F
     """Teacher-forced loss (LM, TAL) and greedy-decoding BLEU-4 / CIDEr-D on one val set, on the
     model's device."""
     dev = devices.of(model)
-    with eval_mode(model), autocast(dev, amp):
+    with eval_mode(model), devices.autocast(dev, amp):
         # Capped val sets take evenly spaced items, not the first N: R2R files are grouped by
         # house, so a prefix covers a few houses only.
         inst = _spread(len(ds), cfg.val_max_instructions)
         lm_sum = tal_sum = 0.0
         tokens = 0
         for s in range(0, len(inst), cfg.val_batch_size):
-            b = to_device(collate([ds[int(i)] for i in inst[s:s + cfg.val_batch_size]]), dev)
+            b = devices.to_device(collate([ds[int(i)] for i in inst[s:s + cfg.val_batch_size]]), dev)
             logits, attn = model(b)
             k = int((b["targets"] != model.cfg.pad_id).sum())
             lm_sum += lm_loss(logits, b["targets"], model.cfg.pad_id).item() * k
@@ -289,7 +288,7 @@ def evaluate(model: Speaker, ds: SpeakerDataset, cfg: TrainConfig, amp: bool = F
         hyps, refs, first = [], [], None
         for s in range(0, len(idx), cfg.val_batch_size):
             items = [ds[int(i)] for i in idx[s:s + cfg.val_batch_size]]
-            batch = to_device(collate(items), dev)
+            batch = devices.to_device(collate(items), dev)
             first = batch if first is None else first
             ids, _ = greedy_decode(model, batch, cfg.decode_max_len)
             hyps += [ds.vocab.decode(x) for x in ids]
@@ -383,7 +382,7 @@ def train_speaker(cfg: TrainConfig, model_cfg: SpeakerConfig, train_ds: SpeakerD
     sets = checked_val_sets(val_ds, train_ds)
     metric, minimise = selection_metric(cfg.best_metric, sets, VAL_METRICS, "TrainConfig")
     seed_all(cfg.seed)
-    dev = resolve(device)
+    dev = devices.resolve(device)
     model = Speaker(model_cfg).to(dev)
     try:
         opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, betas=tuple(cfg.betas),
@@ -424,9 +423,9 @@ def train_speaker(cfg: TrainConfig, model_cfg: SpeakerConfig, train_ds: SpeakerD
     try:
         while it < cfg.iterations:
             t0 = time.perf_counter()
-            batch = to_device(collate([train_ds[int(i)] for i in sampler.next(cfg.batch_size)]), dev)
+            batch = devices.to_device(collate([train_ds[int(i)] for i in sampler.next(cfg.batch_size)]), dev)
             model.train()
-            with autocast(dev, amp):
+            with devices.autocast(dev, amp):
                 loss, stats = speaker_loss(model, batch, cfg, train_rng, it)
             opt.zero_grad(set_to_none=True)
             loss.backward()

@@ -117,7 +117,8 @@ def test_resume_is_bitwise_identical(data, tmp_path):
 
 
 def test_resume_with_pm_share_and_uls_start_is_bitwise_identical(data, tmp_path):
-    """A training set with path-mixing items ("pm") mixed at a fixed share, ULS from iteration 8."""
+    """A training set with path-mixing items ("pm") mixed at a fixed share, ULS from iteration 8,
+    word dropout."""
     paths, instr = data["paths"].copy(), data["instr"].copy()
     val_paths = paths["path_id"].unique()[:4]
     pm = paths["path_id"].unique()[4:9]
@@ -128,7 +129,7 @@ def test_resume_with_pm_share_and_uls_start_is_bitwise_identical(data, tmp_path)
     pm_items = np.flatnonzero(train.items["split"].to_numpy() == "pm")
     assert len(pm_items) > 0 and train[int(pm_items[0])]["synthetic"]
     assert collate([train[int(pm_items[0])], train[0]])["synthetic"].tolist() == [True, train[0]["synthetic"]]
-    cfg = tcfg(pm_share=0.25, uls_start=8)
+    cfg = tcfg(pm_share=0.25, uls_start=8, word_dropout=0.2)   # word dropout draws from the resumed RNG
     full = train_speaker(cfg, MODEL, train, data["val"], tmp_path / "full")
     log = full.train_log.set_index("iteration")
     assert log.loc[:8, "uls_rep_rate"].isna().all() and log.loc[9:, "uls_rep_rate"].notna().any()
@@ -251,3 +252,33 @@ def test_student_forcing_training_lowers_the_loss_on_a_tiny_case():
     assert student_share(run.replace(student_share_max=1.0), 100) == pytest.approx(1.0)
     with pytest.raises(ValueError, match="student_share_max"):
         TrainConfig(student_share_max=1.5)
+
+
+def test_word_dropout_masks_only_real_words_and_changes_the_loss_not_the_targets():
+    from model.data import random_batch
+    from model.losses import speaker_loss, word_dropout
+    from model.speaker import Speaker
+
+    cfg = SpeakerConfig(vocab_size=30, view_dim=16, angle_dim=4, obj_dim=6, obj_geo_dim=2, max_objects=2, sem_dim=6,
+                        hidden=24, enc_hidden=24, qkv=16, word_emb=16, action_emb=8, dropout=0.0, feat_dropout=0.0)
+    b = random_batch(cfg, batch_size=64, n_steps=3, n_tokens=20, seed=0, ragged=True)
+    t = b["tokens_in"]
+    words = ~torch.isin(t, torch.tensor([cfg.pad_id, cfg.unk_id, cfg.bos_id, cfg.eos_id]))
+    out = word_dropout(t, 0.3, cfg, np.random.default_rng(5))
+    changed = out != t
+    assert not (changed & ~words).any()                       # <BOS>, <EOS>, padding, <UNK> stay
+    assert (out[changed] == cfg.unk_id).all()
+    assert 0.25 < changed.sum().item() / words.sum().item() < 0.35
+    assert torch.equal(out, word_dropout(t, 0.3, cfg, np.random.default_rng(5)))   # seeded
+    # in the objective: same targets, other inputs; share 0 draws nothing from the RNG
+    torch.manual_seed(0)
+    model = Speaker(cfg).eval()
+    rng0, rng1 = np.random.default_rng(1), np.random.default_rng(1)
+    base = dict(use_uls=False, use_tal=False)
+    l0, _ = speaker_loss(model, b, TrainConfig(**base), rng0)
+    l1, _ = speaker_loss(model, b, TrainConfig(word_dropout=0.3, **base), rng1)
+    assert rng0.bit_generator.state == np.random.default_rng(1).bit_generator.state
+    assert rng1.bit_generator.state != rng0.bit_generator.state
+    assert not torch.isclose(l0, l1)
+    with pytest.raises(ValueError, match="word_dropout"):
+        TrainConfig(word_dropout=1.0)

@@ -1,0 +1,107 @@
+"""Train a speaker variant with changed settings on the current tree's inputs and score it on val_seen.
+
+    LUIGI_CONFIG_PATH=configs/r2r.cfg .venv/bin/python bench/probe_training.py sas --seeds 0 1 2 \
+        --set word_dropout=0.25 --out /tmp/probe_wd
+
+The development loop behind a profile's choices: ``TrainSpeaker``'s configuration for the
+variant and seed (the profile's values, then each ``--set field=value`` of ``TrainConfig`` or
+``SpeakerConfig``), trained by the same ``model.train.train_speaker`` on the same datasets as the
+stage, into ``--out/<variant>_seed<n>`` (resumed when it is there) rather than the tree, so a
+trial never touches an artifact. The stages upstream of ``TrainSpeaker`` must be complete
+(run ``All`` once). Per seed it prints the greedy val_seen BLEU-4 / METEOR / ROUGE-L / CIDEr
+against all references (pycocoevalcap, R2R tokenisation: Score's protocol), the distinct
+instructions and the conditioning gap of ``probe_conditioning.py``; then the mean over seeds.
+val_unseen is never read: choices are made on val_seen.
+"""
+import argparse
+import ast
+import sys
+import time
+from pathlib import Path
+
+import pandas as pd
+import torch
+
+sys.path.insert(0, ".")  # the checkout whose tree is read
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import tasks  # noqa: E402,F401  (registers the stages)
+from model import instruction_vocab as model_vocab  # noqa: E402
+from model import train as model_train  # noqa: E402
+from model.decode import greedy_decode  # noqa: E402
+from model.data import collate  # noqa: E402
+from pipeline.evaluation.scoring.scorer import Scorer  # noqa: E402
+from probe_conditioning import losses  # noqa: E402
+from tasks.speaker import SpeakerData, TrainSpeaker  # noqa: E402
+
+METRICS = ("BLEU-4", "METEOR", "ROUGE-L", "CIDEr")
+
+
+def parse_sets(pairs: list[str]) -> dict:
+    out = {}
+    for p in pairs:
+        k, _, v = p.partition("=")
+        try:
+            out[k] = ast.literal_eval(v)
+        except (ValueError, SyntaxError):
+            out[k] = v  # a bare word: a string setting such as pano_norm=batch
+    return out
+
+
+def probe(variant: str, seed: int, sets: dict, out: Path) -> dict:
+    t = TrainSpeaker(variant=variant, seed=seed)
+    tc, mc = t.configs()
+    unknown = [k for k in sets if not hasattr(tc, k) and not hasattr(mc, k)]
+    if unknown:
+        raise SystemExit(f"--set: {unknown} are fields of neither TrainConfig nor SpeakerConfig")
+    tc = tc.replace(progress_bar=False, **{k: v for k, v in sets.items() if hasattr(tc, k)})
+    mc = mc.replace(**{k: v for k, v in sets.items() if hasattr(mc, k) and not hasattr(tc, k)})
+    use_pm = t.overrides().get("use_pm", False)
+    data = SpeakerData(t, use_pm=use_pm, use_structural=mc.use_structural and mc.arch == "sas",
+                       use_semantic=(mc.use_semantic or mc.use_room) and mc.arch == "sas")
+    vocab = model_vocab.Vocab.build(data.instructions[data.instructions.split == "train"].text,
+                                    min_count=t.min_word_count)
+    train = data.dataset(["train"] + (["pm"] if use_pm else []), vocab, "train")
+    val = data.dataset(["val_seen"], vocab, "val_seen")
+    t0 = time.perf_counter()
+    work = out / f"{variant}_seed{seed}"
+    model_train.train_speaker(tc, mc, train, {"val_seen": val}, work)
+    model, _, _ = model_train.load_speaker(work / "best.pt")
+    model.eval()
+    idx = val.first_item_per_path()
+    hyps = []
+    with torch.no_grad():
+        for s in range(0, len(idx), 64):
+            ids, _ = greedy_decode(model, collate([val[int(i)] for i in idx[s:s + 64]]), tc.decode_max_len)
+            hyps += [" ".join(vocab.decode(x)) for x in ids]
+    own, other = losses(model, val)
+    pids = val.items["path_id"].to_numpy()[idx]
+    refs = {str(p): list(g.text) for p, g in
+            data.instructions[data.instructions.split == "val_seen"].groupby("path_id")}
+    with Scorer(METRICS, tokenizer="r2r") as sc:
+        scores = sc.score({str(p): h for p, h in zip(pids, hyps)}, refs)
+    row = {"variant": variant, "seed": seed, **{m: round(100 * scores[m].value, 2) for m in METRICS},
+           "distinct": len(set(hyps)), "paths": len(hyps), "gap": round(other - own, 3),
+           "seconds": round(time.perf_counter() - t0)}
+    print(row, flush=True)
+    return row
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("variant")
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0])
+    ap.add_argument("--set", dest="sets", nargs="*", default=[], metavar="FIELD=VALUE")
+    ap.add_argument("--out", type=Path, required=True, help="scratch directory for the checkpoints")
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    sets = parse_sets(args.sets)
+    print(f"{args.variant} {sets or '(profile values)'}", flush=True)
+    rows = pd.DataFrame([probe(args.variant, s, sets, args.out) for s in args.seeds])
+    print(rows.to_string(index=False))
+    if len(rows) > 1:
+        print("mean", rows[list(METRICS) + ["distinct", "gap"]].mean().round(3).to_dict())
+
+
+if __name__ == "__main__":
+    main()
