@@ -219,7 +219,7 @@ def headline(root: Path, objs: list[str] | None = None) -> str:
     if info["dataset"] == "synthetic":  # real data only: what the objects cover
         objs = []
     elif objs is None:
-        objs = object_counts(root) if objs is None else objs
+        objs = object_counts(root)
     if objs:
         lines += ["", "Objects on the viewpoints of each split's paths:", "", *objs]
     return "\n".join(lines)
