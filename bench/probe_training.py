@@ -26,13 +26,12 @@ sys.path.insert(0, ".")  # the checkout whose tree is read
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import tasks  # noqa: E402,F401  (registers the stages)
-from model import instruction_vocab as model_vocab  # noqa: E402
 from model import train as model_train  # noqa: E402
 from model.decode import greedy_decode  # noqa: E402
 from model.data import collate  # noqa: E402
 from pipeline.evaluation.scoring.scorer import Scorer  # noqa: E402
 from probe_conditioning import losses  # noqa: E402
-from tasks.speaker import SpeakerData, TrainSpeaker  # noqa: E402
+from tasks.speaker import TrainSpeaker  # noqa: E402
 
 METRICS = ("BLEU-4", "METEOR", "ROUGE-L", "CIDEr")
 
@@ -56,13 +55,8 @@ def probe(variant: str, seed: int, sets: dict, out: Path) -> dict:
         raise SystemExit(f"--set: {unknown} are fields of neither TrainConfig nor SpeakerConfig")
     tc = tc.replace(progress_bar=False, **{k: v for k, v in sets.items() if hasattr(tc, k)})
     mc = mc.replace(**{k: v for k, v in sets.items() if hasattr(mc, k) and not hasattr(tc, k)})
-    use_pm = t.overrides().get("use_pm", False)
-    data = SpeakerData(t, use_pm=use_pm, use_structural=mc.use_structural and mc.arch == "sas",
-                       use_semantic=(mc.use_semantic or mc.use_room) and mc.arch == "sas")
-    vocab = model_vocab.Vocab.build(data.instructions[data.instructions.split == "train"].text,
-                                    min_count=t.min_word_count)
-    train = data.dataset(["train"] + (["pm"] if use_pm else []), vocab, "train")
-    val = data.dataset(["val_seen"], vocab, "val_seen")
+    data, vocab, train, val_sets = t.datasets(mc)
+    val = val_sets["val_seen"]  # val_unseen is never scored here: choices are made on val_seen
     t0 = time.perf_counter()
     work = out / f"{variant}_seed{seed}"
     model_train.train_speaker(tc, mc, train, {"val_seen": val}, work)

@@ -89,6 +89,9 @@ class SpeakerConfig(Config):
                                       # h~ = tanh(W[c_w ; h^v_t ; h^a_t]); c_w mixes every step's h^a, so
                                       # without it a step does not know its own move. Our addition
                                       # (docs/DECISIONS.md); False = the paper's formula (the paper profile)
+    va_residual: bool = False         # SAS only: the decoder's memory is h^va + h~ (a residual around BiLSTM_VA),
+                                      # so its gradient reaches the fuse in one step. Our addition (the R2R
+                                      # profile; docs/DECISIONS.md "Residual around BiLSTM_VA"); False = the paper
     decoder_objects: bool = True      # SAS only: the decoder also attends over the path's single objects (E_so
                                       # of every detection, with its view's angle and its step's h^va) beside
                                       # the steps; a learnt sentinel lets it look at none. Our addition (see
@@ -103,6 +106,11 @@ class SpeakerConfig(Config):
     unk_id: int = 1
     bos_id: int = 2
     eos_id: int = 3
+
+    @property
+    def special_ids(self) -> tuple[int, int, int, int]:
+        """<PAD>, <UNK>, <BOS>, <EOS>: the ids that are not words."""
+        return self.pad_id, self.unk_id, self.bos_id, self.eos_id
 
     def __post_init__(self):
         if self.arch not in ARCHS:

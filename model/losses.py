@@ -207,8 +207,7 @@ def word_dropout(tokens_in: torch.Tensor, share: float, cfg: SpeakerConfig, rng:
     must come from the path rather than from the words before it. Drawn from the training
     loop's numpy RNG: the same bits on every device, and resumed from a checkpoint."""
     drop = torch.from_numpy(rng.random(tuple(tokens_in.shape)) < share).to(tokens_in.device)
-    special = torch.tensor([cfg.pad_id, cfg.unk_id, cfg.bos_id, cfg.eos_id], device=tokens_in.device)
-    drop &= ~torch.isin(tokens_in, special)
+    drop &= ~torch.isin(tokens_in, torch.tensor(cfg.special_ids, device=tokens_in.device))
     return tokens_in.masked_fill(drop, cfg.unk_id)
 
 
@@ -221,9 +220,9 @@ def speaker_loss(model: Speaker, batch: dict, cfg: TrainConfig, rng: np.random.G
     :func:`student_share`)."""
     enc = model.encode(batch)
     tokens_in, targets = batch["tokens_in"], batch["targets"]
+    rng = rng if rng is not None else np.random.default_rng(iteration)  # callers outside the training loop
     if cfg.word_dropout > 0:
-        tokens_in = word_dropout(tokens_in, cfg.word_dropout, model.cfg,
-                                 rng if rng is not None else np.random.default_rng(iteration))
+        tokens_in = word_dropout(tokens_in, cfg.word_dropout, model.cfg, rng)
     n_words = (targets != PAD).sum(1) - 1                     # words per item (the <EOS> target excluded)
     do_uls = (cfg.use_uls and cfg.lambda_uls > 0 and iteration >= cfg.uls_start
               and iteration % max(cfg.uls_every, 1) == 0)
@@ -231,7 +230,7 @@ def speaker_loss(model: Speaker, batch: dict, cfg: TrainConfig, rng: np.random.G
     if do_uls:
         hi = int(min(cfg.uls_prefix_max, int(n_words.min())))
         if hi >= 1:
-            k = int((rng if rng is not None else np.random.default_rng(iteration)).integers(1, hi + 1))
+            k = int(rng.integers(1, hi + 1))
     state_k, uls = None, None
     if cfg.forcing == "teacher":
         if k is None:

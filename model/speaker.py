@@ -63,6 +63,12 @@ Reading of the paper where it is loose:
   batch's valid steps, which removes that common part by construction: std 0.65-0.94 over the
   same 300 iterations (docs/DECISIONS.md). ``SASEncoder.diagnostics`` logs both figures at every
   validation. ``"none"`` is the formula as printed (the paper profile).
+* ``va_residual`` (our addition, the R2R profile): the decoder attends over h^va + h~, a
+  residual around BiLSTM_VA (Wu et al. 2016). Between the path and SAS's decoder sit two
+  recurrent layers and two tanh layers (Speaker-Follower's: one LSTM), and at the R2R budget
+  the decoder learnt to ignore them on some seeds (4 distinct instructions for 340 val_seen
+  paths); with the residual every seed reads its path (259-267 distinct; docs/DECISIONS.md
+  "Residual around BiLSTM_VA"). The paper's formula is ``va_residual=False``.
 * ``decoder_objects`` (default on for SAS; our addition, off in the paper profile): the paper's
   decoder attends over the trajectory steps h^va only, so an object's identity reaches a word
   through pooling over a view's objects, the 3x3 view affinity, the gate, LSTM_v, the fusion
@@ -359,6 +365,9 @@ class SASEncoder(nn.Module):
         self.fuse = nn.Linear(E + H + (E if cfg.fuse_action else 0), H)
         self.bilstm_va = nn.LSTM(H, E // 2, num_layers=cfg.va_layers, bidirectional=True, batch_first=True,
                                  dropout=cfg.dropout if cfg.va_layers > 1 else 0.0)
+        # va_residual: h^va + W h~ (identity when E == H), the decoder reads the fused step feature
+        # one recurrent layer nearer the views and actions
+        self.skip = (nn.Identity() if E == H else nn.Linear(H, E, bias=False)) if cfg.va_residual else None
         self.init = StateBridge(E, H)
         self.drop = Dropout(cfg.dropout)
         self.out_dim = E
@@ -379,6 +388,8 @@ class SASEncoder(nn.Module):
         c_w = alpha_w @ h_a
         h_t = torch.tanh(self.fuse(torch.cat([c_w, h_v] + ([h_a] if self.cfg.fuse_action else []), -1)))
         h_va, (hn, cn) = run_lstm(self.bilstm_va, self.drop(h_t), n)
+        if self.skip is not None:
+            h_va = h_va + self.skip(h_t) * mask.unsqueeze(-1).to(h_t.dtype)
         return Encoded(h_va, mask, self.init(final_state(hn, True), final_state(cn, True)),
                        objects=self.path_objects(b) if self.cfg.decoder_objects else None)
 
@@ -641,8 +652,7 @@ class Speaker(nn.Module):
 
     def banned_ids(self, device: torch.device) -> torch.Tensor:
         """Token ids a speaker never writes: <PAD>, <UNK> and <BOS>."""
-        c = self.cfg
-        return torch.tensor([c.pad_id, c.unk_id, c.bos_id], device=device)
+        return torch.tensor(self.cfg.special_ids[:3], device=device)
 
     def unroll(self, enc: Encoded, state, first: torch.Tensor, max_len: int, sample: bool = False,
                temperature: float = 1.0, banned_logit: float = NEG_INF, generator: torch.Generator | None = None,

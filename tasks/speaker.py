@@ -205,20 +205,27 @@ class TrainSpeaker(Stage):
     def work_dir(self):
         return dataset().dataset_dir() / ".work" / f"train_{self.variant}_seed{self.seed}-{self.fingerprint()[:16]}"
 
-    def build(self, out):
+    def datasets(self, mc: model_config.SpeakerConfig):
+        """(SpeakerData, vocabulary, train dataset, {val split: dataset}) for the speaker ``mc``:
+        the vocabulary from R2R train, the path-mixing items in train when the variant uses them.
+        ``bench/probe_training.py`` trains on the same."""
         from model import instruction_vocab as model_vocab
+
+        use_pm = self.overrides().get("use_pm", False)
+        data = SpeakerData(self, use_pm=use_pm, use_structural=mc.use_structural and mc.arch == "sas",
+                           use_semantic=(mc.use_semantic or mc.use_room) and mc.arch == "sas")
+        texts = data.instructions[data.instructions.split == "train"].text
+        vocab = model_vocab.Vocab.build(texts, min_count=self.min_word_count)
+        train = data.dataset(["train"] + (["pm"] if use_pm else []), vocab, "train")
+        val = {s: data.dataset([s], vocab, s) for s in ("val_seen", "val_unseen") if (data.paths.split == s).any()}
+        return data, vocab, train, val
+
+    def build(self, out):
         from model import train as model_train
 
         set_torch_threads(self.threads)
         tc, mc = self.configs()
-        data = SpeakerData(self, use_pm=self.overrides().get("use_pm", False),
-                           use_structural=mc.use_structural and mc.arch == "sas",
-                           use_semantic=(mc.use_semantic or mc.use_room) and mc.arch == "sas")
-        train_splits = ["train"] + (["pm"] if self.overrides().get("use_pm") else [])
-        texts = data.instructions[data.instructions.split == "train"].text
-        vocab = model_vocab.Vocab.build(texts, min_count=self.min_word_count)
-        train = data.dataset(train_splits, vocab, "train")
-        val = {s: data.dataset([s], vocab, s) for s in ("val_seen", "val_unseen") if (data.paths.split == s).any()}
+        data, vocab, train, val = self.datasets(mc)
         work = self.work_dir()
         res = model_train.train_speaker(tc, mc, train, val, work,
                                         progress=lambda it, total, rec: self.progress(it, total, "iterations"),

@@ -21,7 +21,8 @@ DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 needs_data = pytest.mark.skipif(not (DATA / "R2R" / "R2R_train.json").exists(), reason="shared data absent")
 torch.set_num_threads(1)  # tiny tensors: threads only add contention on the shared 2-core box
 ARCHS = ("sas", "speaker_follower", "envdrop")
-CASES = ARCHS + ("sas+objects",)  # sas+objects: SAS with the object-level decoder attention
+# sas+objects: SAS with the object-level decoder attention; sas+residual: with the residual around BiLSTM_VA
+CASES = ARCHS + ("sas+objects", "sas+residual")
 
 
 # ---------------------------------------------------------------------------- fixtures
@@ -54,6 +55,8 @@ def make_ds(real, **kw):
 def tiny_cfg(arch="sas", vocab_size=40, **kw):
     if arch == "sas+objects":
         arch, kw = "sas", {"decoder_objects": True, **kw}
+    if arch == "sas+residual":
+        arch, kw = "sas", {"va_residual": True, **kw}
     return SpeakerConfig(arch=arch, vocab_size=vocab_size, **kw)
 
 
@@ -150,6 +153,32 @@ def test_actions_reach_the_decoder_without_the_panoramic_gate():
         x, y = m.encoder(b).ctx, m.encoder(b2).ctx
     assert torch.allclose(*h_v, atol=1e-6)  # the gate is dead: h^v knows nothing of the actions
     assert (x - y).abs().max() > 1e-3
+
+
+@pytest.mark.parametrize("enc_hidden", [64, 32])
+def test_va_residual_adds_the_fused_step_feature_to_the_decoder_memory(enc_hidden):
+    """va_residual: the memory is h^va + W h~ on the valid steps (W = identity when the sizes
+    match, so the state dict is the paper's), padding stays zero, and the initial decoder state
+    is BiLSTM_VA's as without it."""
+    cfg = tiny_cfg(dropout=0.0, feat_dropout=0.0, enc_hidden=enc_hidden)
+    torch.manual_seed(0)
+    plain = Speaker(cfg).eval()
+    res = Speaker(cfg.replace(va_residual=True)).eval()
+    extra = set(res.state_dict()) - set(plain.state_dict())
+    assert extra == (set() if enc_hidden == cfg.hidden else {"encoder.skip.weight"})
+    res.load_state_dict({**res.state_dict(), **plain.state_dict()})
+    b = random_batch(cfg, 3, 5, 6, seed=7, ragged=True)
+    fused = []
+    hook = res.encoder.fuse.register_forward_hook(lambda mod, inp, out: fused.append(torch.tanh(out)))
+    with torch.no_grad():
+        e0, e1 = plain.encode(b), res.encode(b)
+    hook.remove()
+    m = b["step_mask"]
+    diff = e1.ctx - e0.ctx
+    assert float(diff[~m].abs().max()) == 0.0
+    assert torch.allclose(diff[m], res.encoder.skip(fused[0])[m], atol=1e-6)
+    assert float(diff[m].abs().max()) > 1e-2
+    assert torch.equal(e0.state[0], e1.state[0]) and torch.equal(e0.state[1], e1.state[1])
 
 
 def test_room_dropout_drops_whole_items_in_training_only():
