@@ -55,8 +55,8 @@ def probe(variant: str, seed: int, sets: dict, out: Path) -> dict:
         raise SystemExit(f"--set: {unknown} are fields of neither TrainConfig nor SpeakerConfig")
     tc = tc.replace(progress_bar=False, **{k: v for k, v in sets.items() if hasattr(tc, k)})
     mc = mc.replace(**{k: v for k, v in sets.items() if hasattr(mc, k) and not hasattr(tc, k)})
-    data, vocab, train, val_sets = t.datasets(mc)
-    val = val_sets["val_seen"]  # val_unseen is never scored here: choices are made on val_seen
+    data, vocab, train, val_sets = t.datasets(mc, val_splits=("val_seen",))  # choices are made on val_seen
+    val = val_sets["val_seen"]
     t0 = time.perf_counter()
     work = out / f"{variant}_seed{seed}"
     model_train.train_speaker(tc, mc, train, {"val_seen": val}, work)

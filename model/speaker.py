@@ -67,8 +67,8 @@ Reading of the paper where it is loose:
   residual around BiLSTM_VA (Wu et al. 2016). Between the path and SAS's decoder sit two
   recurrent layers and two tanh layers (Speaker-Follower's: one LSTM), and at the R2R budget
   the decoder learnt to ignore them on some seeds (4 distinct instructions for 340 val_seen
-  paths); with the residual every seed reads its path (259-267 distinct; docs/DECISIONS.md
-  "Residual around BiLSTM_VA"). The paper's formula is ``va_residual=False``.
+  paths); with the residual every seed reads its path (256-289 distinct on the R2R DAG's three
+  seeds; docs/DECISIONS.md "Residual around BiLSTM_VA"). The paper's formula is ``va_residual=False``.
 * ``decoder_objects`` (default on for SAS; our addition, off in the paper profile): the paper's
   decoder attends over the trajectory steps h^va only, so an object's identity reaches a word
   through pooling over a view's objects, the 3x3 view affinity, the gate, LSTM_v, the fusion

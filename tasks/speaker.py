@@ -205,10 +205,11 @@ class TrainSpeaker(Stage):
     def work_dir(self):
         return dataset().dataset_dir() / ".work" / f"train_{self.variant}_seed{self.seed}-{self.fingerprint()[:16]}"
 
-    def datasets(self, mc: model_config.SpeakerConfig):
+    def datasets(self, mc: model_config.SpeakerConfig, val_splits=("val_seen", "val_unseen")):
         """(SpeakerData, vocabulary, train dataset, {val split: dataset}) for the speaker ``mc``:
-        the vocabulary from R2R train, the path-mixing items in train when the variant uses them.
-        ``bench/probe_training.py`` trains on the same."""
+        the vocabulary from R2R train, the path-mixing items in train when the variant uses them,
+        a dataset for each of ``val_splits`` the tree has. ``bench/probe_training.py`` trains on
+        the same, with val_seen alone."""
         from model import instruction_vocab as model_vocab
 
         use_pm = self.overrides().get("use_pm", False)
@@ -217,7 +218,7 @@ class TrainSpeaker(Stage):
         texts = data.instructions[data.instructions.split == "train"].text
         vocab = model_vocab.Vocab.build(texts, min_count=self.min_word_count)
         train = data.dataset(["train"] + (["pm"] if use_pm else []), vocab, "train")
-        val = {s: data.dataset([s], vocab, s) for s in ("val_seen", "val_unseen") if (data.paths.split == s).any()}
+        val = {s: data.dataset([s], vocab, s) for s in val_splits if (data.paths.split == s).any()}
         return data, vocab, train, val
 
     def build(self, out):

@@ -278,10 +278,12 @@ def _numba_kernel():
     if numba.config.THREADING_LAYER == "default":
         numba.config.THREADING_LAYER_PRIORITY = ["omp", "workqueue", "tbb"]
 
-    def kernel(M, x, y, rgb_strip, dep_strip, zf, rgb_out, depth_out, with_depth):
-        # float32 throughout (mixing in Python ints and floats makes numba promote to float64)
+    def kernel(M, x, y, tex, dep_strip, zf, rgb_out, depth_out, with_depth):
+        # float32 throughout (mixing in Python ints and floats makes numba promote to float64).
+        # ``tex`` is the RGB strip as float32: a quarter faster than converting four uint8 texels
+        # per channel at every pixel, with the same bits out
         V, H, W = rgb_out.shape[0], y.shape[0], x.shape[0]
-        N = rgb_strip.shape[0]
+        N = tex.shape[0]
         Nd = dep_strip.shape[0]
         fN, fNd, nm1 = np.float32(N), np.float32(Nd), np.float32(N - 1)
         half, zero, one = np.float32(0.5), np.float32(0.0), np.float32(1.0)
@@ -293,6 +295,7 @@ def _numba_kernel():
             b1 = yy * M[v, 1, 1] + M[v, 1, 2]
             b2 = yy * M[v, 2, 1] + M[v, 2, 2]
             m00, m10, m20 = M[v, 0, 0], M[v, 1, 0], M[v, 2, 0]
+            orow, drow, zrow = rgb_out[v, r], depth_out[v, r], zf[r]
             for c in range(W):
                 xx = x[c]
                 qx = xx * m00 + b0
@@ -337,14 +340,14 @@ def _numba_kernel():
                 w10 = (one - wu) * wv
                 w11 = wu * wv
                 o = face * N
+                t00, t01, t10, t11 = tex[j0, o + i0], tex[j0, o + i1], tex[j1, o + i0], tex[j1, o + i1]
                 for ch in range(3):
-                    p = (w00 * np.float32(rgb_strip[j0, o + i0, ch]) + w01 * np.float32(rgb_strip[j0, o + i1, ch])
-                         + w10 * np.float32(rgb_strip[j1, o + i0, ch]) + w11 * np.float32(rgb_strip[j1, o + i1, ch]))
-                    rgb_out[v, r, c, ch] = np.uint8(p + half)
+                    p = w00 * t00[ch] + w01 * t01[ch] + w10 * t10[ch] + w11 * t11[ch]
+                    orow[c, ch] = np.uint8(p + half)
                 if with_depth:
                     di = min(np.int32(su * fNd), Nd - 1)
                     dj = min(np.int32(sv * fNd), Nd - 1)
-                    depth_out[v, r, c] = np.float32(dep_strip[dj, face * Nd + di]) * zf[r, c]
+                    drow[c] = np.float32(dep_strip[dj, face * Nd + di]) * zrow[c]
 
     try:
         _KERNEL = numba.njit(parallel=True, cache=True)(kernel)
@@ -422,7 +425,7 @@ class SkyboxRenderer:
             import numba  # noqa: PLC0415
 
             numba.set_num_threads(max(1, min(int(self.threads), numba.config.NUMBA_NUM_THREADS)))
-        _numba_kernel()(M, self._x, self._y, np.ascontiguousarray(rgb_strip), dstrip, self._zf, rgb, depth,
+        _numba_kernel()(M, self._x, self._y, rgb_strip.astype(np.float32), dstrip, self._zf, rgb, depth,
                         with_depth)
         return {"rgb": rgb, "depth": depth}
 
