@@ -17,20 +17,10 @@ from __future__ import annotations
 
 import argparse
 import os
-import time
 
 import numpy as np
 
-
-def _timed(fn, repeat: int = 2) -> tuple[float, float]:
-    """(best wall seconds, CPU seconds of that run) after one warm-up call."""
-    fn()
-    runs = []
-    for _ in range(repeat):
-        t0, c0 = time.perf_counter(), time.process_time()
-        fn()
-        runs.append((time.perf_counter() - t0, time.process_time() - c0))
-    return min(runs)
+from bench_skybox import _best as _timed  # best wall time of repeated calls, with its CPU time
 
 
 def main() -> None:
