@@ -26,6 +26,13 @@ def render_shard(scan: str):
     return RenderViewsScan(scan=scan, width=r.width, height=r.height)
 
 
+def _view_scans() -> list[str]:
+    """The scans RenderViews renders: the embedded world's, or the connectivity folder's."""
+    from tasks.world import RenderViews
+
+    return RenderViews().scans()
+
+
 class ViewFeaturesScan(Stage):
     """ViewFeatures for one scan of rendered views (descriptor / resnet152 backends)."""
 
@@ -237,7 +244,9 @@ def _train_scans_from_config() -> list[str]:
 
 
 class PrecomputeBoxesScan(Stage):
-    """Detections + ROI features for every view of one scan."""
+    """Detections + ROI features for every view of one scan. On the embedded world also the
+    instance-buffer boxes (measurement only); on real views (a user's skyboxes) there is no
+    ground truth and ``ground_truth_boxes.parquet`` is empty."""
 
     stage = "boxes"
     shard_key = "scan"
@@ -256,6 +265,8 @@ class PrecomputeBoxesScan(Stage):
         return device_fingerprint(self) if self.backend == "detector" else {}
 
     def requires(self):
+        if dataset().name != "synthetic":
+            return {"render": render_shard(self.scan)}
         from tasks.world import BuildWorld
 
         reqs = {"render": render_shard(self.scan), "world": BuildWorld()}
@@ -282,8 +293,9 @@ class PrecomputeBoxesScan(Stage):
             ckpt = Path(self.checkpoint) if self.checkpoint else d["detector"] / "detector.pt"
             model, meta = detection.load_detector(ckpt, device=resolve(self.device))
             names = list(meta["class_names"])
-        gt_names = [detection.BACKGROUND] + _world_classes(d["world"])
-        coo = _class_of_object(d["world"], gt_names)
+        real = "world" not in d
+        gt_names = [detection.BACKGROUND] + ([] if real else _world_classes(d["world"]))
+        coo = {} if real else _class_of_object(d["world"], gt_names)
         rng = np.random.default_rng(0)
         dets, gts, empty = [], [], 0
         with h5py.File(out.path("roi_features.h5"), "w") as f:
@@ -302,12 +314,15 @@ class PrecomputeBoxesScan(Stage):
                 table = table.assign(scan=self.scan, viewpoint=vp, roi_row=np.arange(len(table)))
                 dets.append(table)
                 f.create_dataset(f"{self.scan}_{vp}", data=np.asarray(feats, np.float32))
-                # ground-truth boxes from the instance buffer: only to *measure* detection
-                g = detection.gt_objects_table(v["instance"], coo, min_pixels=20, scan=self.scan)
-                gts.append(g.assign(scan=self.scan, viewpoint=vp, class_name=np.asarray(gt_names, object)[g["class_id"]]))
+                if not real:  # ground-truth boxes from the instance buffer: only to *measure* detection
+                    g = detection.gt_objects_table(v["instance"], coo, min_pixels=20, scan=self.scan)
+                    gts.append(g.assign(scan=self.scan, viewpoint=vp,
+                                        class_name=np.asarray(gt_names, object)[g["class_id"]]))
                 self.progress(n + 1, len(vps), f"{self.scan} viewpoints")
         out.write_parquet("detections.parquet", pd.concat(dets, ignore_index=True))
-        out.write_parquet("ground_truth_boxes.parquet", pd.concat(gts, ignore_index=True))
+        gt_cols = detection.GT_COLUMNS + ["scan", "viewpoint", "class_name"]
+        out.write_parquet("ground_truth_boxes.parquet",
+                          pd.concat(gts, ignore_index=True) if gts else pd.DataFrame(columns=gt_cols))
         out.write_json("stats.json", {"viewpoints": len(vps), "views": 36 * len(vps), "empty_views": int(empty)})
 
 
@@ -364,10 +379,14 @@ class PrecomputeBoxes(ShardedStage):
 
     def upstream(self):
         real = dataset().name != "synthetic"
-        if real != (self.backend == "reverie"):
-            raise ValueError(f"[PrecomputeBoxes] backend={self.backend} on dataset {dataset().name}: real R2R has no "
-                             "view images here, so it reads REVERIE's boxes (backend = reverie, as configs/r2r.cfg "
-                             "sets); the embedded world uses detector or groundtruth")
+        if self.backend == "reverie" and not real or self.backend == "groundtruth" and real:
+            raise ValueError(f"[PrecomputeBoxes] backend={self.backend} on dataset {dataset().name}: reverie reads "
+                             "REVERIE's boxes of real R2R viewpoints (configs/r2r.cfg); groundtruth reads the "
+                             "embedded world's instance buffers")
+        if self.backend == "detector" and real and not self.checkpoint:
+            raise ValueError("[PrecomputeBoxes] backend = detector on real views needs checkpoint = <file>: a "
+                             "torchvision COCO detector file (e.g. fasterrcnn_resnet50_fpn_v2_coco-dd69338a.pth from "
+                             "the torch cache) or one of TrainDetector's; TrainDetector trains on the embedded world")
         return {"import": ImportDataset()}
 
     def reverie_paths(self) -> dict[str, Path]:
@@ -390,13 +409,11 @@ class PrecomputeBoxes(ShardedStage):
             from pipeline.dataset import connectivity
 
             return [self.reverie_shard(s) for s in connectivity.list_scans(Path(dataset().data_dir) / "connectivity")]
-        from tasks.world import world_scans
-
         return [PrecomputeBoxesScan(scan=s, backend=self.backend, checkpoint=self.checkpoint, top_k=self.top_k,
                                     score_threshold=self.score_threshold, batch_size=self.batch_size,
                                     jitter_px=self.jitter_px, miss_rate=self.miss_rate, threads=self.threads,
                                     device=self.device)
-                for s in world_scans()]
+                for s in _view_scans()]
 
     def merge(self, out, shards):
         if self.backend == "reverie":
@@ -413,6 +430,15 @@ class PrecomputeBoxes(ShardedStage):
                 with h5py.File(t.path("roi_features.h5"), "r") as s:
                     for k in s:
                         f.create_dataset(k, data=s[k][()])
+        stats = [json.loads(t.path("stats.json").read_text()) for t in shards]
+        counts = {"backend": self.backend, "views": sum(s["views"] for s in stats),
+                  "empty_views": sum(s["empty_views"] for s in stats), "detections": len(dets)}
+        if dataset().name != "synthetic":  # a user's views: no ground truth to measure against
+            out.write_parquet("per_class.parquet", pd.DataFrame(columns=["class_name", "n_det"]).astype({"n_det": int})
+                              if not len(dets) else dets.groupby("class_name").size().rename("n_det").reset_index())
+            out.write_json("quality.json", {**counts, "checkpoint": self.checkpoint, "ground_truth": None,
+                                            "classes": int(dets["class_name"].nunique())})
+            return
         unseen = _unseen_scans()
         # compare by class name: a user checkpoint may number its classes differently from the
         # world; a name the world does not use gets an id no ground truth has
@@ -422,12 +448,10 @@ class PrecomputeBoxes(ShardedStage):
         q = detection.evaluate_detections(ev[ev.scan.isin(unseen)], gts[gts.scan.isin(unseen)], iou=0.5,
                                           keys=["scan", "viewpoint", "view"])
         out.write_parquet("per_class.parquet", q["per_class"])
-        stats = [json.loads(t.path("stats.json").read_text()) for t in shards]
         out.write_json("quality.json", {
             "backend": self.backend, "split": "val_unseen", "iou": 0.5, "precision": q["precision"],
             "recall": q["recall"], "mAP": q["mAP"], "tp": q["tp"], "n_det": q["n_det"], "n_gt": q["n_gt"],
-            "views": sum(s["views"] for s in stats), "empty_views": sum(s["empty_views"] for s in stats),
-            "detections": len(dets)})
+            "views": counts["views"], "empty_views": counts["empty_views"], "detections": len(dets)})
 
     def _merge_reverie(self, out, shards):
         from pipeline.perception import reverie
@@ -499,7 +523,10 @@ class ReverieBoxesScan(Stage):
 
 
 class LiftBoxesScan(Stage):
-    """objects3d for one scan: every detection lifted with its view's depth."""
+    """objects3d for one scan: every detection lifted with its view's depth. On the embedded
+    world the fusion's amodal priors come from the train houses' ground truth and each box is
+    matched to its ground-truth object (measurement only); real views have neither, so their
+    objects are lifted and fused without the priors and ``gt_object_id`` is -1."""
 
     stage = "lift"
     shard_key = "scan"
@@ -510,10 +537,13 @@ class LiftBoxesScan(Stage):
     amodal_depth = luigi.BoolParameter(default=True)
 
     def requires(self):
-        from tasks.world import BuildWorld
-
         boxes = [t for t in PrecomputeBoxes().shards() if t.scan == self.scan][0]
-        return {"boxes": boxes, "render": render_shard(self.scan), "import": ImportDataset(), "world": BuildWorld()}
+        reqs = {"boxes": boxes, "render": render_shard(self.scan), "import": ImportDataset()}
+        if dataset().name == "synthetic":
+            from tasks.world import BuildWorld
+
+            reqs["world"] = BuildWorld()
+        return reqs
 
     def build(self, out):
         from pipeline.perception import camera, lift, lift_fusion, lift_quality
@@ -526,12 +556,15 @@ class LiftBoxesScan(Stage):
         height = dict(zip(vps[vps.scan == self.scan].viewpoint, vps[vps.scan == self.scan].height))
         h5 = d["render"] / "views.h5"
         heads, elevs = camera.view_angles()
-        # amodal floor completion: classes standing on the floor in the TRAIN houses' ground truth
-        gt_objects = pd.read_parquet(d["world"] / "ground_truth" / "objects.parquet")
-        floor = lift_fusion.floor_standing_classes(gt_objects, vps, _train_scans_from_config()) if self.fuse_views else []
-        # amodal depth: class thickness of the TRAIN houses for faces seen head-on (pipeline/perception/lift_fusion.py)
-        depth_prior = (lift_fusion.class_depth_prior(gt_objects, _train_scans_from_config())
-                       if self.fuse_views and self.amodal_depth else None)
+        floor, depth_prior = [], None
+        if "world" in d:
+            # amodal floor completion: classes standing on the floor in the TRAIN houses' ground truth
+            gt_objects = pd.read_parquet(d["world"] / "ground_truth" / "objects.parquet")
+            if self.fuse_views:
+                floor = lift_fusion.floor_standing_classes(gt_objects, vps, _train_scans_from_config())
+            # amodal depth: class thickness of the TRAIN houses for faces seen head-on (lift_fusion.py)
+            if self.fuse_views and self.amodal_depth:
+                depth_prior = lift_fusion.class_depth_prior(gt_objects, _train_scans_from_config())
         frames = []
         groups = list(dets.groupby("viewpoint", sort=True))
         for n, (vp, dv) in enumerate(groups):
@@ -592,10 +625,8 @@ class LiftBoxes(ShardedStage):
         if boxes.backend == "reverie":
             objpos = str(boxes.reverie_paths()["objpos"])
             return [ReverieLiftScan(scan=t.scan, objpos=objpos) for t in boxes.shards()]
-        from tasks.world import world_scans
-
         return [LiftBoxesScan(scan=s, min_points=self.min_points, backend=self.backend,
-                              fuse_views=self.fuse_views, amodal_depth=self.amodal_depth) for s in world_scans()]
+                              fuse_views=self.fuse_views, amodal_depth=self.amodal_depth) for s in _view_scans()]
 
     def merge(self, out, shards):
         from pipeline.perception import lift_fusion, lift_quality
@@ -603,6 +634,12 @@ class LiftBoxes(ShardedStage):
         d = self.input_dirs()
         obj = pd.concat([pd.read_parquet(t.path("objects3d.parquet")) for t in shards], ignore_index=True)
         out.write_parquet("objects3d.parquet", obj)
+        if dataset().name != "synthetic" and PrecomputeBoxes().backend != "reverie":  # a user's views
+            out.write_json("quality.json", {
+                "backend": PrecomputeBoxes().backend, "boxes": len(obj), "valid": int(obj["valid"].astype(bool).sum()),
+                "invalid": obj.loc[~obj["valid"].astype(bool), "reason"].value_counts().to_dict(),
+                "ground_truth": None, "amodal_priors": "none (they come from the embedded world's train houses)"})
+            return
         if dataset().name != "synthetic":
             from pipeline.perception import reverie
 

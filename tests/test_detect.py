@@ -373,3 +373,87 @@ def test_real_views_end_to_end(tmp_path):
     np.testing.assert_allclose(again, res.roi_features, rtol=1e-3, atol=1e-4)
     # boxes are in 640x480 input pixels, not in the model's resized 128x96 frame
     assert t["x2"].max() > 200 and t["y2"].max() > 150
+
+
+# -- torchvision's COCO detectors, from their own files ------------------------------
+
+def _torchvision_file(arch: str, path: Path, frozen_bn: bool = False) -> Path:
+    """A bare state dict as torchvision publishes it (random values: the published weights
+    cannot be downloaded here); ``frozen_bn`` drops num_batches_tracked like the v1 files."""
+    import torchvision.models.detection as tvd
+
+    torch.manual_seed(0)
+    state = getattr(tvd, arch)(weights=None, weights_backbone=None, num_classes=91).state_dict()
+    if frozen_bn:
+        state = {k: v for k, v in state.items() if not k.endswith("num_batches_tracked")}
+    torch.save(state, path)
+    return path
+
+
+def test_torchvision_coco_files_load_by_path(tmp_path):
+    from pipeline.perception.detection import TORCHVISION_COCO_FILES, coco_class_names, torchvision_arch
+
+    names = coco_class_names()
+    assert len(names) == 91 and names[0] == BACKGROUND and names[62] == "chair" and names[67] == "dining table"
+    for arch, frozen in (("fasterrcnn_resnet50_fpn_v2", False), ("fasterrcnn_resnet50_fpn", True)):
+        p = _torchvision_file(arch, tmp_path / TORCHVISION_COCO_FILES[arch], frozen_bn=frozen)
+        assert torchvision_arch(torch.load(p, weights_only=True)) == arch
+        model, info = load_detector(p, names)
+        assert info["arch"] == arch and info["format"] == "torchvision" and info["class_names"] == names
+        assert info["build"]["min_size"] == 800 and not model.training and str(p) == info["path"]
+        p.unlink()
+    # another class count: a bare state dict names no classes
+    import torchvision.models.detection as tvd
+
+    bad = tmp_path / "five.pth"
+    torch.save(tvd.fasterrcnn_mobilenet_v3_large_fpn(weights=None, weights_backbone=None, num_classes=5).state_dict(), bad)
+    with pytest.raises(DetectorError, match=r"five.pth.*91 COCO classes.*5 classes"):
+        load_detector(bad)
+    # a dict that is neither format: our format's first missing key is named
+    torch.save({"model": 1}, bad)
+    with pytest.raises(DetectorError, match=r"five.pth.*format"):
+        load_detector(bad)
+
+
+def test_torchvision_coco_detector_on_the_real_panorama(tmp_path):
+    """The COCO path on real 640x480 views: a mobilenet file (random values) loads, runs and
+    names its boxes with COCO classes. With torchvision's published v2 weights in the torch
+    cache, the boxes of the classes the panorama's semantic images share with COCO land on
+    pixels of that class; without them that check is skipped: the pretrained run is untested."""
+    from pipeline.perception.detection import TORCHVISION_COCO_FILES, coco_class_names
+
+    if not REAL_VIEWS.is_dir():
+        pytest.skip("shared data absent")
+    imgs = load_real_views(REAL_VIEWS, [13])
+    p = _torchvision_file("fasterrcnn_mobilenet_v3_large_fpn", tmp_path / "mobilenet.pth")
+    model, info = load_detector(p)
+    res = detect_views(model, imgs, top_k=6, score_threshold=0.0, class_names=info["class_names"])
+    t = res.table
+    assert len(t) == 6 and set(t["class_name"]) <= set(coco_class_names()) and res.roi_features.shape == (6, 1024)
+    assert (t["x1"] >= 0).all() and (t["x2"] <= 640).all() and (t["y2"] <= 480).all()
+
+    import torch.hub
+
+    weights = Path(torch.hub.get_dir()) / "checkpoints" / TORCHVISION_COCO_FILES["fasterrcnn_resnet50_fpn_v2"]
+    if not weights.is_file():
+        pytest.skip(f"COCO-pretrained weights absent ({weights}): the pretrained run on the real panorama is untested")
+    import json
+
+    from PIL import Image
+
+    colours = json.loads((REAL_VIEWS.parent / "label2color.json").read_text())
+    coco_to_mp = {"chair": "chair", "couch": "sofa", "bed": "bed", "dining table": "table", "toilet": "toilet",
+                  "tv": "tv_monitor", "potted plant": "plant", "sink": "sink"}
+    model, info = load_detector(weights)
+    views = list(range(12, 24))
+    res = detect_views(model, load_real_views(REAL_VIEWS, views), top_k=6, score_threshold=0.5,
+                       class_names=info["class_names"])
+    hits = n = 0
+    for r in res.table[res.table["class_name"].isin(list(coco_to_mp))].itertuples():
+        sem = np.asarray(Image.open(REAL_VIEWS / "semantic" / f"{views[r.view]}.png").convert("RGB"))
+        c = colours[coco_to_mp[r.class_name]]
+        box = sem[int(r.y1):int(r.y2) + 1, int(r.x1):int(r.x2) + 1]
+        share = (box == [c["R"], c["G"], c["B"]]).all(-1).mean()
+        n += 1
+        hits += share >= 0.2
+    assert n >= 3 and hits / n >= 0.6, f"{hits} of {n} COCO boxes on pixels of their class"

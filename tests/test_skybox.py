@@ -400,3 +400,54 @@ def test_render_views_on_real_data_layout(world, direct, tmp_path):
     assert (v["instance"] == -1).all()
     assert sb.compare_views(v, direct[pano])["psnr"] >= 30.0
     assert json.loads((art / "render" / "skybox_quality.json").read_text())["skipped_viewpoints"] == 0
+
+
+@pytest.mark.slow
+def test_detector_and_lifting_on_real_data_layout(world, tmp_path):
+    """A user's own views: ``[dataset] name = r2r``, views rendered from the skyboxes, then
+    ``PrecomputeBoxes`` with a detector checkpoint given by path and ``LiftBoxes`` with the
+    views' depth, no embedded world anywhere: detections on every viewpoint, lifted objects
+    with positions, no ground truth (empty table, gt_object_id -1), quality files that say so."""
+    from pipeline_env import luigi_cmd, write_cfg
+    import pandas as pd
+    import torch
+
+    from pipeline.perception.detection import BACKGROUND, build_detector, build_kwargs, save_detector
+
+    data = tmp_path / "data"
+    (data / "connectivity").mkdir(parents=True)
+    (data / "R2R").mkdir()
+    scan = world["house"].scan
+    shutil.copy(world["conn"], data / "connectivity" / world["conn"].name)
+    (data / "connectivity" / "scans.txt").write_text(f"{scan}\n")
+    vps = sorted(world["poses"])
+    (data / "R2R" / "R2R_val_seen.json").write_text(json.dumps([{
+        "distance": 2.0, "scan": scan, "path_id": 1, "path": vps[:2], "heading": 0.0,
+        "instructions": ["walk past the table and stop by the chair ."]}]))
+    names = [BACKGROUND, "chair", "table"]
+    build = build_kwargs(len(names), min_size=120, max_size=160)
+    torch.manual_seed(0)
+    ckpt = save_detector(build_detector(**build), tmp_path / "detector.pt", names, build)
+    write_cfg(tmp_path, f"[dataset]\nname = r2r\ndata_dir = {data}\n[ImportDataset]\nsplits = [\"val_seen\"]\n"
+                        f"check_hops = false\n[RenderViews]\nsource = skybox\nskybox_dir = {world['skybox_dir']}\n"
+                        f"width = {W}\nheight = {H}\n[PrecomputeBoxes]\nbackend = detector\ncheckpoint = {ckpt}\n"
+                        "score_threshold = 0.0\n")
+    luigi_cmd(tmp_path, "LiftBoxes")
+    luigi_cmd(tmp_path, "PrecomputeBoxes")  # the merged table (LiftBoxes reads the shards)
+    art = tmp_path / "artifacts" / "r2r"
+    det = pd.read_parquet(art / "boxes" / "detections.parquet")
+    assert sorted(det["viewpoint"].unique()) == vps and set(det["class_name"]) <= {"chair", "table"}
+    assert len(pd.read_parquet(art / "boxes" / "ground_truth_boxes.parquet")) == 0
+    q = json.loads((art / "boxes" / "quality.json").read_text())
+    assert q["ground_truth"] is None and q["detections"] == len(det) and q["views"] == 36 * len(vps)
+    obj = pd.read_parquet(art / "lift" / "objects3d.parquet")
+    assert len(obj) == len(det) and (obj["gt_object_id"] == -1).all() and obj["valid"].astype(bool).any()
+    ok = obj[obj["valid"].astype(bool)]
+    assert np.isfinite(ok[["distance", "pos_x", "pos_y", "pos_z"]].to_numpy(float)).all()
+    assert json.loads((art / "lift" / "quality.json").read_text())["ground_truth"] is None
+    # backend = detector on real views without a checkpoint: TrainDetector has no real images
+    write_cfg(tmp_path, f"[dataset]\nname = r2r\ndata_dir = {data}\nroot = {tmp_path / 'other'}\n"
+                        f"[RenderViews]\nsource = skybox\nskybox_dir = {world['skybox_dir']}\n"
+                        "[PrecomputeBoxes]\nbackend = detector\n")
+    p = luigi_cmd(tmp_path, "PrecomputeBoxes", check=False)
+    assert p.returncode != 0 and "needs checkpoint" in p.stdout + p.stderr

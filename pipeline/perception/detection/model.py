@@ -3,7 +3,9 @@
 Weights never come from the network: every builder is called with ``weights=None`` and
 ``weights_backbone=None`` (the machines are offline, and a hub download would make a run
 depend on something outside the pipeline). A trained detector is a user file written by
-:func:`save_detector` (usually by ``train_detector``) and read by :func:`load_detector`.
+:func:`save_detector` (usually by ``train_detector``) and read by :func:`load_detector`, which
+also reads torchvision's published COCO detectors as they sit in the torch cache (bare state
+dicts such as ``fasterrcnn_resnet50_fpn_v2_coco-dd69338a.pth``, a user's file).
 
 The defaults are sized for CPU runs on 160x120 renders: the ``fasterrcnn_tiny`` arch
 (:mod:`.tiny`: a seven-layer backbone with stride-8/16 maps, anchors 8..128 px) at the
@@ -41,6 +43,14 @@ _ARCH_DEFAULTS = {
 }
 CHECKPOINT_FORMAT = 1
 _REQUIRED_KEYS = ("format", "model_state", "arch", "class_names", "build")
+# torchvision's COCO-trained Faster R-CNNs, as their files are named in the torch cache
+# (``torch.hub.get_dir()/checkpoints``); :func:`load_detector` takes any of them by path
+TORCHVISION_COCO_FILES = {
+    "fasterrcnn_resnet50_fpn_v2": "fasterrcnn_resnet50_fpn_v2_coco-dd69338a.pth",
+    "fasterrcnn_resnet50_fpn": "fasterrcnn_resnet50_fpn_coco-258fb6c6.pth",
+    "fasterrcnn_mobilenet_v3_large_fpn": "fasterrcnn_mobilenet_v3_large_fpn-fb6a3cc7.pth",
+}
+_COCO_CLASSES = 91  # COCO's 80 categories under their original ids 1..90, "N/A" for the unused
 
 
 class DetectorError(InputError):
@@ -164,13 +174,11 @@ def save_detector(model: nn.Module, path: str | os.PathLike, class_names: list[s
     return atomic_write(path, lambda tmp: torch.save(ckpt, tmp))
 
 
-def read_checkpoint(checkpoint_path: str | os.PathLike) -> dict:
-    """The checkpoint dict, validated for its keys (no model built)."""
-    path = Path(checkpoint_path)
+def _load_file(path: Path):
     if not path.is_file():
         raise DetectorError(path, None, None,
-                            "an existing detector checkpoint written by train_detector "
-                            "(weights from a user file; no hub download)", "no such file")
+                            "an existing detector checkpoint written by train_detector, or a torchvision COCO "
+                            "detector file (weights from a user file; no hub download)", "no such file")
     try:
         # weights_only: a checkpoint is tensors + plain Python; never unpickle arbitrary code.
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
@@ -178,6 +186,58 @@ def read_checkpoint(checkpoint_path: str | os.PathLike) -> dict:
         raise DetectorError(path, None, None, "a torch.save'd detector checkpoint", f"{type(e).__name__}: {e}") from e
     if not isinstance(ckpt, dict):
         raise DetectorError(path, None, None, "a dict checkpoint", type(ckpt).__name__)
+    return ckpt
+
+
+def torchvision_arch(state: dict) -> str | None:
+    """The torchvision Faster R-CNN builder a bare state dict belongs to, told by its keys
+    (v2's two-conv RPN head, the ResNet or MobileNet trunk), or None for anything else."""
+    if "roi_heads.box_predictor.cls_score.weight" not in state or "format" in state:
+        return None
+    if "backbone.body.conv1.weight" in state:
+        return "fasterrcnn_resnet50_fpn_v2" if "rpn.head.conv.1.0.weight" in state else "fasterrcnn_resnet50_fpn"
+    if "backbone.body.0.0.weight" in state:
+        return "fasterrcnn_mobilenet_v3_large_fpn"
+    return None
+
+
+def coco_class_names() -> list[str]:
+    """torchvision's COCO_V1 category names by class id (``__background__`` first, "N/A" for
+    the ids COCO leaves unused): the class ids of every torchvision COCO detector."""
+    from torchvision.models.detection import FasterRCNN_ResNet50_FPN_V2_Weights  # noqa: PLC0415
+
+    return list(FasterRCNN_ResNet50_FPN_V2_Weights.COCO_V1.meta["categories"])
+
+
+def _load_torchvision(path: Path, state: dict, arch: str) -> tuple[nn.Module, dict]:
+    """A torchvision COCO detector from its published state dict, at torchvision's own input
+    size (800 px on the short side) and settings, class names from its COCO_V1 meta."""
+    from torchvision.models.detection import faster_rcnn  # noqa: PLC0415
+
+    key = "roi_heads.box_predictor.cls_score.weight"
+    n = int(state[key].shape[0])
+    if n != _COCO_CLASSES:
+        raise DetectorError(path, None, key, f"{_COCO_CLASSES} COCO classes (a bare torchvision state dict names no "
+                            "classes: save another class set with save_detector(class_names=...))", f"{n} classes")
+    model = getattr(faster_rcnn, arch)(weights=None, weights_backbone=None, num_classes=n)
+    # the v1 files were saved with frozen BatchNorm, which has no num_batches_tracked; in
+    # eval mode an ordinary BatchNorm with the same statistics computes the same
+    missing, unexpected = model.load_state_dict(state, strict=False)
+    missing = [k for k in missing if not k.endswith("num_batches_tracked")]
+    if missing or unexpected:
+        raise DetectorError(path, None, "state dict", f"the keys of torchvision's {arch}",
+                            f"missing {missing[:3]}, unexpected {unexpected[:3]}")
+    t = model.transform
+    info = {"format": "torchvision", "arch": arch, "class_names": coco_class_names(),
+            "build": {"arch": arch, "num_classes": n, "min_size": int(t.min_size[0]), "max_size": int(t.max_size)},
+            "training": {"source": "torchvision COCO_V1 weights"}}
+    return model, info
+
+
+def read_checkpoint(checkpoint_path: str | os.PathLike) -> dict:
+    """The checkpoint dict of our format, validated for its keys (no model built)."""
+    path = Path(checkpoint_path)
+    ckpt = _load_file(path)
     for k in _REQUIRED_KEYS:
         if k not in ckpt:
             raise DetectorError(path, None, k, "a key of the detector checkpoint format", "missing")
@@ -191,9 +251,16 @@ def load_detector(checkpoint_path: str | os.PathLike, vocab: list[str] | None = 
     """Rebuild and load a detector; returns ``(model in eval mode, checkpoint dict without
     the state)``. When ``vocab`` (class names by id, background first) is given, the
     checkpoint's ``class_names`` must have the same count and the same names, so class
-    ids mean what the caller thinks they mean."""
+    ids mean what the caller thinks they mean. A torchvision COCO file (:func:`torchvision_arch`)
+    loads as that model with :func:`coco_class_names`."""
     path = Path(checkpoint_path)
-    ckpt = read_checkpoint(path)
+    raw = _load_file(path)
+    arch = torchvision_arch(raw)
+    if arch is not None:
+        model, info = _load_torchvision(path, raw, arch)
+        ckpt = {**info, "model_state": None}
+    else:
+        model, ckpt = None, read_checkpoint(path)
     names = list(ckpt["class_names"])
     if vocab is not None:
         vocab = list(vocab)
@@ -205,6 +272,8 @@ def load_detector(checkpoint_path: str | os.PathLike, vocab: list[str] | None = 
         if diff is not None:
             raise DetectorError(path, f"class id {diff}", "class_names",
                                 f"{vocab[diff]!r} (the vocabulary's name for this id)", names[diff])
+    if model is not None:
+        return _finish(model, ckpt, path, device)
     build = dict(ckpt["build"])
     if int(build.get("num_classes", -1)) != len(names):
         raise DetectorError(path, None, "build.num_classes", f"{len(names)} (len(class_names))",
@@ -215,6 +284,10 @@ def load_detector(checkpoint_path: str | os.PathLike, vocab: list[str] | None = 
     except RuntimeError as e:
         raise DetectorError(path, None, "model_state", f"weights of a {build['arch']} as built from 'build'",
                             str(e).splitlines()[0]) from e
+    return _finish(model, ckpt, path, device)
+
+
+def _finish(model: nn.Module, ckpt: dict, path: Path, device) -> tuple[nn.Module, dict]:
     model.to(device).eval()
     info = {k: v for k, v in ckpt.items() if k != "model_state"}
     info["path"] = str(path)
