@@ -163,6 +163,10 @@ class TrainSpeaker(Stage):
     min_word_count = luigi.IntParameter(default=5, description="R2R vocabulary: words seen >= 5 times in train")
     seed = luigi.IntParameter(default=0, description="training seed (initial weights, batch order, dropout); "
                                                      "Score trains one speaker per seed of its `seeds`")
+    variant_settings = luigi.DictParameter(
+        default={}, significant=False,  # only this variant's entry is fingerprinted (fingerprint_extra)
+        description="a profile's fields for single variants, {variant: {field: value}}: over the "
+                    "[TrainSpeaker] fields, under the variant's own VARIANTS entry")
     threads = torch_threads_param()
     device = device_param()
     amp = amp_param()
@@ -174,8 +178,30 @@ class TrainSpeaker(Stage):
     def overrides(self) -> dict:
         return VARIANTS[self.variant]
 
+    def profile_settings(self) -> dict:
+        """This variant's entry of ``variant_settings``, checked against the variants and fields."""
+        vs = {k: dict(v) for k, v in dict(self.variant_settings).items()}
+        unknown = sorted(set(vs) - set(VARIANTS))
+        if unknown:
+            raise ValueError(f"[TrainSpeaker] variant_settings: {unknown} are not variants (known: {sorted(VARIANTS)})")
+        mine = vs.get(self.variant, {})
+        fields = {f.name for cls in (model_config.TrainConfig, model_config.SpeakerConfig)
+                  for f in dataclasses.fields(cls)} - _DIM_FIELDS - {"seed"}
+        bad = sorted(set(mine) - fields)
+        if bad:
+            raise ValueError(f"[TrainSpeaker] variant_settings[{self.variant!r}]: {bad} are fields of neither "
+                             f"TrainConfig nor SpeakerConfig")
+        clash = sorted(k for k in mine if k in self.overrides() and self.overrides()[k] != mine[k])
+        if clash:
+            raise ValueError(f"[TrainSpeaker] variant_settings[{self.variant!r}]: {clash} contradict the "
+                             f"variant's own entry in VARIANTS ({ {k: self.overrides()[k] for k in clash} })")
+        return mine
+
     def fingerprint_extra(self) -> dict:
-        return {"variant_overrides": self.overrides(), **device_fingerprint(self)}
+        extra = {"variant_overrides": self.overrides(), **device_fingerprint(self)}
+        if self.profile_settings():  # only when set: variants without profile settings keep their fingerprints
+            extra["variant_settings"] = self.profile_settings()
+        return extra
 
     def requires(self):
         return speaker_requires(with_pm=self.overrides().get("use_pm", False), with_objects=self.uses_objects())
@@ -195,8 +221,10 @@ class TrainSpeaker(Stage):
                  if hasattr(self, f.name) and getattr(self, f.name) is not None}
         set_m = {f.name: getattr(self, f.name) for f in dataclasses.fields(mc)
                  if hasattr(self, f.name) and getattr(self, f.name) is not None}
-        # the variant's own entry wins over a [TrainSpeaker] setting of the same field: it is
-        # what the variant is (sas_no_room has no rooms whatever the profile says)
+        # a profile's settings for this variant win over its [TrainSpeaker] settings, and the
+        # variant's own entry wins over both: it is what the variant is (sas_no_room has no rooms
+        # whatever the profile says)
+        ov = {**self.profile_settings(), **ov}
         tc = tc.replace(**{**set_t, **{k: v for k, v in ov.items() if k in {f.name for f in dataclasses.fields(tc)}},
                            "seed": self.seed})
         mc = mc.replace(**{**set_m, **{k: v for k, v in ov.items() if k in {f.name for f in dataclasses.fields(mc)}}})

@@ -197,3 +197,30 @@ def test_variant_entry_wins_over_a_profile_setting_of_the_same_field():
     tc, mc = speaker.TrainSpeaker(variant="sas_room_drop", room_dropout=0.1).configs()
     assert mc.room_dropout == 0.5
     Register.clear_instance_cache()
+
+
+def test_variant_settings_set_one_variant_and_fingerprint_only_it():
+    """[TrainSpeaker] variant_settings: a profile's field for one variant, over the section's
+    value of the field, under the variant's own entry; the other variants keep their
+    fingerprints, and a wrong variant, field or a contradiction of the entry is refused."""
+    from luigi.task_register import Register
+
+    from tasks import speaker
+
+    def make(variant, **kw):
+        Register.clear_instance_cache()
+        return speaker.TrainSpeaker(variant=variant, word_dropout=0.25, **kw)
+
+    vs = {"speaker_follower": {"word_dropout": 0.4, "feat_dropout": 0.2}}
+    assert make("speaker_follower", variant_settings=vs).configs()[0].word_dropout == 0.4
+    assert make("speaker_follower", variant_settings=vs).configs()[1].feat_dropout == 0.2
+    assert make("sas", variant_settings=vs).configs()[0].word_dropout == 0.25
+    assert make("sas", variant_settings=vs).fingerprint() == make("sas").fingerprint()
+    assert make("speaker_follower", variant_settings=vs).fingerprint() != make("speaker_follower").fingerprint()
+    for bad, says in (({"sf": {"word_dropout": 0.4}}, "not variants"),
+                      ({"sas": {"word_drop": 0.4}}, "fields of neither"),
+                      ({"sas_no_room": {"use_room": True}}, "contradict")):
+        variant = next(iter(bad))
+        with pytest.raises(ValueError, match=says):
+            make(variant if variant in speaker.VARIANTS else "sas", variant_settings=bad).configs()
+    Register.clear_instance_cache()

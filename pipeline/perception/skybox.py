@@ -383,6 +383,7 @@ class SkyboxRenderer:
             raise ValueError(f"the numba backend runs on the CPU, not on {self.device!r}")
         self.backend = backend
         self.threads = threads
+        self._tex = None  # float32 RGB strip of the numba backend, reused between viewpoints
         # per-resolution rays: camera-frame x of each column and y of each row (z = 1), and the
         # range -> z-depth factor 1 / |(x, y, 1)| (with the 0.25 mm unit folded in)
         self._x = ((np.arange(self.width) + 0.5 - K[0, 2]) / K[0, 0]).astype(np.float32)
@@ -425,8 +426,12 @@ class SkyboxRenderer:
             import numba  # noqa: PLC0415
 
             numba.set_num_threads(max(1, min(int(self.threads), numba.config.NUMBA_NUM_THREADS)))
-        _numba_kernel()(M, self._x, self._y, rgb_strip.astype(np.float32), dstrip, self._zf, rgb, depth,
-                        with_depth)
+        # the float32 texture goes into a buffer kept between calls rather than a fresh 75 MB
+        # array per 1024 px viewpoint (allocation and first-touch page faults every call)
+        if self._tex is None or self._tex.shape != rgb_strip.shape:
+            self._tex = np.empty(rgb_strip.shape, np.float32)
+        np.copyto(self._tex, rgb_strip, casting="unsafe")
+        _numba_kernel()(M, self._x, self._y, self._tex, dstrip, self._zf, rgb, depth, with_depth)
         return {"rgb": rgb, "depth": depth}
 
     def _render_torch(self, rgb_strip, dep, M) -> dict:
