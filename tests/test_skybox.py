@@ -118,8 +118,33 @@ def test_renderer_samples_the_pose_frame_direction(backend):
     want = colour(np.einsum("ji,vhwj->vhwi", R, d_world))
     assert out["rgb"].shape == (36, 48, 64, 3) and out["rgb"].dtype == np.uint8
     assert np.abs(out["rgb"] - want).max() <= 1.5  # bilinear on a smooth field, 8-bit faces
+    # (depth is interpolated in inverse face z-depth, exact on planes: a sphere is off by < 1e-4)
     np.testing.assert_allclose(out["depth"], np.broadcast_to(2.0 / np.linalg.norm(rays, axis=-1), (36, 48, 64)),
-                               rtol=1e-5)
+                               rtol=1e-4)
+
+
+@pytest.mark.parametrize("backend", ["numba", "torch"])
+def test_depth_of_a_plane_is_exact_so_lifting_sees_no_creases(backend):
+    """A floor 1.5 m below the camera: the rendered z-depth is the ray's own intersection (not the
+    nearest texel's, a staircase whose second differences LiftBoxes would read as creases)."""
+    from pipeline.perception import lift
+
+    n = 96
+    rays = sb.face_rays(n)  # pose frame, y down
+    t = np.where(rays[..., 1] > 0, 1.5 / np.maximum(rays[..., 1], 1e-9), 0.0)
+    rng = np.where(t * np.linalg.norm(rays, axis=-1) < 12.0, t * np.linalg.norm(rays, axis=-1), 0.0)
+    depth = np.concatenate(list(np.round(rng * sb.DEPTH_UNITS_PER_M).astype(np.uint16)), axis=1)
+    sky = sb.Skybox(np.zeros((n, 6 * n, 3), np.uint8), depth)
+    R = _rotation(3)
+    out = sb.SkyboxRenderer(64, 48, backend=backend).render(sky, R)
+    K = camera.intrinsics(64, 48)
+    q = np.einsum("ji,vjk,hwk->vhwi", R, camera.view_rotations(), camera.pixel_rays(64, 48, K))
+    want = np.where(q[..., 1] > 0, 1.5 / np.maximum(q[..., 1], 1e-9), 0.0)
+    near = (want > 0) & (want < 2.5)  # from ~2.8 m on, 96 px texels spread > DEPTH_BLEND_REL: nearest
+    np.testing.assert_allclose(out["depth"][near], want[near], rtol=2e-4)
+    inner = near.copy()
+    inner[:, [0, -1], :] = inner[:, :, [0, -1]] = False
+    assert lift.blocking_pixels(out["depth"])[inner].mean() < 0.01
 
 
 def test_backends_agree():
@@ -130,7 +155,8 @@ def test_backends_agree():
     a = sb.SkyboxRenderer(80, 60, backend="numba").render(sky, R)
     b = sb.SkyboxRenderer(80, 60, backend="torch").render(sky, R)
     assert np.abs(a["rgb"].astype(int) - b["rgb"]).max() <= 1
-    assert np.mean(a["depth"] != b["depth"]) < 1e-3  # exact texel-boundary ties only
+    # texel-boundary ties only (the interpolated depth agrees to float32 rounding)
+    assert np.mean(~np.isclose(a["depth"], b["depth"], rtol=1e-5, atol=0)) < 1e-3
 
 
 # -- the embedded world's skyboxes --------------------------------------------------------------

@@ -17,10 +17,15 @@ camera frame (x right, y down, z forward) looking at the centre of face 3; face 
 v = 2(r+0.5)/N - 1. A view ray is built in the world frame (heading clockwise from +y,
 :mod:`pipeline.perception.camera`), taken to the pose frame by ``q = R.T @ d``, and looked up in
 the face of q's major axis: RGB bilinear with the coordinates clamped to the face (GL
-CLAMP_TO_EDGE), depth nearest, range x cos(angle to the optical axis) = z-depth in metres.
+CLAMP_TO_EDGE); depth in metres of z-depth, bilinear in inverse face z-depth where the 2x2
+texels are one surface (inverse depths within ``DEPTH_BLEND_REL``), nearest across depth edges
+and misses (the texel's range x cos(angle to the optical axis)). Inverse face z-depth is affine
+in the face coordinates on a plane, so flat surfaces come out exact; the nearest texel alone
+gives each pixel the range of a ray up to half a texel off its own, a staircase whose second
+differences LiftBoxes reads as creases (docs/DECISIONS.md "Skybox depth sampling").
 
-Two backends give the same images (RGB within 1 grey level from rounding, depth equal except
-at exact texel boundaries):
+Two backends give the same images (RGB within 1 grey level from rounding, depth equal to
+float32 rounding except at exact texel boundaries):
 
 - ``torch``: per-resolution camera rays, one 3x3 matrix per view (``R.T @ view_rotation``), face
   selection on the whole (36, H, W) ray block and ONE batched ``grid_sample`` over all 36 views
@@ -49,6 +54,7 @@ SMALL_FILE = "{pano}_skybox_small.jpg"
 DEPTH_FILE = "{pano}_skybox_depth_small.png"
 N_FACES = 6
 DEPTH_UNITS_PER_M = 4000.0  # 0.25 mm per unit
+DEPTH_BLEND_REL = 0.05  # 2x2 depth texels whose inverse depths spread more: a depth edge, nearest there
 DEFAULT_WIDTH, DEFAULT_HEIGHT = 640, 480
 
 # FACE_AXES[k] = columns (u direction, v direction, face centre) in the pose frame, so that
@@ -88,6 +94,24 @@ def face_ray_lengths(n: int) -> np.ndarray:
     lengths = np.linalg.norm(face_rays(n), axis=-1)
     lengths.setflags(write=False)
     return lengths
+
+
+@functools.lru_cache(maxsize=8)
+def _face_length_strip(n: int) -> np.ndarray:
+    """(n, 6n) float64 |face ray| of every texel of a strip of n px faces. Read-only."""
+    strip = np.concatenate(list(face_ray_lengths(n)), axis=1)
+    strip.setflags(write=False)
+    return strip
+
+
+def inverse_depth_strip(depth_strip: np.ndarray) -> np.ndarray:
+    """(n, 6n) float32 inverse face z-depth (|face ray| / range, per 0.25 mm unit; 0 = no
+    reading) of a uint16 range strip: the quantity that is affine across a plane."""
+    dep = np.asarray(depth_strip)
+    L = _face_length_strip(dep.shape[0])
+    out = np.zeros(dep.shape, np.float32)
+    np.divide(L, dep, out=out, where=dep > 0, casting="unsafe")
+    return out
 
 
 def lookup(q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -278,7 +302,7 @@ def _numba_kernel():
     if numba.config.THREADING_LAYER == "default":
         numba.config.THREADING_LAYER_PRIORITY = ["omp", "workqueue", "tbb"]
 
-    def kernel(M, x, y, tex, dep_strip, zf, rgb_out, depth_out, with_depth):
+    def kernel(M, x, y, tex, dep_strip, inv_strip, zf, rgb_out, depth_out, with_depth, blend):
         # float32 throughout (mixing in Python ints and floats makes numba promote to float64).
         # ``tex`` is the RGB strip as float32: a quarter faster than converting four uint8 texels
         # per channel at every pixel, with the same bits out
@@ -287,6 +311,7 @@ def _numba_kernel():
         Nd = dep_strip.shape[0]
         fN, fNd, nm1 = np.float32(N), np.float32(Nd), np.float32(N - 1)
         half, zero, one = np.float32(0.5), np.float32(0.0), np.float32(1.0)
+        per_m = np.float32(1.0 / DEPTH_UNITS_PER_M)
         for vr in numba.prange(V * H):
             v = vr // H
             r = vr - v * H
@@ -345,9 +370,29 @@ def _numba_kernel():
                     p = w00 * t00[ch] + w01 * t01[ch] + w10 * t10[ch] + w11 * t11[ch]
                     orow[c, ch] = np.uint8(p + half)
                 if with_depth:
-                    di = min(np.int32(su * fNd), Nd - 1)
-                    dj = min(np.int32(sv * fNd), Nd - 1)
-                    drow[c] = np.float32(dep_strip[dj, face * Nd + di]) * zrow[c]
+                    # bilinear in inverse face z-depth over the 2x2 texels around the ray,
+                    # extrapolated over a face's outer half texel (exact on planes up to the
+                    # border). The camera z-depth is then 1 / (t * inverse face z-depth): the
+                    # point lambda * q has face z-depth lambda * t, and lambda is the z-depth of
+                    # the camera ray (x, y, 1)
+                    gu = su * fNd - half
+                    gv = sv * fNd - half
+                    k0 = min(max(np.int32(np.floor(gu)), 0), Nd - 2)
+                    l0 = min(max(np.int32(np.floor(gv)), 0), Nd - 2)
+                    od = face * Nd + k0
+                    s00, s01 = inv_strip[l0, od], inv_strip[l0, od + 1]
+                    s10, s11 = inv_strip[l0 + 1, od], inv_strip[l0 + 1, od + 1]
+                    slo = min(min(s00, s01), min(s10, s11))
+                    shi = max(max(s00, s01), max(s10, s11))
+                    if slo > zero and shi <= slo * blend:
+                        au = gu - np.float32(k0)
+                        av = gv - np.float32(l0)
+                        iz = (one - av) * ((one - au) * s00 + au * s01) + av * ((one - au) * s10 + au * s11)
+                        drow[c] = per_m / (t * iz)
+                    else:  # a depth edge or a miss: the nearest texel, never a blend of two surfaces
+                        di = min(np.int32(su * fNd), Nd - 1)
+                        dj = min(np.int32(sv * fNd), Nd - 1)
+                        drow[c] = np.float32(dep_strip[dj, face * Nd + di]) * zrow[c]
 
     try:
         _KERNEL = numba.njit(parallel=True, cache=True)(kernel)
@@ -421,7 +466,8 @@ class SkyboxRenderer:
         else:
             rgb = np.empty((V, H, W, 3), np.uint8)
             depth = np.empty((V, H, W), np.float32) if with_depth else np.zeros((V, H, W), np.float32)
-        dstrip = np.ascontiguousarray(dep) if with_depth else np.zeros((1, 6), np.uint16)
+        dstrip = np.ascontiguousarray(dep) if with_depth else np.zeros((2, 12), np.uint16)
+        inv = inverse_depth_strip(dstrip)
         if self.threads:
             import numba  # noqa: PLC0415
 
@@ -431,7 +477,8 @@ class SkyboxRenderer:
         if self._tex is None or self._tex.shape != rgb_strip.shape:
             self._tex = np.empty(rgb_strip.shape, np.float32)
         np.copyto(self._tex, rgb_strip, casting="unsafe")
-        _numba_kernel()(M, self._x, self._y, self._tex, dstrip, self._zf, rgb, depth, with_depth)
+        _numba_kernel()(M, self._x, self._y, self._tex, dstrip, inv, self._zf, rgb, depth, with_depth,
+                        np.float32(1.0 + DEPTH_BLEND_REL))
         return {"rgb": rgb, "depth": depth}
 
     def _render_torch(self, rgb_strip, dep, M) -> dict:
@@ -459,7 +506,7 @@ class SkyboxRenderer:
             half = 0.5 / t
             su = nu * half + 0.5
             sv = nv * half + 0.5
-            del q, qx, qy, qz, ax, ay, az, isx, isy, nu, nv, t, half
+            del q, qx, qy, qz, ax, ay, az, isx, isy, nu, nv, half
             N = rgb_strip.shape[0]
             fu = (su * N - 0.5).clamp_(0, N - 1)
             fv = (sv * N - 0.5).clamp_(0, N - 1)
@@ -471,12 +518,27 @@ class SkyboxRenderer:
             out = F.grid_sample(src, grid, mode="bilinear", padding_mode="border", align_corners=True)
             rgb = (out[0].view(3, V, H, W).permute(1, 2, 3, 0) + 0.5).clamp_(0, 255).to(torch.uint8)
             if dep is not None:
+                # the numba kernel's rule: bilinear in inverse face z-depth within a surface,
+                # nearest texel across depth edges and misses
                 Nd = dep.shape[0]
                 di = (su * Nd).long().clamp_(0, Nd - 1)
                 dj = (sv * Nd).long().clamp_(0, Nd - 1)
-                idx = dj * (N_FACES * Nd) + face * Nd + di
                 dflat = torch.from_numpy(np.ascontiguousarray(dep).astype(np.int32)).to(dev).view(-1)
-                depth = dflat[idx].float() * self._tzf
+                nearest = dflat[dj * (N_FACES * Nd) + face * Nd + di].float() * self._tzf
+                del di, dj
+                inv = torch.from_numpy(inverse_depth_strip(dep)).to(dev).view(-1)
+                gu, gv = su * Nd - 0.5, sv * Nd - 0.5
+                k0 = gu.floor().clamp_(0, Nd - 2)
+                l0 = gv.floor().clamp_(0, Nd - 2)
+                base = l0.long() * (N_FACES * Nd) + face * Nd + k0.long()
+                s00, s01 = inv[base], inv[base + 1]
+                s10, s11 = inv[base + N_FACES * Nd], inv[base + N_FACES * Nd + 1]
+                au, av = gu - k0, gv - l0
+                iz = (1 - av) * ((1 - au) * s00 + au * s01) + av * ((1 - au) * s10 + au * s11)
+                slo = torch.minimum(torch.minimum(s00, s01), torch.minimum(s10, s11))
+                shi = torch.maximum(torch.maximum(s00, s01), torch.maximum(s10, s11))
+                one_surface = (slo > 0) & (shi <= slo * (1.0 + DEPTH_BLEND_REL))
+                depth = torch.where(one_surface, (1.0 / DEPTH_UNITS_PER_M) / (t * iz.clamp(min=1e-30)), nearest)
             else:
                 depth = torch.zeros((V, H, W), dtype=torch.float32, device=dev)
             return {"rgb": rgb.cpu().numpy(), "depth": depth.cpu().numpy()}
