@@ -83,7 +83,7 @@ def main() -> None:
     backends = args.backends or (["numba"] if args.device == "cpu" else ["torch"])
     dev = args.device
     gpu = torch.cuda.get_device_name(0) if dev.startswith("cuda") else None
-    print(f"skybox -> 36 views at {args.width}x{args.height} (RGB bilinear + depth nearest -> z-depth); "
+    print(f"skybox -> 36 views at {args.width}x{args.height} (RGB bilinear + z-depth, bilinear in inverse depth within a surface); "
           f"faces {args.face}, depth faces {args.depth_face}; device {dev}{f' ({gpu})' if gpu else ''}; "
           f"threads {args.threads}; best of {args.repeat}; load average {os.getloadavg()[0]:.1f} "
           f"on {os.cpu_count()} cores")
