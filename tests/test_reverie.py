@@ -379,12 +379,17 @@ def test_r2r_boxes_lift_features_and_triples_stages(tmp_path):
         assert all(t.complete() for t in (PrecomputeBoxes(), LiftBoxes(), ViewFeatures(), KnowledgeTriples()))
 
 
-def test_r2r_rejects_the_detector_backend(tmp_path):
+def test_r2r_detector_backend_needs_a_checkpoint_and_views(tmp_path):
+    """On real R2R the detector runs only on a user's views: without a checkpoint it is refused
+    naming the files to use; with one but no skybox download, RenderViews says what to set."""
     import tasks  # noqa: F401
     from tasks.perception import PrecomputeBoxes
+    from tasks.world import RenderViews
 
     cfg = tmp_path / "r2r.cfg"
     cfg.write_text(f"[dataset]\nname = r2r\ndata_dir = {DATA}\nroot = {tmp_path}\n[PrecomputeBoxes]\nbackend = detector\n")
     with luigi_config(cfg):
-        with pytest.raises(ValueError, match="backend = reverie"):
+        with pytest.raises(ValueError, match="needs checkpoint = <file>"):
             PrecomputeBoxes().upstream()
+        with pytest.raises(RuntimeError, match="source = skybox and skybox_dir"):
+            RenderViews().upstream()
