@@ -89,7 +89,7 @@ from pipeline.config import Config
 from pipeline.errors import InputError
 
 from model.checkpoint import (atomic_parquet, atomic_torch_save, check_checkpoint, load_format,
-                              rng_states, seed_all, set_rng_states)
+                              rng_states, seed_all)
 from model.config import SpeakerConfig, TrainConfig
 from model.data import SpeakerDataset, collate
 from model import device as devices
@@ -99,7 +99,7 @@ from model.reward import (RewardConfig, RewardModel, pairwise_accuracy, trajecto
                           words_of_samples, words_of_targets)
 from model.speaker import Encoded, Speaker
 from model.train import (CKPT_FORMAT, checked_val_sets, evaluate, load_checkpoint, make_sampler,
-                         plot_learning_curve, selection_metric)
+                         plot_learning_curve, resume_loop, selection_metric)
 from model.instruction_vocab import Vocab
 
 ARL_FORMAT = "sas-arl-checkpoint/2"
@@ -694,18 +694,10 @@ def train_arl(cfg: ARLConfig, speaker_checkpoint: str | Path, train_ds: SpeakerD
     pre = {"iterations": 0, "done": cfg.reward_pretrain == 0, "heldout_reward_acc": None}
     start = 0
     if ckpt is not None:
-        model.load_state_dict(ckpt["model"])
-        value_head.load_state_dict(ckpt["value_head"])
-        reward_model.load_state_dict(ckpt["reward_model"])
-        opt_policy.load_state_dict(ckpt["opt_policy"])
-        opt_value.load_state_dict(ckpt["opt_value"])
-        opt_reward.load_state_dict(ckpt["opt_reward"])
-        sampler.load_state_dict(ckpt["data_order"])
-        set_rng_states(ckpt["rng"], train_rng)
-        if ckpt["best"].get("metric") != metric and ckpt["best"].get("value") is not None:
-            raise InputError(last_path, None, "best.metric", f"model selection on {metric!r} (val sets "
-                             f"{list(sets)})", ckpt["best"].get("metric"))
-        log, best, start, pre = list(ckpt["log"]), dict(ckpt["best"]), int(ckpt["iteration"]), dict(ckpt["pretrain"])
+        log, best, start = resume_loop(ckpt, last_path, {
+            "model": model, "value_head": value_head, "reward_model": reward_model, "opt_policy": opt_policy,
+            "opt_value": opt_value, "opt_reward": opt_reward}, sampler, train_rng, metric, sets)
+        pre = dict(ckpt["pretrain"])
         best.pop("metric", None)
         ckpt = None
 

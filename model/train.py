@@ -362,6 +362,22 @@ class TrainResult:
     resumed_from: int                 # iteration the run resumed from (0: fresh)
 
 
+def resume_loop(ckpt: dict, path: Path, states: dict, sampler, train_rng: np.random.Generator, metric: str,
+                sets) -> tuple[list[dict], dict, int]:
+    """Put a training loop back where ``ckpt`` left it (speaker training and ARL alike): each
+    ``states`` object (checkpoint key -> module / optimiser / scheduler) loads its state, then
+    the data order and the RNG streams. A checkpoint that selected its best model on another
+    metric is refused, naming ``path``. Returns (log, best, iteration)."""
+    for key, obj in states.items():
+        obj.load_state_dict(ckpt[key])
+    sampler.load_state_dict(ckpt["data_order"])
+    set_rng_states(ckpt["rng"], train_rng)
+    if ckpt["best"].get("metric") != metric and ckpt["best"].get("value") is not None:
+        raise InputError(path, None, "best.metric", f"model selection on {metric!r} (val sets "
+                         f"{list(sets)})", ckpt["best"].get("metric"))
+    return list(ckpt["log"]), dict(ckpt["best"]), int(ckpt["iteration"])
+
+
 def train_speaker(cfg: TrainConfig, model_cfg: SpeakerConfig, train_ds: SpeakerDataset,
                   val_ds: SpeakerDataset | Mapping[str, SpeakerDataset] | Sequence[SpeakerDataset] | None,
                   out_dir: str | Path, progress: Callable[[int, int, dict], None] | None = None,
@@ -400,15 +416,8 @@ def train_speaker(cfg: TrainConfig, model_cfg: SpeakerConfig, train_ds: SpeakerD
     ckpt_path, ckpt = resume_point(last_path, best_path,
                                    lambda c, p: check_checkpoint(c, p, vocab, model_cfg, cfg, len(train_ds)))
     if ckpt is not None:
-        model.load_state_dict(ckpt["model"])
-        opt.load_state_dict(ckpt["optimizer"])
-        sched.load_state_dict(ckpt["scheduler"])
-        sampler.load_state_dict(ckpt["data_order"])
-        set_rng_states(ckpt["rng"], train_rng)
-        if ckpt["best"].get("metric") != metric and ckpt["best"].get("value") is not None:
-            raise InputError(ckpt_path, None, "best.metric", f"model selection on {metric!r} (val sets "
-                             f"{list(sets)})", ckpt["best"].get("metric"))
-        log, best, start = list(ckpt["log"]), dict(ckpt["best"]), int(ckpt["iteration"])
+        log, best, start = resume_loop(ckpt, ckpt_path, {"model": model, "optimizer": opt, "scheduler": sched},
+                                       sampler, train_rng, metric, sets)
         del ckpt
 
     def snapshot(it: int) -> dict:
