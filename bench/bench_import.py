@@ -6,23 +6,15 @@ Prints the best wall time over the repeats, per-part times and records/s.
 from __future__ import annotations
 
 import argparse
-import time
 from pathlib import Path
 
 from pipeline.dataset.connectivity import read_connectivity, read_room_labels
 from pipeline.dataset.importer import import_dataset
 from pipeline.dataset.r2r_json import read_fgr2r, read_r2r
+from timing import best  # noqa: E402  (bench/timing.py: the script's folder is on sys.path)
 
 ROOT = Path(__file__).resolve().parents[1]
 
-
-def best(fn, repeat):
-    times = []
-    for _ in range(repeat):
-        t = time.perf_counter()
-        out = fn()
-        times.append(time.perf_counter() - t)
-    return min(times), out
 
 
 def main():

@@ -13,13 +13,13 @@ from __future__ import annotations
 import argparse
 import os
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
 
 from pipeline.world.house import CAMERA_HEIGHT, WALL_HEIGHT, Box, Door, House, Obj, Room, Viewpoint
 from pipeline.world.render import HouseRenderer, render_house
+from timing import best  # noqa: E402  (bench/timing.py: the script's folder is on sys.path)
 
 CLASSES = ["chair", "table", "bed", "lamp", "sofa", "cabinet", "plant", "tv", "desk", "shelf"]
 
@@ -74,14 +74,6 @@ def generated_house(rng: np.random.Generator) -> House | None:
         return None
     return generate_house(rng, "benchhouse1", WorldConfig())
 
-
-def best(fn, repeat):
-    times = []
-    for _ in range(repeat):
-        t = time.perf_counter()
-        out = fn()
-        times.append(time.perf_counter() - t)
-    return min(times), out
 
 
 def main():

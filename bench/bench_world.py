@@ -10,22 +10,14 @@ from __future__ import annotations
 import argparse
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from pipeline.world.generate import WorldConfig, generate_house, house_rng, random_scan_id  # noqa: E402
 from pipeline.world.write import build_world, write_world  # noqa: E402
+from timing import best  # noqa: E402  (bench/timing.py: the script's folder is on sys.path)
 
-
-def best(fn, repeat):
-    times, out = [], None
-    for _ in range(repeat):
-        t = time.perf_counter()
-        out = fn()
-        times.append(time.perf_counter() - t)
-    return min(times), out
 
 
 def main():
