@@ -61,6 +61,13 @@ def run_info(root: Path) -> dict:
             "created": marker.get("created")}
 
 
+def decodings(root: Path) -> str:
+    """How the tree's speakers decoded (the ``decoding`` column of every Generate stage), e.g. 'greedy'."""
+    found = sorted({d for p in sorted(root.glob("generate_*/generations.parquet"))
+                    for d in pd.read_parquet(p, columns=["decoding"]).decoding.unique()})
+    return " / ".join(found) if found else "(decoding unknown: no generations found)"
+
+
 def _fmt(row: pd.Series | None) -> str:
     if row is None or pd.isna(row["value"]):
         return "–"
@@ -241,8 +248,9 @@ def results_markdown(root: Path, objs: list[str] | None = None) -> str:
            f"- Commit: `{info['commit']}`{' with local changes' if info['dirty'] else ''}",
            f"- Profile: {info['profile']}",
            f"- Seeds: {info['seeds']} (every trained model; ARL fine-tunes the first seed's speaker)",
-           "- Scores: pycocoevalcap, corpus level, one greedy generation per path against all its references, R2R "
-           "tokenisation; values in %, CIDEr x 100; `a ± b` = mean over seeds ± half the 95 % t-interval.", ""]
+           f"- Scores: pycocoevalcap, corpus level, one {decodings(root)} generation per path against all its "
+           "references, R2R tokenisation; values in %, CIDEr x 100; `a ± b` = mean over seeds ± half the 95 % "
+           "t-interval.", ""]
     for split in ("val_unseen", "val_seen"):
         if not (scores.split == split).any():
             continue
