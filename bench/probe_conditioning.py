@@ -22,8 +22,7 @@ import tasks  # noqa: E402,F401  (registers the stages)
 from model import train as model_train  # noqa: E402
 from model.data import collate  # noqa: E402
 from model.losses import lm_loss  # noqa: E402
-from tasks.generate import Generate  # noqa: E402
-from tasks.speaker import SpeakerData  # noqa: E402
+from tasks.generate import Generate, eval_data  # noqa: E402
 
 
 def losses(model, ds, batch_size: int = 64) -> tuple[float, float]:
@@ -59,8 +58,7 @@ def main() -> None:
         variant, seed = spec.split(":")
         g = Generate(variant=variant, seed=int(seed))
         model, vocab, mc = model_train.load_speaker(g.input_dirs()["model"] / "best.pt")
-        data = SpeakerData(g, use_pm=False, use_structural=mc.use_structural and mc.arch == "sas",
-                           use_semantic=(mc.use_semantic or mc.use_room) and mc.arch == "sas")
+        data = eval_data(g, mc)
         own, other = losses(model.eval(), data.dataset([args.split], vocab, args.split))
         gen = pd.read_parquet(g.stage_dir() / "generations.parquet")
         gen = gen[gen.split == args.split]

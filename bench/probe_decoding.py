@@ -25,8 +25,7 @@ import tasks  # noqa: E402,F401  (registers the stages)
 from model import decode as model_decode  # noqa: E402
 from model import train as model_train  # noqa: E402
 from pipeline.evaluation.scoring.scorer import Scorer  # noqa: E402
-from tasks.generate import Generate  # noqa: E402
-from tasks.speaker import SpeakerData  # noqa: E402
+from tasks.generate import Generate, eval_data  # noqa: E402
 
 METRICS = ("BLEU-4", "METEOR", "ROUGE-L", "CIDEr")
 
@@ -44,8 +43,7 @@ def probe(variant: str, seed: int, decodings: list[str]) -> list[dict]:
     g = Generate(variant=variant, seed=seed)
     ckpt = g.input_dirs()["model"] / "best.pt"
     model, vocab, mc = model_train.load_speaker(ckpt)
-    data = SpeakerData(g, use_pm=False, use_structural=mc.use_structural and mc.arch == "sas",
-                       use_semantic=(mc.use_semantic or mc.use_room) and mc.arch == "sas")
+    data = eval_data(g, mc)
     ds = data.dataset(["val_seen"], vocab, "val_seen")
     refs = {str(p): list(x.text) for p, x in
             data.instructions[data.instructions.split == "val_seen"].groupby("path_id")}

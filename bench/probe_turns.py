@@ -22,8 +22,7 @@ from model.data import collate  # noqa: E402
 from model.decode import decode_batch  # noqa: E402
 from pipeline.evaluation.scoring.grounding import turns  # noqa: E402
 from pipeline.language.nlp import r2r_tokenize  # noqa: E402
-from tasks.generate import Generate  # noqa: E402
-from tasks.speaker import SpeakerData  # noqa: E402
+from tasks.generate import Generate, eval_data  # noqa: E402
 
 
 def first_side(vocab, ids) -> str | None:
@@ -36,8 +35,7 @@ def probe(variant: str, seed: int, split: str = "val_unseen") -> tuple[int, int]
     g = Generate(variant=variant, seed=seed)
     model, vocab, mc = model_train.load_speaker(g.input_dirs()["model"] / "best.pt")
     model.eval()
-    data = SpeakerData(g, use_pm=False, use_structural=mc.use_structural and mc.arch == "sas",
-                       use_semantic=(mc.use_semantic or mc.use_room) and mc.arch == "sas")
+    data = eval_data(g, mc)
     ds = data.dataset([split], vocab, split)
     idx = ds.first_item_per_path()
     sided = flipped = 0

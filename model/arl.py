@@ -93,13 +93,13 @@ from model.checkpoint import (atomic_parquet, atomic_torch_save, check_checkpoin
 from model.config import SpeakerConfig, TrainConfig
 from model.data import SpeakerDataset, collate
 from model import device as devices
-from model.decode import greedy_decode
+from model.decode import generate, greedy_decode
 from model.losses import eval_mode, lm_loss, speaker_loss
 from model.reward import (RewardConfig, RewardModel, pairwise_accuracy, trajectory_visual, visual_dim,
                           words_of_samples, words_of_targets)
 from model.speaker import Encoded, Speaker
 from model.train import (CKPT_FORMAT, checked_val_sets, evaluate, load_checkpoint, make_sampler,
-                         plot_learning_curve, resume_loop, selection_metric)
+                         plot_learning_curve, quick_bleu4, quick_cider, resume_loop, selection_metric)
 from model.instruction_vocab import Vocab
 
 ARL_FORMAT = "sas-arl-checkpoint/2"
@@ -165,6 +165,10 @@ class ARLConfig(Config):
     val_batch_size: int = 32
     decode_max_len: int = 80
     best_metric: str = "bleu4"        # as TrainConfig.best_metric, on val_seen
+    # validation's BLEU-4 / CIDEr from beam search of this width (1: greedy), so the checkpoint is
+    # chosen under the decoding Generate reports with (docs/DECISIONS.md "ARL on R2R")
+    val_beam_width: int = 1
+    val_length_penalty: float = 1.0
     ckpt_every: int = 200
     log_every: int = 10
     progress_bar: bool = True
@@ -732,8 +736,21 @@ def train_arl(cfg: ARLConfig, speaker_checkpoint: str | Path, train_ds: SpeakerD
 
     def validate(rec: dict) -> None:
         for name, d in sets.items():
-            rec.update({f"{name}_{k}": v for k, v in evaluate(model, d, tf_val_cfg, amp).items()})
+            r = evaluate(model, d, tf_val_cfg, amp)
+            if cfg.val_beam_width > 1:
+                r = {**r, "greedy_bleu4": r["bleu4"], "greedy_cider": r["cider"], **beam_scores(d)}
+            rec.update({f"{name}_{k}": v for k, v in r.items()})
         heldout(rec, greedy=True)
+
+    def beam_scores(d: SpeakerDataset) -> dict[str, float]:
+        idx = d.first_item_per_path()
+        idx = idx[np.unique(np.linspace(0, len(idx) - 1, min(len(idx), cfg.val_max_paths or len(idx)))
+                            .round().astype(int))]  # evenly spaced, as evaluate()'s cap
+        gen = generate(model, d, vocab, "beam", cfg.val_batch_size, cfg.decode_max_len, cfg.val_beam_width,
+                       cfg.val_length_penalty, indices=idx, amp=amp)
+        refs = d.references()
+        hyps, rs = [t.split() for t in gen.text], [refs[p] for p in gen.path_id]
+        return {"bleu4": quick_bleu4(hyps, rs), "cider": quick_cider(hyps, rs)}
 
     def consider_best(rec: dict, it: int) -> None:
         nonlocal best

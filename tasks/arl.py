@@ -20,13 +20,15 @@ from tasks.torch_params import amp_param, device_fingerprint, device_param, set_
 # ARLConfig fields a user may set for this stage; unset (None) takes the profile's value
 TUNABLE = {"iterations": int, "alternate_every": int, "batch_size": int, "policy_lr": float, "reward_lr": float,
            "pg_weight": float, "tf_weight": float, "reward_pretrain": int, "reward_pretrain_target": float,
-           "val_every": int, "val_max_paths": int, "seed": int}
+           "val_every": int, "val_max_paths": int, "val_beam_width": int, "val_length_penalty": float, "seed": int}
 _OPTIONAL = {int: luigi.OptionalIntParameter, float: luigi.OptionalFloatParameter}
 _HELP = {"alternate_every": "switch policy/reward training every N iterations",
          "pg_weight": "weight of the policy-gradient (adversarial) term",
          "tf_weight": "weight of the teacher-forcing loss mixed in",
          "reward_pretrain": "at most this many reward-only iterations before the first policy phase",
-         "reward_pretrain_target": "the pre-training stops once the held-out (val_seen) reward accuracy reaches this"}
+         "reward_pretrain_target": "the pre-training stops once the held-out (val_seen) reward accuracy reaches this",
+         "val_beam_width": "validation BLEU-4 / CIDEr (checkpoint selection) from beam search of this width; 1: greedy",
+         "val_length_penalty": "the beam's length penalty in validation (as [Generate] length_penalty)"}
 
 
 class TrainARL(Stage):

@@ -19,8 +19,8 @@ import luigi
 import pandas as pd
 
 from dag.stage import Stage, dataset
-from tasks.generate import Generate
-from tasks.speaker import SpeakerData, speaker_requires
+from tasks.generate import Generate, eval_data
+from tasks.speaker import speaker_requires
 
 # The compared speakers of the default run (3 seeds each) and ARL from SAS; ``sas_objattn`` (our
 # object-level decoder attention, 2.3x SAS's training time) is added by listing it
@@ -397,9 +397,7 @@ class ExportAugmentation(Stage):
                                     "path_id": aug.path_id, "text": "go", "sub_instructions": [[]] * len(aug),
                                     "chunk_view": [None] * len(aug)})
         model, vocab, mc = model_train.load_speaker(d["model"] / "best.pt")
-        data = SpeakerData(self, use_pm=False, use_structural=mc.use_structural and mc.arch == "sas",
-                           use_semantic=(mc.use_semantic or mc.use_room) and mc.arch == "sas",
-                           extra=(aug, placeholder))
+        data = eval_data(self, mc, extra=(aug, placeholder))
         ds = data.dataset([aug.split.iloc[0]], vocab, "augmentation")
         t0 = time.perf_counter()
         gen = model_decode.generate(model, ds, vocab, self.decoding)

@@ -15,6 +15,14 @@ from tasks.speaker import SpeakerData, TrainSpeaker, evaluation_splits, speaker_
 from tasks.torch_params import amp_param, device_fingerprint, device_param, set_torch_threads, torch_threads_param
 
 
+def eval_data(task: Stage, mc, extra: tuple[pd.DataFrame, pd.DataFrame] | None = None) -> SpeakerData:
+    """The tables and features a trained speaker ``mc`` decodes from: no path mixing (decoding
+    reads no training items); the objects, triples and rooms only for the SAS architecture."""
+    sas = mc.arch == "sas"
+    return SpeakerData(task, use_pm=False, use_structural=mc.use_structural and sas,
+                       use_semantic=(mc.use_semantic or mc.use_room) and sas, extra=extra)
+
+
 class Generate(Stage):
     """Decode one instruction per path of every evaluation split with a trained speaker."""
 
@@ -61,8 +69,7 @@ class Generate(Stage):
         ckpt = self.input_dirs()["model"] / "best.pt"
         model, vocab, mc = model_train.load_speaker(ckpt)
         model = model.to(resolve(self.device))
-        data = SpeakerData(self, use_pm=False, use_structural=mc.use_structural and mc.arch == "sas",
-                           use_semantic=(mc.use_semantic or mc.use_room) and mc.arch == "sas")
+        data = eval_data(self, mc)
         splits = evaluation_splits(data.paths) + sorted(s for s in data.paths.split.unique() if s.startswith("r4r_"))
         frames = []
         for n, split in enumerate(splits):

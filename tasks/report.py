@@ -72,8 +72,11 @@ class Report(Stage):
                 p = t / "arl_log.parquet"
                 if p.exists():
                     arl_logs[m] = pd.read_parquet(p)
+                    sources[f"arl_logs.{m}"] = rel(p)
             else:
                 logs[m] = pd.read_parquet(t / "train_log.parquet")
+                sources[f"train_logs.{m}"] = rel(t / "train_log.parquet")
+        sources["examples"] = f"`{rel(d['import'] / 'paths.parquet')}` and each model's `generations.parquet`"
         picked = []  # how each checkpoint was selected (train summaries)
         for m in self.models:
             summ = _json(d[f"train.{m}"] / "summary.json") or {}

@@ -458,6 +458,27 @@ def test_reward_pretraining_reaches_heldout_accuracy_and_gradients_are_logged(da
     assert float(r["value_head"].net[-1].bias.detach().abs()) > 0
 
 
+def test_validation_scores_the_beam_search_generate_reports_with(data, speaker_ckpt, tmp_path):
+    from model.decode import generate
+    from model.train import _spread, evaluate, quick_bleu4, quick_cider
+
+    cfg = acfg(iterations=3, alternate_every=3, val_every=3, val_beam_width=3, val_length_penalty=1.5)
+    log = train_arl(cfg, speaker_ckpt, data["train"], data["val"], tmp_path / "arl")["log"]
+    start = log[log.iteration == 0].iloc[0]
+    model, vocab, _ = load_speaker(speaker_ckpt)
+    ds = data["val"]
+    idx = ds.first_item_per_path()[_spread(len(ds.first_item_per_path()), 3)]
+    gen = generate(model.eval(), ds, vocab, "beam", 32, 10, 3, 1.5, indices=idx)
+    hyps, refs = [t.split() for t in gen.text], [ds.references()[p] for p in gen.path_id]
+    assert start["val_bleu4"] == pytest.approx(quick_bleu4(hyps, refs))
+    assert start["val_cider"] == pytest.approx(quick_cider(hyps, refs))
+    greedy = evaluate(model, ds, TrainConfig(val_max_paths=3, val_max_instructions=6, decode_max_len=10))
+    assert start["val_greedy_bleu4"] == pytest.approx(greedy["bleu4"])
+    assert start["val_greedy_cider"] == pytest.approx(greedy["cider"])
+    assert "val_greedy_bleu4" not in train_arl(acfg(iterations=3, alternate_every=3, val_every=3), speaker_ckpt,
+                                               data["train"], data["val"], tmp_path / "greedy")["log"]
+
+
 def test_train_arl_task_applies_its_parameters_under_either_profile():
     from tasks.arl import TrainARL
 
@@ -467,6 +488,8 @@ def test_train_arl_task_applies_its_parameters_under_either_profile():
         ARLConfig.paper(arch="gru", iterations=7, pg_weight=0.5)
     cpu = TrainARL(reward="cnn", iterations=9).config()
     assert cpu.iterations == 9 and cpu.reward.arch == "cnn" and cpu.reward_pretrain > 0
+    beam = TrainARL(reward="cnn", val_beam_width=5, val_length_penalty=1.5).config()
+    assert (beam.val_beam_width, beam.val_length_penalty) == (5, 1.5) and cpu.val_beam_width == 1
 
 
 def test_old_checkpoint_formats_are_refused_with_a_clear_error(tmp_path):

@@ -365,3 +365,16 @@ def test_bootstrap_section_gives_intervals_and_verdicts(tmp_path):
     with pytest.raises(InputError, match="delta"):
         build_report(ReportInputs(dataset="r2r", scores=scores_df(), bootstrap=boot.drop(columns="delta")),
                      tmp_path / "out3")
+
+
+def test_html_shows_a_heading_once_and_wide_tables_scroll():
+    from pipeline.report.document import Document, Table
+
+    doc = Document("r")
+    doc.h(1, "Table 1")
+    doc.table(Table(["a", "b"], [["1", "2"]], caption="Table 1"))
+    doc.table(Table(["a", "b"], [["3", "4"]], caption="Other"))
+    page = doc.html()
+    assert page.count("Table 1") == 1 and "<caption>Other</caption>" in page
+    assert page.count('<div class="wide"><table>') == 2 and "overflow-x:auto" in page
+    assert "**Table 1**" in doc.markdown()  # Markdown keeps its captions

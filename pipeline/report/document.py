@@ -138,6 +138,7 @@ class Document:
     # ---------------------------------------------------------------------- HTML
     def html(self) -> str:
         body = [f"<h1>{_inline(self.title)}</h1>"]
+        heading = None  # a table captioned as the heading right above it shows the words once
         for b in self.blocks:
             kind = b[0]
             if kind == "h":
@@ -147,7 +148,7 @@ class Document:
             elif kind == "missing":
                 body.append(f'<p class="missing"><b>{_inline(b[1])}: missing.</b> {_inline(b[2])}</p>')
             elif kind == "table":
-                body.append(_html_table(b[1]))
+                body.append(_html_table(b[1], repeat_of=heading))
             elif kind == "img":
                 body.append(_html_img(b[1]))
             elif kind == "example":
@@ -158,6 +159,7 @@ class Document:
                 cap = f'<p class="caption">{_inline(ex.caption)}</p>' if ex.caption else ""
                 body.append(f'<div class="example"><h4>{_inline(ex.title)}</h4><div class="row">'
                             f'<div class="map">{fig}</div><ul class="instr">{items}</ul></div>{cap}</div>')
+            heading = b[2] if kind == "h" else None
         return ("<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">"
                 f"<title>{html.escape(self.title)}</title><style>{_CSS}</style></head>\n<body>\n"
                 + "\n".join(body) + "\n</body></html>\n")
@@ -195,9 +197,10 @@ def _inline(s) -> str:
     return _CODE.sub(r"<code>\1</code>", html.escape(str(s)))
 
 
-def _html_table(t: Table) -> str:
-    parts = ["<table>"]
-    if t.caption:
+def _html_table(t: Table, repeat_of: str | None = None) -> str:
+    # wide tables scroll inside their box instead of running off the page
+    parts = ['<div class="wide"><table>']
+    if t.caption and t.caption != repeat_of:
         parts.append(f"<caption>{_inline(t.caption)}</caption>")
     parts.append("<thead>")
     if t.groups:
@@ -207,7 +210,7 @@ def _html_table(t: Table) -> str:
     for r, kind in zip(t.rows, kinds):
         cls = f' class="{kind}"' if kind else ""
         parts.append(f"<tr{cls}>" + "".join(f"<td>{_inline(c)}</td>" for c in r) + "</tr>")
-    parts.append("</tbody></table>")
+    parts.append("</tbody></table></div>")
     tail = ([f"Source: {t.source}"] if t.source else []) + t.notes
     if tail:
         parts.append('<p class="notes">' + "<br>".join(_inline(x) for x in tail) + "</p>")
@@ -223,6 +226,7 @@ def _html_img(im: Image) -> str:
 _CSS = """
 body{font-family:sans-serif;max-width:1200px;margin:2em auto;padding:0 1em;color:#222}
 table{border-collapse:collapse;margin:1em 0 0.3em;font-size:0.85em}
+div.wide{overflow-x:auto;max-width:100%}
 th,td{border:1px solid #bbb;padding:2px 6px;text-align:right}
 th{background:#eee} td:first-child,td:nth-child(2){text-align:left}
 caption{font-weight:bold;text-align:left;padding-bottom:4px}
