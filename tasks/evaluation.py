@@ -314,7 +314,10 @@ class Score(Stage):
             from pipeline.perception import reverie
             from tasks.perception import PrecomputeBoxes
 
-            det = pd.read_parquet(d["boxes"] / "detections.parquet", columns=["scan", "viewpoint", "class_name"])
+            det = pd.read_parquet(d["boxes"] / "detections.parquet")
+            # the truth is what REVERIE lists; derived far objects (PrecomputeBoxes far_radius) are a guess
+            det = det.loc[~det["derived"].astype(bool), ["scan", "viewpoint", "class_name"]] if "derived" in det \
+                else det[["scan", "viewpoint", "class_name"]]
             mapping = reverie.read_category_mapping(PrecomputeBoxes().reverie_paths()["category_mapping"])
             classes, terms, key_of = landmarks.reverie_vocabulary(mapping, det)
             vis = landmarks.visible_keys(det, key_of)

@@ -147,6 +147,60 @@ def test_geometry_is_from_objpos_and_the_camera(real, graph):
     assert (obj["extent_x"] > 0).all() and (obj["extent_x"] < 2 * obj["distance"] * np.tan(HALF_HFOV) + 1e-9).all()
 
 
+def test_far_objects_are_derived_where_a_viewpoint_sees_them(graph, mapping):
+    scan = SCANS[0]
+    vps = graph[graph.scan == scan]
+    boxes, _ = reverie.read_scan_boxes(BBOX, scan, vps)
+    objpos = reverie.read_objpos(OBJPOS, [scan])
+    ids, vis = reverie.read_visibility(DATA / "connectivity" / f"{scan}_connectivity.json")
+    far, c = reverie.derive_far_boxes(boxes, mapping, vps, objpos, (ids, vis), 3.0)
+    assert c["derived_boxes"] == len(far) > 100 and far["derived"].all()
+    listed = set(zip(boxes.viewpoint, boxes.object_id))
+    pairs = far[["viewpoint", "object_id"]].drop_duplicates()
+    assert len(pairs) == c["derived_pairs"] and not any(p in listed for p in zip(pairs.viewpoint, pairs.object_id))
+    # the rule: within the radius, on the camera's storey, and seen through a viewpoint that lists it
+    det = reverie.to_detections(pd.concat([boxes.assign(derived=False), far]), mapping, top_k=10 ** 6)[0]
+    obj = reverie.lift(det, vps, objpos)[0]
+    d = obj[obj.derived]
+    assert (d.distance <= 3.0).all() and d.distance.median() > 2.0
+    assert ((d.pos_z >= -reverie.FLOOR_BELOW) & (d.pos_z <= reverie.FLOOR_ABOVE)).all()
+    col = {v: i for i, v in enumerate(ids)}
+    lists_at = boxes.groupby("object_id").viewpoint.agg(set)
+    for v, o in list(zip(pairs.viewpoint, pairs.object_id))[:300]:
+        assert any(vis[col[v], col[u]] for u in lists_at[o])
+    assert (d.source == reverie.DERIVED_SOURCE).all() and (obj[~obj.derived].source == reverie.SOURCE).all()
+    # each derived box is drawn where the centre projects, with the size the object has where it is listed
+    whole = ~d.truncated.to_numpy()
+    dh, de = reverie.centre_box_offsets(d)
+    assert np.median(np.abs(np.degrees(dh[whole]))) < 1 and np.median(np.abs(np.degrees(de[whole]))) < 1
+    near = obj[~obj.derived & obj.valid].sort_values(["object_id", "distance"]).drop_duplicates("object_id")
+    w = d[whole].merge(near[["object_id", "extent_x", "extent_z"]], on="object_id", suffixes=("", "_listed"))
+    assert len(w) > 50
+    np.testing.assert_allclose(w.extent_x, w.extent_x_listed, rtol=0.02)
+    np.testing.assert_allclose(w.extent_z, w.extent_z_listed, rtol=0.02)
+    # without sight of a listing viewpoint nothing is derived; radius 0 is off
+    none, _ = reverie.derive_far_boxes(boxes, mapping, vps, objpos, (ids, np.zeros_like(vis)), 3.0)
+    assert none.empty
+    assert reverie.derive_far_boxes(boxes, mapping, vps, objpos, (ids, vis), 0.0)[0].empty
+
+
+def test_top_k_keeps_reverie_boxes_before_derived_ones(mapping):
+    boxes = pd.DataFrame({"scan": "s", "viewpoint": "v", "object_id": np.arange(8, dtype=np.int64),
+                          "raw_name": "chair", "view": 13, "x": 10.0, "y": 10.0,
+                          "w": [10.0, 50, 20, 30, 40, 60, 70, 80], "h": 10.0,
+                          "derived": [False, True, False, True, False, True, True, True]})
+    d, c = reverie.to_detections(boxes, mapping, top_k=6)
+    assert d["object_id"].tolist() == [4, 2, 0, 7, 6, 5]  # the listed by area, then the derived by area
+    assert c["derived_detections"] == 3 and (d.source == np.where(d.derived, reverie.DERIVED_SOURCE, "reverie")).all()
+
+
+def test_visibility_file_errors_name_file_and_viewpoint(tmp_path):
+    f = tmp_path / "s_connectivity.json"
+    f.write_text(json.dumps([{"image_id": "a", "visible": [True, False]}, {"image_id": "b", "visible": [True]}]))
+    with pytest.raises(InputError, match="s_connectivity.json.*b"):
+        reverie.read_visibility(f)
+
+
 def test_roi_features_and_view_descriptors(real):
     det, _, _ = real
     g = glove.load_glove(vocab=reverie.class_words(det["class_name"].unique()))
@@ -393,3 +447,35 @@ def test_r2r_detector_backend_needs_a_checkpoint_and_views(tmp_path):
             PrecomputeBoxes().upstream()
         with pytest.raises(RuntimeError, match="source = skybox and skybox_dir"):
             RenderViews().upstream()
+
+
+def test_far_objects_through_the_stages(tmp_path):
+    """PrecomputeBoxes far_radius on two scans: derived rows in detections and objects3d, counted in
+    quality.json; Score's landmark truth stays REVERIE's own boxes."""
+    import luigi
+
+    import tasks  # noqa: F401
+    from tasks.perception import LiftBoxes, PrecomputeBoxes
+
+    data = _small_r2r(tmp_path)
+    cfg = tmp_path / "r2r.cfg"
+    cfg.write_text(f"[dataset]\nname = r2r\ndata_dir = {data}\nroot = {tmp_path / 'artifacts'}\n"
+                   f"[PrecomputeBoxes]\nbackend = reverie\nreverie_dir = {DATA / 'REVERIE'}\n"
+                   f"category_mapping = {MAPPING}\nfar_radius = 3.0\n")
+    with luigi_config(cfg):
+        assert luigi.build([PrecomputeBoxes(), LiftBoxes()], local_scheduler=True, workers=1, log_level="WARNING")
+        root = tmp_path / "artifacts" / "r2r"
+        det = pd.read_parquet(root / "boxes" / "detections.parquet")
+        obj = pd.read_parquet(root / "lift" / "objects3d.parquet")
+        q = json.loads((root / "boxes" / "quality.json").read_text())
+        assert q["far_radius"] == 3.0 and q["counts"]["derived_detections"] == det["derived"].sum() > 0
+        assert (det.loc[det.derived, "source"] == reverie.DERIVED_SOURCE).all()
+        assert obj["derived"].tolist() == det["derived"].tolist() and obj["valid"].all()
+        # per view the derived boxes come after REVERIE's own
+        first_derived = det[det.derived].groupby(["scan", "viewpoint", "view"]).det.min()
+        last_own = det[~det.derived].groupby(["scan", "viewpoint", "view"]).det.max()
+        both = first_derived.index.intersection(last_own.index)
+        assert len(both) and (first_derived[both] > last_own[both]).all()
+        with h5py.File(root / "boxes" / "roi_features.h5") as f:
+            for (s, v), n in det.groupby(["scan", "viewpoint"]).size().items():
+                assert f[f"{s}_{v}"].shape[0] == n

@@ -30,6 +30,9 @@ This module turns them into the canonical tables the detector path writes:
   ``object_group``, the lifting stage's "same object across views" column) in every view.
 - :func:`view_descriptors` -> a per-view stand-in for a ResNet feature for every speaker: the
   classes visible in each view, weighted by box area.
+- :func:`derive_far_boxes` (``[PrecomputeBoxes] far_radius``, off by default) -> objects placed at
+  farther viewpoints that see them, ``derived`` = True, ``source`` = "reverie_derived"; they rank
+  after REVERIE's own boxes in the top-K and are never the truth of Score's landmark figures.
 
 Size estimate. Per view the box spans the angles ``a_w = atan((x2 - W/2)/f) - atan((x1 -
 W/2)/f)`` and ``a_h`` likewise in y; at the centre's distance ``d`` that is ``w = 2 d tan(a_w /
@@ -72,14 +75,18 @@ BBOX_SUBDIR = "BBox"
 OBJPOS_FILE = "objpos.json"
 N_MPCAT40 = 42  # mpcat40 indices 0 (void) .. 41 (unlabeled)
 
+DERIVED_SOURCE = "reverie_derived"
+# a derived object's centre lies between 2 m below and 1 m above the camera (~1.5 m over the floor): the same storey
+FLOOR_BELOW, FLOOR_ABOVE = 2.0, 1.0
+
 DETECTION_COLUMNS = ["scan", "viewpoint", "view", "det", "class_id", "class_name", "score", "x1", "y1", "x2", "y2",
-                     "roi_row", "object_id", "raw_name", "mpcat40", "mpcat40_index", "area", "source"]
+                     "roi_row", "object_id", "raw_name", "mpcat40", "mpcat40_index", "area", "source", "derived"]
 # the depth lifting's OUT_COLUMNS (pipeline/perception/lift.py), then what REVERIE adds
 OBJECT_COLUMNS = ["scan", "viewpoint", "view", "det", "class_id", "class_name", "score", "roi_row",
                   "cx", "cy", "pos_x", "pos_y", "pos_z", "distance", "size", "extent_x", "extent_y", "extent_z",
                   "n_points", "valid", "reason", "truncated", "whole_box", "gt_object_id", "object_group",
                   "object_id", "heading", "elevation", "rel_heading", "rel_elevation", "size_estimated",
-                  "raw_name", "mpcat40", "source"]
+                  "raw_name", "mpcat40", "source", "derived"]
 ROI_GEOMETRY = ["sin_heading", "cos_heading", "sin_elevation", "cos_elevation", "angular_width", "angular_height",
                 "area_fraction"]
 
@@ -87,6 +94,9 @@ ROI_GEOMETRY = ["sin_heading", "cos_heading", "sin_elevation", "cos_elevation", 
 # counted skips and sizes of one scan (read_scan_boxes + to_detections); a merge sums them
 COUNT_KEYS = ("files", "objects", "objects_not_visible", "boxes", "viewpoints_without_file", "boxes_unmapped",
               "boxes_outside_view", "boxes_clipped", "boxes_beyond_top_k", "detections")
+# what derive_far_boxes adds (zero with far_radius = 0)
+DERIVED_COUNT_KEYS = ("derivable_objects", "derived_pairs", "pairs_outside_views", "derived_boxes",
+                      "derived_detections")
 
 
 def _empty_counts() -> dict:
@@ -269,6 +279,7 @@ def to_detections(boxes: pd.DataFrame, mapping: pd.DataFrame, top_k: int = TOP_K
     pos = pos[~unmapped]
     x1, y1 = b["x"].to_numpy(), b["y"].to_numpy()
     x2, y2 = x1 + b["w"].to_numpy(), y1 + b["h"].to_numpy()
+    derived = b["derived"].to_numpy(bool) if "derived" in b else np.zeros(len(b), bool)
     # a box with no pixel inside the view cannot be a view's object (w or h <= 0 included)
     outside = (x2 <= np.maximum(x1, 0)) | (y2 <= np.maximum(y1, 0)) | (x1 >= VIEW_W) | (y1 >= VIEW_H) | \
         (x2 <= 0) | (y2 <= 0)
@@ -285,13 +296,15 @@ def to_detections(boxes: pd.DataFrame, mapping: pd.DataFrame, top_k: int = TOP_K
         "class_id": m["class_id"].to_numpy(), "class_name": m["category"].to_numpy(),
         "score": 1.0, "x1": x1c[keep], "y1": y1c[keep], "x2": x2c[keep], "y2": y2c[keep],
         "object_id": b["object_id"].to_numpy()[keep], "raw_name": b["raw_name"].to_numpy()[keep],
-        "mpcat40": m["mpcat40"].to_numpy(), "mpcat40_index": m["mpcat40_index"].to_numpy()})
+        "mpcat40": m["mpcat40"].to_numpy(), "mpcat40_index": m["mpcat40_index"].to_numpy(),
+        "derived": derived[keep]})
     area = (d["x2"] - d["x1"]).to_numpy() * (d["y2"] - d["y1"]).to_numpy()
     d["area"] = area
-    # top-K rule: largest area first, ties by ascending object id (a total order: reproducible)
+    # top-K rule: REVERIE's own boxes before derived ones, then largest area first, ties by ascending
+    # object id (a total order: reproducible)
     vpc = _codes(d["scan"], d["viewpoint"])
     view = d["view"].to_numpy()
-    order = np.lexsort((d["object_id"].to_numpy(), -area, view, vpc))
+    order = np.lexsort((d["object_id"].to_numpy(), -area, d["derived"].to_numpy(), view, vpc))
     d = d.iloc[order].reset_index(drop=True)
     det = _rank(vpc[order] * camera.N_VIEWS + view[order])
     counts["boxes_beyond_top_k"] = int((det >= top_k).sum())
@@ -300,8 +313,9 @@ def to_detections(boxes: pd.DataFrame, mapping: pd.DataFrame, top_k: int = TOP_K
     d["det"] = det[keep]
     # ROI rows are stored per viewpoint in (view, det) order, which is this table's order
     d["roi_row"] = _rank(vpc[order][keep])
-    d["source"] = SOURCE
+    d["source"] = np.where(d["derived"].to_numpy(bool), DERIVED_SOURCE, SOURCE).astype(object)
     counts["detections"] = len(d)
+    counts["derived_detections"] = int(d["derived"].sum())
     return d[DETECTION_COLUMNS], counts
 
 
@@ -465,11 +479,111 @@ def lift(det: pd.DataFrame, viewpoints: pd.DataFrame, objpos: dict[str, tuple[np
         "heading": head, "elevation": elev,
         "rel_heading": camera.wrap_angle(head - vh[view]), "rel_elevation": elev - ve[view],
         "size_estimated": np.ones(n, bool),
-        "raw_name": det["raw_name"].to_numpy(), "mpcat40": det["mpcat40"].to_numpy(), "source": SOURCE})
+        "raw_name": det["raw_name"].to_numpy(), "mpcat40": det["mpcat40"].to_numpy(),
+        "source": det["source"].to_numpy() if "source" in det else SOURCE,
+        "derived": det["derived"].to_numpy(bool) if "derived" in det else np.zeros(n, bool)})
     sc = _codes(det["scan"])
     counts = {"rows": n, "no_position": int((~found).sum()),
               "distinct_objects": int(len(np.unique(sc * (int(oid.max()) + 1) + oid))) if n else 0}
     return out[OBJECT_COLUMNS], counts
+
+
+def read_visibility(path) -> tuple[np.ndarray, np.ndarray]:
+    """A connectivity file -> (viewpoint ids, ``visible`` (n, n) bool): a clear line between two
+    panorama centres (wider than ``unobstructed``, which is also walkable)."""
+    path = Path(path)
+    recs = load_json(path)
+    ids = np.asarray([r.get("image_id") for r in recs], dtype=object)
+    rows = [r.get("visible") for r in recs]
+    bad = next((k for k, v in enumerate(rows) if not isinstance(v, list) or len(v) != len(recs)), None)
+    if bad is not None:
+        raise InputError(path, ids[bad], "visible", f"a list of {len(recs)} booleans (one per viewpoint)", rows[bad])
+    return ids, np.asarray(rows, dtype=bool)
+
+
+def derive_far_boxes(boxes: pd.DataFrame, mapping: pd.DataFrame, viewpoints: pd.DataFrame,
+                     objpos: dict[str, tuple[np.ndarray, np.ndarray]], visibility: tuple[np.ndarray, np.ndarray],
+                     radius: float) -> tuple[pd.DataFrame, dict]:
+    """REVERIE objects placed at the farther viewpoints of one scan that see them: boxes in
+    :func:`read_scan_boxes`' columns plus ``derived`` = True, and counts.
+
+    REVERIE lists an object only at viewpoints within about 2 m of it. An object listed at some
+    viewpoint is derived at a viewpoint v that does not list it when (``bench/probe_far_objects.py``
+    measures the rule; docs/DECISIONS.md "Far objects on R2R"): its centre is within ``radius``
+    of v's camera; it is on v's storey (``FLOOR_BELOW`` below to ``FLOOR_ABOVE`` above the camera);
+    and v sees a viewpoint that lists it (``visible``), i.e. it stands within 2 m of a place v has
+    a clear line to. The occlusion test the data allows without meshes; furniture in between is
+    not seen. Its box in each of v's 36 views that contains the centre: the centre projected by
+    the view convention of :func:`box_angles`, the extent from the object's width and height
+    estimated at its nearest listing viewpoint (:func:`lift`), seen at v's distance.
+    """
+    scan = str(boxes["scan"].iloc[0]) if len(boxes) else None
+    empty = pd.DataFrame({c: pd.Series(dtype=t) for c, t in
+                          [("scan", object), ("viewpoint", object), ("object_id", np.int64), ("raw_name", object),
+                           ("view", np.int64), ("x", float), ("y", float), ("w", float), ("h", float),
+                           ("derived", bool)]})
+    counts = {"derived_pairs": 0, "derived_boxes": 0, "derivable_objects": 0, "pairs_outside_views": 0}
+    if radius <= 0 or scan is None:
+        return empty, counts
+    listed, _ = to_detections(boxes, mapping, top_k=camera.N_VIEWS * 10 ** 6)
+    o3, _ = lift(listed, viewpoints, objpos)
+    o3 = o3[o3["valid"]].sort_values(["object_id", "distance", "viewpoint", "view"], kind="stable")
+    size = o3.drop_duplicates("object_id")  # the estimate at the nearest listing viewpoint
+    oid = size["object_id"].to_numpy(np.int64)
+    counts["derivable_objects"] = len(oid)
+    if not len(oid):
+        return empty, counts
+    ids, vis = visibility
+    vrow = viewpoints.set_index(viewpoints["viewpoint"].astype(str))
+    missing = [v for v in ids if str(v) not in vrow.index]
+    if missing:
+        raise InputError(viewpoints.attrs.get("source", "viewpoints"), f"{scan}_{missing[0]}", "viewpoint",
+                         "every viewpoint of the connectivity file in the viewpoints table", "missing")
+    vrow = vrow.loc[[str(v) for v in ids]]
+    cam = vrow[["x", "y", "z"]].to_numpy(np.float64)
+    included = vrow["included"].to_numpy(bool)
+    pid, centres = objpos[scan]
+    centre = centres[np.searchsorted(pid, oid)]
+    col = {str(v): i for i, v in enumerate(ids)}
+    row = {int(o): k for k, o in enumerate(oid)}
+    pairs = listed[["viewpoint", "object_id"]].drop_duplicates()
+    pairs = pairs[pairs["object_id"].isin(row)]
+    lists = np.zeros((len(ids), len(oid)), dtype=bool)
+    lists[pairs["viewpoint"].astype(str).map(col).to_numpy(), pairs["object_id"].map(row).to_numpy()] = True
+    delta = centre[None, :, :] - cam[:, None, :]
+    dist = np.linalg.norm(delta, axis=2)
+    seen = (vis.astype(np.int32) @ lists.astype(np.int32)) > 0
+    cand = (dist <= radius) & (delta[:, :, 2] >= -FLOOR_BELOW) & (delta[:, :, 2] <= FLOOR_ABOVE) & seen & ~lists
+    cand &= included[:, None]
+    v, o = np.nonzero(cand)
+    if not len(v):
+        return empty, counts
+    d = delta[v, o]
+    head = np.arctan2(d[:, 0], d[:, 1])
+    elev = np.arctan2(d[:, 2], np.hypot(d[:, 0], d[:, 1]))
+    half_w = np.arctan2(size["extent_x"].to_numpy()[o] / 2, dist[v, o])  # half the angle it spans at v
+    half_h = np.arctan2(size["extent_z"].to_numpy()[o] / 2, dist[v, o])
+    vh, ve = camera.view_angles()
+    rel_h = camera.wrap_angle(head[:, None] - vh[None, :])  # (pairs, 36)
+    rel_e = elev[:, None] - ve[None, :]
+    cx = VIEW_W / 2 + FOCAL * np.tan(np.clip(rel_h, -1.5, 1.5))
+    cy = VIEW_H / 2 - FOCAL * np.tan(np.clip(rel_e, -1.5, 1.5))
+    inside = (np.abs(rel_h) < np.pi / 2) & (np.abs(rel_e) < np.pi / 2) & \
+        (cx >= 0) & (cx < VIEW_W) & (cy >= 0) & (cy < VIEW_H)
+    k, view = np.nonzero(inside)
+    counts["derived_pairs"] = len(np.unique(k))  # a centre straight above or below the camera is in no view
+    counts["pairs_outside_views"] = len(v) - counts["derived_pairs"]
+    lim = np.pi / 2 - 1e-3
+    x1 = VIEW_W / 2 + FOCAL * np.tan(np.clip(rel_h[k, view] - half_w[k], -lim, lim))
+    x2 = VIEW_W / 2 + FOCAL * np.tan(np.clip(rel_h[k, view] + half_w[k], -lim, lim))
+    y1 = VIEW_H / 2 - FOCAL * np.tan(np.clip(rel_e[k, view] + half_h[k], -lim, lim))
+    y2 = VIEW_H / 2 - FOCAL * np.tan(np.clip(rel_e[k, view] - half_h[k], -lim, lim))
+    out = pd.DataFrame({"scan": scan, "viewpoint": np.asarray([str(x) for x in ids])[v[k]],
+                        "object_id": oid[o[k]], "raw_name": size["raw_name"].to_numpy()[o[k]],
+                        "view": view.astype(np.int64), "x": x1, "y": y1, "w": x2 - x1, "h": y2 - y1,
+                        "derived": True})
+    counts["derived_boxes"] = len(out)
+    return out, counts
 
 
 def centre_box_offsets(objects3d: pd.DataFrame) -> tuple[np.ndarray, np.ndarray]:
@@ -550,7 +664,8 @@ def counts_per_split(objects: pd.DataFrame, splits: dict[str, list[str]], paths:
     def figures(o):
         return {"viewpoints_with_objects": int(o[["scan", "viewpoint"]].drop_duplicates().shape[0]),
                 "boxes": len(o), "objects": int(o[["scan", "object_id"]].drop_duplicates().shape[0]),
-                "classes": int(o["class_name"].nunique())}
+                "classes": int(o["class_name"].nunique()),
+                "derived_boxes": int(o["derived"].sum()) if "derived" in o else 0}
 
     key = objects["scan"].astype(str) + "_" + objects["viewpoint"].astype(str)
     out = {}

@@ -222,7 +222,12 @@ def headline(root: Path, objs: list[str] | None = None) -> str:
     lines = [f"{info['dataset']} val_unseen, mean over seeds with the 95 % t-interval of the mean "
              f"(commit `{info['commit']}`{' + local changes' if info['dirty'] else ''}, profile {info['profile']}, "
              f"seeds {info['seeds']}); full tables in docs/{results_path(Path('.'), info['dataset']).name}.", ""]
-    lines += score_table(scores, "val_unseen", MAIN + [g for g in GROUND[:3] if (scores.metric == g).any()], models)
+    ground = [g for g in GROUND[:3] if (scores.metric == g).any()]
+    lines += score_table(scores, "val_unseen", MAIN + ground, models)
+    if ground:
+        lines += ["", "Landmark P: the objects a speaker names that are visible along the path; R: of the visible "
+                      "classes the path's references name, those it names; ref P: the objects it names that a "
+                      "reference of the path names too (pipeline/evaluation/landmarks.py)."]
     if info["dataset"] == "synthetic":  # real data only: what the objects cover
         objs = []
     elif objs is None:
