@@ -66,12 +66,15 @@ def luigi_cmd(tmp: Path, *args: str, local: bool = True, check: bool = True, tim
 def luigi_config(path: Path | None):
     """luigi's configuration with one more file read last (in this process); restored afterwards."""
     from luigi.configuration import get_config
+    from luigi.task_register import Register
 
     cls = type(get_config())
     saved_paths, saved = list(cls._config_paths), cls._instance
     cls._config_paths = saved_paths + ([str(path)] if path else [])
     cls._instance = None
+    Register.clear_instance_cache()  # task instances cache fingerprints and paths of the config they saw
     try:
         yield get_config()
     finally:
         cls._config_paths, cls._instance = saved_paths, saved
+        Register.clear_instance_cache()

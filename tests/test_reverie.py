@@ -386,6 +386,15 @@ def _small_r2r(tmp: Path) -> Path:
     return data
 
 
+def _small_r2r_config(tmp: Path, extra: str) -> Path:
+    """luigi.cfg of the two-scan r2r tree with REVERIE's boxes; ``extra`` follows [PrecomputeBoxes]."""
+    cfg = tmp / "r2r.cfg"
+    cfg.write_text(f"[dataset]\nname = r2r\ndata_dir = {_small_r2r(tmp)}\nroot = {tmp / 'artifacts'}\n"
+                   f"[PrecomputeBoxes]\nbackend = reverie\nreverie_dir = {DATA / 'REVERIE'}\n"
+                   f"category_mapping = {MAPPING}\n" + extra)
+    return cfg
+
+
 @pytest.mark.slow
 def test_r2r_boxes_lift_features_and_triples_stages(tmp_path):
     """luigi.build of the r2r PrecomputeBoxes / LiftBoxes / ViewFeatures / KnowledgeTriples on two
@@ -397,11 +406,7 @@ def test_r2r_boxes_lift_features_and_triples_stages(tmp_path):
     from tasks.knowledge import KnowledgeTriples
     from tasks.perception import LiftBoxes, PrecomputeBoxes, ViewFeatures
 
-    data = _small_r2r(tmp_path)
-    cfg = tmp_path / "r2r.cfg"
-    cfg.write_text(f"[dataset]\nname = r2r\ndata_dir = {data}\nroot = {tmp_path / 'artifacts'}\n"
-                   f"[PrecomputeBoxes]\nbackend = reverie\nreverie_dir = {DATA / 'REVERIE'}\n"
-                   f"category_mapping = {MAPPING}\n[ViewFeatures]\nbackend = objects\n")
+    cfg = _small_r2r_config(tmp_path, "[ViewFeatures]\nbackend = objects\n")
     with luigi_config(cfg):
         ok = luigi.build([PrecomputeBoxes(), LiftBoxes(), ViewFeatures(), KnowledgeTriples()],
                          local_scheduler=True, workers=1, log_level="WARNING")
@@ -457,11 +462,7 @@ def test_far_objects_through_the_stages(tmp_path):
     import tasks  # noqa: F401
     from tasks.perception import LiftBoxes, PrecomputeBoxes
 
-    data = _small_r2r(tmp_path)
-    cfg = tmp_path / "r2r.cfg"
-    cfg.write_text(f"[dataset]\nname = r2r\ndata_dir = {data}\nroot = {tmp_path / 'artifacts'}\n"
-                   f"[PrecomputeBoxes]\nbackend = reverie\nreverie_dir = {DATA / 'REVERIE'}\n"
-                   f"category_mapping = {MAPPING}\nfar_radius = 3.0\n")
+    cfg = _small_r2r_config(tmp_path, "far_radius = 3.0\n")
     with luigi_config(cfg):
         assert luigi.build([PrecomputeBoxes(), LiftBoxes()], local_scheduler=True, workers=1, log_level="WARNING")
         root = tmp_path / "artifacts" / "r2r"
