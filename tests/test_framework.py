@@ -224,3 +224,33 @@ def test_variant_settings_set_one_variant_and_fingerprint_only_it():
         with pytest.raises(ValueError, match=says):
             make(variant if variant in speaker.VARIANTS else "sas", variant_settings=bad).configs()
     Register.clear_instance_cache()
+
+
+def test_task_modules_import_each_other_without_a_cycle():
+    """tasks/ modules form a DAG of imports, lazy ones included (a stage's module never needs one
+    that needs it back)."""
+    import ast
+
+    root = Path(__file__).resolve().parents[1] / "tasks"
+    mods = {p.stem for p in root.glob("*.py")} - {"__init__"}
+    graph = {}
+    for m in mods:
+        deps = set()
+        for n in ast.walk(ast.parse((root / f"{m}.py").read_text())):
+            if isinstance(n, ast.ImportFrom) and n.module and n.module.startswith("tasks."):
+                deps.add(n.module.split(".")[1])
+            elif isinstance(n, ast.Import):
+                deps.update(a.name.split(".")[1] for a in n.names if a.name.startswith("tasks."))
+        graph[m] = (deps & mods) - {m}
+    assert graph["generate"] >= {"speaker", "arl"}  # the parser sees lazy imports too
+    done: set[str] = set()
+
+    def visit(m: str, path: tuple[str, ...]) -> None:
+        assert m not in path, f"import cycle: {' -> '.join(path[path.index(m):] + (m,))}"
+        if m not in done:
+            for d in sorted(graph[m]):
+                visit(d, path + (m,))
+            done.add(m)
+
+    for m in sorted(graph):
+        visit(m, ())

@@ -171,13 +171,18 @@ def object_counts(root: Path) -> list[str]:
     splits = sorted(keys["split"].unique())
     cols: dict[str, pd.Series] = {"viewpoints": keys.groupby("split").size()}
     for name, p in tables.items():
-        has_id = name == "boxes" and "object_id" in pq.read_schema(p).names  # REVERIE ids; a detector has none
-        rows = pd.read_parquet(p, columns=["scan", "viewpoint"] + (["object_id"] if has_id else []))
+        schema = pq.read_schema(p).names
+        has_id = name == "boxes" and "object_id" in schema  # REVERIE ids; a detector has none
+        has_derived = name == "boxes" and "derived" in schema  # far objects (PrecomputeBoxes far_radius)
+        rows = pd.read_parquet(p, columns=["scan", "viewpoint"] + (["object_id"] if has_id else [])
+                               + (["derived"] if has_derived else []))
         on = keys.merge(rows, on=["scan", "viewpoint"])  # one row per (split, record)
         cols[name] = on.groupby("split").size()
         if has_id:
             cols["distinct objects"] = on[["split", "scan", "object_id"]].drop_duplicates().groupby("split").size()
-    names = [n for n in ("boxes", "distinct objects", "3-D objects", "triples") if n in cols]
+        if has_derived and on["derived"].any():
+            cols["of the boxes derived"] = on[on["derived"]].groupby("split").size()
+    names = [n for n in ("boxes", "of the boxes derived", "distinct objects", "3-D objects", "triples") if n in cols]
     lines = ["| split | viewpoints | " + " | ".join(names) + " |", "|---|---|" + "---|" * len(names)]
     for sp in splits:
         lines.append(f"| {sp} | " + " | ".join(f"{int(cols[n].get(sp, 0)):,}" for n in ["viewpoints", *names]) + " |")
