@@ -744,8 +744,7 @@ def train_arl(cfg: ARLConfig, speaker_checkpoint: str | Path, train_ds: SpeakerD
 
     def beam_scores(d: SpeakerDataset) -> dict[str, float]:
         idx = d.first_item_per_path()
-        idx = idx[np.unique(np.linspace(0, len(idx) - 1, min(len(idx), cfg.val_max_paths or len(idx)))
-                            .round().astype(int))]  # evenly spaced, as evaluate()'s cap
+        idx = idx[_spread(len(idx), cfg.val_max_paths)]  # evenly spaced, as evaluate()'s cap
         gen = generate(model, d, vocab, "beam", cfg.val_batch_size, cfg.decode_max_len, cfg.val_beam_width,
                        cfg.val_length_penalty, indices=idx, amp=amp)
         refs = d.references()

@@ -314,10 +314,14 @@ class Score(Stage):
             from pipeline.perception import reverie
             from tasks.perception import PrecomputeBoxes
 
-            det = pd.read_parquet(d["boxes"] / "detections.parquet")
+            import pyarrow.parquet as pq
+
+            p = d["boxes"] / "detections.parquet"
+            cols = ["scan", "viewpoint", "class_name"]
+            det = pd.read_parquet(p, columns=cols + (["derived"] if "derived" in pq.read_schema(p).names else []))
             # the truth is what REVERIE lists; derived far objects (PrecomputeBoxes far_radius) are a guess
-            det = det.loc[~det["derived"].astype(bool), ["scan", "viewpoint", "class_name"]] if "derived" in det \
-                else det[["scan", "viewpoint", "class_name"]]
+            if "derived" in det:
+                det = det.loc[~det["derived"].astype(bool), cols]
             mapping = reverie.read_category_mapping(PrecomputeBoxes().reverie_paths()["category_mapping"])
             classes, terms, key_of = landmarks.reverie_vocabulary(mapping, det)
             vis = landmarks.visible_keys(det, key_of)

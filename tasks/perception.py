@@ -404,10 +404,12 @@ class PrecomputeBoxes(ShardedStage):
                 "category_mapping": mapping}
 
     def reverie_shard(self, scan: str) -> "ReverieBoxesScan":
+        from pipeline.dataset import connectivity
+
         p = self.reverie_paths()
-        far = {} if self.far_radius <= 0 else {
-            "far_radius": self.far_radius, "objpos": str(p["objpos"]),
-            "connectivity": str(Path(dataset().data_dir) / "connectivity" / f"{scan}_connectivity.json")}
+        graph = Path(dataset().data_dir) / "connectivity" / f"{scan}{connectivity.CONNECTIVITY_SUFFIX}"
+        far = {} if self.far_radius <= 0 else {"far_radius": self.far_radius, "objpos": str(p["objpos"]),
+                                               "connectivity": str(graph)}
         return ReverieBoxesScan(scan=scan, bbox_dir=str(p["bbox_dir"]), category_mapping=str(p["category_mapping"]),
                                 top_k=self.top_k, glove_source=self.glove_source, **far)
 
