@@ -21,7 +21,6 @@ import pandas as pd
 
 from pipeline.dataset.connectivity import list_scans, read_connectivity
 from pipeline.evaluation import landmarks
-from pipeline.language.nlp import r2r_tokenize
 from pipeline.perception import reverie
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -50,22 +49,21 @@ def main():
           f"{sum(v is not None for v in terms.values())} names (+{sum(v is None for v in terms.values())} left out)")
     print(f"{'split':11s} {'refs':>5s} {'precision':>9s} {'recall':>7s} {'ref_prec':>8s} {'ment/instr':>10s} "
           f"{'>=1 visible':>11s}")
-    names_t = landmarks._names(classes, terms)
     for s in SPLITS:
         paths = pd.DataFrame({"path_id": [r["path_id"] for r in recs[s]], "scan": [r["scan"] for r in recs[s]],
                               "path": [r["path"] for r in recs[s]]})
         refs = pd.DataFrame([{"path_id": r["path_id"], "text": x} for r in recs[s] for x in r["instructions"]])
         h = landmarks.human_landmark_scores(refs, paths, vis, classes, terms)
-        along = landmarks._path_visible(paths, vis)
-        named_vis = [bool(set(landmarks._mentions(r2r_tokenize(x), names_t)) & along[p])
-                     for p, x in zip(refs.path_id, refs.text)]
+        along = landmarks.path_visible(paths, vis)
+        ments = landmarks.text_mentions(refs.text, classes, terms)
+        named_vis = [bool(set(m) & along[p]) for p, m in zip(refs.path_id, ments)]
         print(f"{s:11s} {h['n']:5d} {h['landmark_precision']:9.3f} {h['landmark_recall']:7.3f} "
               f"{h['landmark_ref_precision']:8.3f} {h['mentions_per_instruction']:10.2f} "
               f"{sum(named_vis) / len(named_vis):11.3f}")
         if s == "val_unseen":
             n, ok = collections.Counter(), collections.Counter()
-            for p, x in zip(refs.path_id, refs.text):
-                for m in landmarks._mentions(r2r_tokenize(x), names_t):
+            for p, ms in zip(refs.path_id, ments):
+                for m in ms:
                     n[m] += 1
                     ok[m] += m in along[p]
             print("  most named (mentions, share visible):",

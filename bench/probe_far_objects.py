@@ -29,7 +29,6 @@ import pandas as pd
 
 from pipeline.dataset.connectivity import CONNECTIVITY_SUFFIX, list_scans, read_connectivity
 from pipeline.evaluation import landmarks
-from pipeline.language.nlp import r2r_tokenize
 from pipeline.perception import reverie
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -96,7 +95,6 @@ def main():
               f"{len(x) / n_vp:.1f} per viewpoint, {x.derived.mean():.1%} derived (REVERIE only: "
               f"{len(dets[0.0]) / n_vp:.1f})")
     classes, terms, key_of = landmarks.reverie_vocabulary(mapping, dets[0.0])
-    names_t = landmarks._names(classes, terms)
     recs = {s: json.loads((d / "R2R" / f"R2R_{s}.json").read_text()) for s in SPLITS}
     print("(3) human references against the objects along the path")
     print(f"  {'split':11s} {'objects':24s} {'mentions visible':>16s} {'instr. naming a visible':>24s}")
@@ -104,9 +102,9 @@ def main():
         paths = pd.DataFrame({"path_id": [r["path_id"] for r in recs[s]], "scan": [r["scan"] for r in recs[s]],
                               "path": [r["path"] for r in recs[s]]})
         refs = pd.DataFrame([{"path_id": r["path_id"], "text": x} for r in recs[s] for x in r["instructions"]])
-        ments = [landmarks._mentions(r2r_tokenize(x), names_t) for x in refs.text]
+        ments = landmarks.text_mentions(refs.text, classes, terms)
         for r, table in dets.items():
-            along = landmarks._path_visible(paths, landmarks.visible_keys(table, key_of))
+            along = landmarks.path_visible(paths, landmarks.visible_keys(table, key_of))
             n = sum(len(m) for m in ments)
             ok = sum(k in along[p] for p, m in zip(refs.path_id, ments) for k in m)
             named = np.mean([bool(set(m) & along[p]) for p, m in zip(refs.path_id, ments)])

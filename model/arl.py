@@ -98,8 +98,9 @@ from model.losses import eval_mode, lm_loss, speaker_loss
 from model.reward import (RewardConfig, RewardModel, pairwise_accuracy, trajectory_visual, visual_dim,
                           words_of_samples, words_of_targets)
 from model.speaker import Encoded, Speaker
-from model.train import (CKPT_FORMAT, checked_val_sets, evaluate, load_checkpoint, make_sampler,
-                         plot_learning_curve, quick_bleu4, quick_cider, resume_loop, selection_metric)
+from model.train import (CKPT_FORMAT, checked_val_sets, evaluate, evenly_spaced, load_checkpoint,
+                         make_sampler, plot_learning_curve, quick_bleu4, quick_cider, resume_loop,
+                         selection_metric)
 from model.instruction_vocab import Vocab
 
 ARL_FORMAT = "sas-arl-checkpoint/2"
@@ -527,12 +528,6 @@ def _pad(rows: Sequence[Sequence[int]], pad: int = 0, device: torch.device | Non
     return out.to(device), torch.tensor([len(r) for r in rows], dtype=torch.long, device=device)
 
 
-def _spread(n: int, cap: int | None) -> np.ndarray:
-    if cap is None or cap >= n:
-        return np.arange(n)
-    return np.unique(np.linspace(0, n - 1, cap).round().astype(int))
-
-
 @torch.no_grad()
 def evaluate_rewards(model: Speaker, reward_model: RewardModel, ds: SpeakerDataset, max_paths: int | None,
                      batch_size: int = 32, max_len: int = 80, temperature: float = 1.0, seed: int = 0,
@@ -545,7 +540,7 @@ def evaluate_rewards(model: Speaker, reward_model: RewardModel, ds: SpeakerDatas
     ``reward_human`` / ``reward_sampled`` their mean rewards; with ``greedy`` also
     ``reward_greedy`` and ``reward_acc_greedy`` against the greedy decoding."""
     idx = ds.first_item_per_path()
-    idx = idx[_spread(len(idx), max_paths)]
+    idx = idx[evenly_spaced(len(idx), max_paths)]
     if not len(idx):
         return {}
     dev = devices.of(model)
@@ -744,7 +739,7 @@ def train_arl(cfg: ARLConfig, speaker_checkpoint: str | Path, train_ds: SpeakerD
 
     def beam_scores(d: SpeakerDataset) -> dict[str, float]:
         idx = d.first_item_per_path()
-        idx = idx[_spread(len(idx), cfg.val_max_paths)]  # evenly spaced, as evaluate()'s cap
+        idx = idx[evenly_spaced(len(idx), cfg.val_max_paths)]  # evenly spaced, as evaluate()'s cap
         gen = generate(model, d, vocab, "beam", cfg.val_batch_size, cfg.decode_max_len, cfg.val_beam_width,
                        cfg.val_length_penalty, indices=idx, amp=amp)
         refs = d.references()

@@ -257,7 +257,7 @@ def load_speaker(path: str | Path, vocab: Vocab | None = None, model_cfg: Speake
 
 
 # ---------------------------------------------------------------------------- validation
-def _spread(n: int, cap: int | None) -> np.ndarray:
+def evenly_spaced(n: int, cap: int | None) -> np.ndarray:
     """Indices of at most ``cap`` of ``n`` items, evenly spaced (all of them if cap is None)."""
     if cap is None or cap >= n:
         return np.arange(n)
@@ -272,7 +272,7 @@ def evaluate(model: Speaker, ds: SpeakerDataset, cfg: TrainConfig, amp: bool = F
     with eval_mode(model), devices.autocast(dev, amp):
         # Capped val sets take evenly spaced items, not the first N: R2R files are grouped by
         # house, so a prefix covers a few houses only.
-        inst = _spread(len(ds), cfg.val_max_instructions)
+        inst = evenly_spaced(len(ds), cfg.val_max_instructions)
         lm_sum = tal_sum = 0.0
         tokens = 0
         for s in range(0, len(inst), cfg.val_batch_size):
@@ -283,7 +283,7 @@ def evaluate(model: Speaker, ds: SpeakerDataset, cfg: TrainConfig, amp: bool = F
             tal_sum += tal_loss(attn, b["tal"], b["tal_mask"], b["step_mask"]).item() * k
             tokens += k
         idx = ds.first_item_per_path()
-        idx = idx[_spread(len(idx), cfg.val_max_paths)]
+        idx = idx[evenly_spaced(len(idx), cfg.val_max_paths)]
         refs_by_path = ds.references()
         hyps, refs, first = [], [], None
         for s in range(0, len(idx), cfg.val_batch_size):

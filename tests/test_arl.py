@@ -460,14 +460,14 @@ def test_reward_pretraining_reaches_heldout_accuracy_and_gradients_are_logged(da
 
 def test_validation_scores_the_beam_search_generate_reports_with(data, speaker_ckpt, tmp_path):
     from model.decode import generate
-    from model.train import _spread, evaluate, quick_bleu4, quick_cider
+    from model.train import evenly_spaced, evaluate, quick_bleu4, quick_cider
 
     cfg = acfg(iterations=3, alternate_every=3, val_every=3, val_beam_width=3, val_length_penalty=1.5)
     log = train_arl(cfg, speaker_ckpt, data["train"], data["val"], tmp_path / "arl")["log"]
     start = log[log.iteration == 0].iloc[0]
     model, vocab, _ = load_speaker(speaker_ckpt)
     ds = data["val"]
-    idx = ds.first_item_per_path()[_spread(len(ds.first_item_per_path()), 3)]
+    idx = ds.first_item_per_path()[evenly_spaced(len(ds.first_item_per_path()), 3)]
     gen = generate(model.eval(), ds, vocab, "beam", 32, 10, 3, 1.5, indices=idx)
     hyps, refs = [t.split() for t in gen.text], [ds.references()[p] for p in gen.path_id]
     assert start["val_bleu4"] == pytest.approx(quick_bleu4(hyps, refs))

@@ -103,7 +103,15 @@ def reference_mentions(references: pd.DataFrame, classes: list[str], terms: Mapp
     return out
 
 
-def _path_visible(paths: pd.DataFrame, visible: dict) -> dict:
+def text_mentions(texts: Iterable[str], classes: Iterable[str],
+                  terms: Mapping[str, str | None] | None = None) -> list[list[str]]:
+    """The landmark classes each text names, in order (R2R tokenisation, longest name first)."""
+    names = _names(classes, terms)
+    return [_mentions(r2r_tokenize(str(t)), names) for t in texts]
+
+
+def path_visible(paths: pd.DataFrame, visible: dict) -> dict:
+    """path_id -> the classes visible at any viewpoint of the path (``visible``: (scan, viewpoint) -> classes)."""
     return {pid: set().union(*[visible.get((scan, v), set()) for v in path])
             for pid, scan, path in zip(paths.path_id, paths.scan, paths.path)}
 
@@ -143,7 +151,7 @@ def landmark_scores(texts: pd.DataFrame, paths: pd.DataFrame, visible: dict[tupl
         if t not in seen:
             seen[t] = _mentions(r2r_tokenize(t), names)
         ments.append(seen[t])
-    r = _aggregate(list(texts.path_id), ments, _path_visible(paths, visible), lambda i, pid: ref_named.get(pid, set()))
+    r = _aggregate(list(texts.path_id), ments, path_visible(paths, visible), lambda i, pid: ref_named.get(pid, set()))
     if not ref_named:
         r["landmark_ref_precision"] = float("nan")
     return r
@@ -164,7 +172,7 @@ def human_landmark_scores(references: pd.DataFrame, paths: pd.DataFrame, visible
     def others(i, pid):
         return set().union(*[set(ments[j]) for j in by_path[pid] if j != i])
 
-    return _aggregate(pids, ments, _path_visible(paths, visible), others)
+    return _aggregate(pids, ments, path_visible(paths, visible), others)
 
 
 def visible_classes(gt_boxes: pd.DataFrame, class_names: dict[int, str], min_pixels: int = 20) -> dict:
