@@ -321,13 +321,13 @@ def test_diversity_section_from_score_rows(tmp_path):
     from pipeline.report import ReportInputs
 
     extra = [(m, "val_unseen", k, v, 783, "") for m, v in (("sas_tf", 0.5), ("human", 0.25))
-             for k in ("mean_length", "distinct-1", "distinct-2", "unique_instructions")]
+             for k in ("mean_length", "distinct-1", "distinct-2", "unique_instructions", "rep-4")]
     scores = pd.concat([scores_df(), pd.DataFrame(extra, columns=scores_df().columns)], ignore_index=True)
     md, _ = build_report(ReportInputs(dataset="r2r", scores=scores), tmp_path / "out")
     tables = md_tables(md.read_text())
     div = [t for t in tables if t[0][:3] == ["Speaker", "Split", "Mean length"]]
     assert len(div) == 1 and [r[0] for r in div[0][2:]] == ["human", "sas_tf"]
-    assert div[0][2][2:] == ["0.25"] * 4
+    assert div[0][2][2:] == ["0.25"] * 5
     # the humans have no scores: no Table 1 row for them
     assert not any(r[0] == "human" for t in tables if t[0][0] == "Method" for r in t)
     md2, _ = build_report(ReportInputs(dataset="r2r", scores=scores_df()), tmp_path / "out2")

@@ -369,7 +369,13 @@ def test_diversity_hand_counted():
     d = diversity(["Turn left, turn left.", "Turn left, turn left.", "Stop."])
     # tokens: [turn left turn left] x2, [stop] -> 9 tokens, 3 distinct words; bigrams: 3+3+0, distinct
     # (turn left) (left turn) -> 2 of 6; texts: 2 distinct of 3
-    assert d == {"mean_length": 3.0, "distinct-1": 3 / 9, "distinct-2": 2 / 6, "unique_instructions": 2 / 3}
+    # 4-grams: one per "turn left turn left", none repeated; "stop" has none and is not averaged
+    assert d == {"mean_length": 3.0, "distinct-1": 3 / 9, "distinct-2": 2 / 6, "unique_instructions": 2 / 3,
+                 "rep-4": 0.0}
+    # "turn left and go turn left and go": 5 4-grams, (turn left and go) twice -> 1 - 4/5; the
+    # other text 0 -> mean 0.1
+    r = diversity(["Turn left and go, turn left and go.", "Walk past the sofa and stop."])["rep-4"]
+    assert r == pytest.approx(0.1)
 
 
 def test_paired_bootstrap_full_sample_equals_corpus_scores(val_unseen):

@@ -300,7 +300,7 @@ def _section_referral(doc: Document, inputs: ReportInputs):
 
 
 DIVERSITY_FIELDS = (("mean_length", "Mean length"), ("distinct-1", "Distinct-1"), ("distinct-2", "Distinct-2"),
-                    ("unique_instructions", "Unique instr."))
+                    ("unique_instructions", "Unique instr."), ("rep-4", "Rep-4"))
 
 
 def _section_metric_rows(doc: Document, inputs: ReportInputs, title: str, fields, note: str):
@@ -327,7 +327,8 @@ def _section_diversity(doc: Document, inputs: ReportInputs):
     """Length and distinct-n per model and split: the scores table's diversity rows (Score)."""
     _section_metric_rows(doc, inputs, "Length and diversity of the generations", DIVERSITY_FIELDS,
                          "R2R tokens, one instruction per path; distinct-n = distinct n-grams / all n-grams of "
-                         "the split; 'human' = the first reference of every path.")
+                         "the split; rep-4 = repeated 4-grams / 4-grams within an instruction (Welleck et "
+                         "al. 2020), averaged; 'human' = the first reference of every path.")
 
 
 GROUNDING_FIELDS = (("first_turn", "First turn"), ("turn_sequence", "Turn sequence"),

@@ -26,13 +26,14 @@ from pipeline.atomic import atomic_text
 
 MAIN = ["BLEU-4", "METEOR", "ROUGE-L", "CIDEr"]
 GROUND = ["landmark_precision", "landmark_recall", "landmark_ref_precision", "first_turn", "turn_sequence",
-          "final_room", "unique_instructions"]
+          "final_room", "unique_instructions", "rep-4", "mean_length"]
 LABEL = {"landmark_precision": "landmark P", "landmark_recall": "landmark R", "landmark_ref_precision": "landmark ref P",
          "first_turn": "first turn", "turn_sequence": "turn seq.", "final_room": "final room",
-         "unique_instructions": "unique"}
+         "unique_instructions": "unique", "mean_length": "words"}
 # scores.parquet keeps each metric on its own scale (pycocoevalcap 0..1, CIDEr 0..10, agreement 0..1):
 # the tables print percentages, CIDEr x 100, as the paper does
 SCALE = 100.0
+UNSCALED = {"mean_length"}  # tokens per instruction, not a share
 
 
 def headline_markers(dataset: str) -> tuple[str, str]:
@@ -71,9 +72,10 @@ def decodings(root: Path) -> str:
 def _fmt(row: pd.Series | None) -> str:
     if row is None or pd.isna(row["value"]):
         return "–"
-    v = row["value"] * SCALE
+    scale = 1.0 if row.name in UNSCALED else SCALE
+    v = row["value"] * scale
     if row.get("n_seeds", 1) and row.get("n_seeds", 1) > 1 and not pd.isna(row.get("ci_low")):
-        return f"{v:.1f} ± {(row['ci_high'] - row['value']) * SCALE:.1f}"
+        return f"{v:.1f} ± {(row['ci_high'] - row['value']) * scale:.1f}"
     return f"{v:.1f}"
 
 

@@ -7,7 +7,12 @@ On R2R-tokenised text (``pipeline.language.nlp.r2r_tokenize``), over one text pe
   2016, "A Diversity-Promoting Objective Function for Neural Conversation Models"), n-grams
   counted within each instruction;
 - ``unique_instructions``: distinct texts / texts (a greedy speaker that says the same thing
-  for many paths scores low).
+  for many paths scores low);
+- ``rep-4``: seq-rep-4 of Welleck et al. 2020 ("Neural Text Generation with Unlikelihood
+  Training", the objective behind SAS's ULS), 1 - distinct 4-grams / 4-grams within each
+  instruction, averaged over instructions with at least one 4-gram. A speaker that fills a path
+  with one template ("turn left and go ... turn left and go ...") scores high, and n-gram metrics
+  reward it where the references share the template's words.
 
 Human references get the same figures from the first reference of every path, so that the
 corpus has as many texts as a model's and the ratios compare.
@@ -20,7 +25,7 @@ import numpy as np
 
 from pipeline.language.nlp import r2r_tokenize
 
-DIVERSITY_METRICS = ("mean_length", "distinct-1", "distinct-2", "unique_instructions")
+DIVERSITY_METRICS = ("mean_length", "distinct-1", "distinct-2", "unique_instructions", "rep-4")
 
 
 def diversity(texts: Iterable[str]) -> dict[str, float]:
@@ -32,4 +37,6 @@ def diversity(texts: Iterable[str]) -> dict[str, float]:
         grams = [tuple(t[i:i + n]) for t in toks for i in range(len(t) - n + 1)]
         out[f"distinct-{n}"] = len(set(grams)) / len(grams) if grams else float("nan")
     out["unique_instructions"] = len(set(texts)) / len(texts) if texts else float("nan")
+    rep = [1 - len(set(g)) / len(g) for g in ([tuple(t[i:i + 4]) for i in range(len(t) - 3)] for t in toks) if g]
+    out["rep-4"] = float(np.mean(rep)) if rep else float("nan")
     return out
