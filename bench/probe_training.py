@@ -1,7 +1,7 @@
 """Train a speaker variant with changed settings on the current tree's inputs and score it on val_seen.
 
     LUIGI_CONFIG_PATH=configs/r2r.cfg .venv/bin/python bench/probe_training.py sas --seeds 0 1 2 \
-        --set word_dropout=0.25 --out /tmp/probe_wd
+        --set word_dropout=0.25 --out /tmp/probe_wd [--decodings greedy beam5:1.5]
 
 The development loop behind a profile's choices: ``TrainSpeaker``'s configuration for the
 variant and seed (the profile's values, then each ``--set field=value`` of ``TrainConfig`` or
@@ -10,7 +10,9 @@ stage, into ``--out/<variant>_seed<n>`` (resumed when it is there) rather than t
 trial never touches an artifact. The stages upstream of ``TrainSpeaker`` must be complete
 (run ``All`` once). Per seed it prints the greedy val_seen BLEU-4 / METEOR / ROUGE-L / CIDEr
 against all references (pycocoevalcap, R2R tokenisation: Score's protocol), the distinct
-instructions and the conditioning gap of ``probe_conditioning.py``; then the mean over seeds.
+instructions, words and rep-4 per instruction (Score's diversity figures) and the conditioning gap
+of ``probe_conditioning.py``; then the mean over seeds. ``--decodings`` scores other decodings of
+the same checkpoint as well (``beam<width>:<length_penalty>``, as ``probe_decoding.py``).
 val_unseen is never read: choices are made on val_seen.
 """
 import argparse
@@ -27,10 +29,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import tasks  # noqa: E402,F401  (registers the stages)
 from model import train as model_train  # noqa: E402
-from model.decode import greedy_decode  # noqa: E402
+from model.decode import generate, greedy_decode  # noqa: E402
 from model.data import collate  # noqa: E402
 from pipeline.evaluation.scoring.scorer import Scorer  # noqa: E402
+from pipeline.evaluation.scoring.diversity import diversity  # noqa: E402
 from probe_conditioning import losses  # noqa: E402
+from probe_decoding import parse_decoding  # noqa: E402
 from tasks.speaker import TrainSpeaker  # noqa: E402
 
 METRICS = ("BLEU-4", "METEOR", "ROUGE-L", "CIDEr")
@@ -47,7 +51,7 @@ def parse_sets(pairs: list[str]) -> dict:
     return out
 
 
-def probe(variant: str, seed: int, sets: dict, out: Path) -> dict:
+def probe(variant: str, seed: int, sets: dict, out: Path, decodings: list[str]) -> list[dict]:
     t = TrainSpeaker(variant=variant, seed=seed)
     tc, mc = t.configs()
     unknown = [k for k in sets if not hasattr(tc, k) and not hasattr(mc, k)]
@@ -63,22 +67,34 @@ def probe(variant: str, seed: int, sets: dict, out: Path) -> dict:
     model, _, _ = model_train.load_speaker(work / "best.pt")
     model.eval()
     idx = val.first_item_per_path()
-    hyps = []
-    with torch.no_grad():
-        for s in range(0, len(idx), 64):
-            ids, _ = greedy_decode(model, collate([val[int(i)] for i in idx[s:s + 64]]), tc.decode_max_len)
-            hyps += [" ".join(vocab.decode(x)) for x in ids]
-    own, other = losses(model, val)
     pids = val.items["path_id"].to_numpy()[idx]
+    own, other = losses(model, val)
     refs = {str(p): list(g.text) for p, g in
             data.instructions[data.instructions.split == "val_seen"].groupby("path_id")}
-    with Scorer(METRICS, tokenizer="r2r") as sc:
-        scores = sc.score({str(p): h for p, h in zip(pids, hyps)}, refs)
-    row = {"variant": variant, "seed": seed, **{m: round(100 * scores[m].value, 2) for m in METRICS},
-           "distinct": len(set(hyps)), "paths": len(hyps), "gap": round(other - own, 3),
-           "seconds": round(time.perf_counter() - t0)}
-    print(row, flush=True)
-    return row
+    rows = []
+    for d in decodings:
+        method, width, lp = parse_decoding(d)
+        if method == "greedy":
+            hyps = []
+            with torch.no_grad():
+                for s in range(0, len(idx), 64):
+                    ids, _ = greedy_decode(model, collate([val[int(i)] for i in idx[s:s + 64]]), tc.decode_max_len)
+                    hyps += [" ".join(vocab.decode(x)) for x in ids]
+            gen = dict(zip(map(str, pids), hyps))
+        else:
+            g = generate(model, val, vocab, method, 32, tc.decode_max_len, width, lp)
+            gen = {str(p): t for p, t in zip(g.path_id, g.text)}
+        with Scorer(METRICS, tokenizer="r2r") as sc:
+            scores = sc.score(gen, refs)
+        div = diversity(gen.values())
+        row = {"variant": variant, "seed": seed, "decoding": d,
+               **{m: round(100 * scores[m].value, 2) for m in METRICS},
+               "distinct": len(set(gen.values())), "paths": len(gen), "words": round(div["mean_length"], 1),
+               "rep-4": round(100 * div["rep-4"], 1), "gap": round(other - own, 3),
+               "seconds": round(time.perf_counter() - t0)}
+        print(row, flush=True)
+        rows.append(row)
+    return rows
 
 
 def main() -> None:
@@ -87,14 +103,16 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, nargs="+", default=[0])
     ap.add_argument("--set", dest="sets", nargs="*", default=[], metavar="FIELD=VALUE")
     ap.add_argument("--out", type=Path, required=True, help="scratch directory for the checkpoints")
+    ap.add_argument("--decodings", nargs="+", default=["greedy"], help="greedy and/or beam<width>:<penalty>")
     args = ap.parse_args()
     torch.set_num_threads(1)
     sets = parse_sets(args.sets)
     print(f"{args.variant} {sets or '(profile values)'}", flush=True)
-    rows = pd.DataFrame([probe(args.variant, s, sets, args.out) for s in args.seeds])
+    rows = pd.DataFrame([r for s in args.seeds for r in probe(args.variant, s, sets, args.out, args.decodings)])
     print(rows.to_string(index=False))
-    if len(rows) > 1:
-        print("mean", rows[list(METRICS) + ["distinct", "gap"]].mean().round(3).to_dict())
+    for d, g in rows.groupby("decoding", sort=False):
+        if len(g) > 1:
+            print("mean", d, g[list(METRICS) + ["distinct", "words", "rep-4", "gap"]].mean().round(3).to_dict())
 
 
 if __name__ == "__main__":
