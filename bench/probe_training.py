@@ -29,8 +29,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import tasks  # noqa: E402,F401  (registers the stages)
 from model import train as model_train  # noqa: E402
-from model.decode import generate, greedy_decode  # noqa: E402
-from model.data import collate  # noqa: E402
+from model.decode import generate  # noqa: E402
 from pipeline.evaluation.scoring.scorer import Scorer  # noqa: E402
 from pipeline.evaluation.scoring.diversity import diversity  # noqa: E402
 from probe_conditioning import losses  # noqa: E402
@@ -66,34 +65,24 @@ def probe(variant: str, seed: int, sets: dict, out: Path, decodings: list[str]) 
     model_train.train_speaker(tc, mc, train, {"val_seen": val}, work)
     model, _, _ = model_train.load_speaker(work / "best.pt")
     model.eval()
-    idx = val.first_item_per_path()
-    pids = val.items["path_id"].to_numpy()[idx]
     own, other = losses(model, val)
     refs = {str(p): list(g.text) for p, g in
             data.instructions[data.instructions.split == "val_seen"].groupby("path_id")}
     rows = []
-    for d in decodings:
-        method, width, lp = parse_decoding(d)
-        if method == "greedy":
-            hyps = []
-            with torch.no_grad():
-                for s in range(0, len(idx), 64):
-                    ids, _ = greedy_decode(model, collate([val[int(i)] for i in idx[s:s + 64]]), tc.decode_max_len)
-                    hyps += [" ".join(vocab.decode(x)) for x in ids]
-            gen = dict(zip(map(str, pids), hyps))
-        else:
-            g = generate(model, val, vocab, method, 32, tc.decode_max_len, width, lp)
+    with Scorer(METRICS, tokenizer="r2r") as sc:
+        for d in decodings:
+            method, width, lp = parse_decoding(d)
+            g = generate(model, val, vocab, method, 32, tc.decode_max_len, width, lp)  # Generate's decoding
             gen = {str(p): t for p, t in zip(g.path_id, g.text)}
-        with Scorer(METRICS, tokenizer="r2r") as sc:
             scores = sc.score(gen, refs)
-        div = diversity(gen.values())
-        row = {"variant": variant, "seed": seed, "decoding": d,
-               **{m: round(100 * scores[m].value, 2) for m in METRICS},
-               "distinct": len(set(gen.values())), "paths": len(gen), "words": round(div["mean_length"], 1),
-               "rep-4": round(100 * div["rep-4"], 1), "gap": round(other - own, 3),
-               "seconds": round(time.perf_counter() - t0)}
-        print(row, flush=True)
-        rows.append(row)
+            div = diversity(gen.values())
+            row = {"variant": variant, "seed": seed, "decoding": d,
+                   **{m: round(100 * scores[m].value, 2) for m in METRICS},
+                   "distinct": len(set(gen.values())), "paths": len(gen), "words": round(div["mean_length"], 1),
+                   "rep-4": round(100 * div["rep-4"], 1), "gap": round(other - own, 3),
+                   "seconds": round(time.perf_counter() - t0)}
+            print(row, flush=True)
+            rows.append(row)
     return rows
 
 
