@@ -28,15 +28,20 @@ from pipeline.language.nlp import r2r_tokenize
 DIVERSITY_METRICS = ("mean_length", "distinct-1", "distinct-2", "unique_instructions", "rep-4")
 
 
+def _ngrams(tokens: list[str], n: int) -> list[tuple[str, ...]]:
+    return [tuple(tokens[i:i + n]) for i in range(len(tokens) - n + 1)]
+
+
 def diversity(texts: Iterable[str]) -> dict[str, float]:
     """The ``DIVERSITY_METRICS`` of ``texts`` (NaN where there is nothing to count)."""
     texts = [str(t) for t in texts]
     toks = [r2r_tokenize(t) for t in texts]
     out = {"mean_length": float(np.mean([len(t) for t in toks])) if toks else float("nan")}
     for n in (1, 2):
-        grams = [tuple(t[i:i + n]) for t in toks for i in range(len(t) - n + 1)]
+        grams = [g for t in toks for g in _ngrams(t, n)]
         out[f"distinct-{n}"] = len(set(grams)) / len(grams) if grams else float("nan")
     out["unique_instructions"] = len(set(texts)) / len(texts) if texts else float("nan")
-    rep = [1 - len(set(g)) / len(g) for g in ([tuple(t[i:i + 4]) for i in range(len(t) - 3)] for t in toks) if g]
+    per_text = [_ngrams(t, 4) for t in toks]
+    rep = [1 - len(set(g)) / len(g) for g in per_text if g]
     out["rep-4"] = float(np.mean(rep)) if rep else float("nan")
     return out
