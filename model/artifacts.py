@@ -94,7 +94,7 @@ class ArtifactFeatureProvider:
         # ROI rows are stored per viewpoint in detections order; objects3d carries that row index
         rows = np.concatenate([roi[k][r] for k, r in o.groupby("_k", sort=False)["roi_row"]]) if len(o) else \
             np.zeros((0, 1), np.float32)
-        fit = np.isin(o["_k"].to_numpy(), [_key(s, v) for s, v in fit_keys]) if len(o) else np.zeros(0, bool)
+        fit = o["_k"].isin([_key(s, v) for s, v in fit_keys]).to_numpy() if len(o) else np.zeros(0, bool)
         if len(rows) and roi_dim:
             X = rows[fit] if fit.sum() >= roi_dim else rows
             mu = X.mean(0)

@@ -249,7 +249,7 @@ class SpeakerDataset(torch.utils.data.Dataset):
         pidx, pos, vp = self._flat(paths, lens)
         key = self._scan[pidx] + "/" + vp
         known = viewpoints_df["scan"].to_numpy(dtype=object) + "/" + viewpoints_df["viewpoint"].to_numpy(dtype=object)
-        bad = ~np.isin(key, known)
+        bad = ~pd.Index(key).isin(known)  # hashed: np.isin sorts object arrays, ~20 s on R2R
         if bad.any():
             j = int(np.argmax(bad))
             raise InputError("paths", paths["path_id"].iloc[pidx[j]], f"path[{pos[j]}]",

@@ -14,7 +14,8 @@ import luigi
 
 from dag.stage import Stage, dataset
 from tasks.speaker import VARIANTS, SpeakerData, TrainSpeaker, speaker_requires
-from tasks.torch_params import amp_param, device_fingerprint, device_param, set_torch_threads, torch_threads_param
+from tasks.torch_params import (amp_param, checked_val_splits, device_fingerprint, device_param, set_torch_threads,
+                                 torch_threads_param, val_splits_param)
 
 
 # ARLConfig fields a user may set for this stage; unset (None) takes the profile's value
@@ -43,9 +44,11 @@ class TrainARL(Stage):
     base = luigi.Parameter(default="sas", description="TrainSpeaker variant to fine-tune")
     profile = luigi.ChoiceParameter(choices=["cpu", "paper"], default="cpu")
     locals().update({k: _OPTIONAL[t](default=None, description=_HELP.get(k, "")) for k, t in TUNABLE.items()})
+    val_splits = val_splits_param()
     threads = torch_threads_param()
     device = device_param()
     amp = amp_param()
+    priority = 25  # after SAS's trainings, which it waits on, before the baselines' (TrainSpeaker.priority)
 
     def stage_dir(self):
         return dataset().dataset_dir() / f"arl_{self.reward}"
@@ -86,7 +89,8 @@ class TrainARL(Stage):
                            use_semantic=(mc.use_semantic or mc.use_room) and mc.arch == "sas")
         splits = ["train"] + (["pm"] if VARIANTS[self.base].get("use_pm") else [])
         train = data.dataset(splits, vocab, "train")
-        val = {s: data.dataset([s], vocab, s) for s in ("val_seen", "val_unseen") if (data.paths.split == s).any()}
+        val = {s: data.dataset([s], vocab, s) for s in checked_val_splits("TrainARL", self.val_splits)
+               if (data.paths.split == s).any()}
         res = model_arl.train_arl(self.config(), ckpt, train, val, self.work_dir(),
                                   progress=lambda it, total, rec: self.progress(it, total, "iterations"),
                                   device=self.device, amp=self.amp)

@@ -24,7 +24,8 @@ import pandas as pd
 
 from model import config as model_config
 from dag.stage import Stage, dataset
-from tasks.torch_params import amp_param, device_fingerprint, device_param, set_torch_threads, torch_threads_param
+from tasks.torch_params import (amp_param, checked_val_splits, device_fingerprint, device_param, set_torch_threads,
+                                 torch_threads_param, val_splits_param)
 
 # variant -> overrides of TrainConfig / SpeakerConfig fields, plus "use_pm" (train on path-mixing pairs)
 def _sas(**kw) -> dict:
@@ -167,10 +168,17 @@ class TrainSpeaker(Stage):
         default={}, significant=False,  # only this variant's entry is fingerprinted (fingerprint_extra)
         description="a profile's fields for single variants, {variant: {field: value}}: over the "
                     "[TrainSpeaker] fields, under the variant's own VARIANTS entry")
+    val_splits = val_splits_param()
     threads = torch_threads_param()
     device = device_param()
     amp = amp_param()
     locals().update(_config_params())
+
+    @property
+    def priority(self) -> int:
+        # Longest first, so two workers never leave one training running alone at the end: SAS
+        # trains ~1.7x as long as the baselines, and seed 0 goes first because ARL waits on it.
+        return 20 + (10 if self.uses_objects() else 0) - min(int(self.seed), 9)
 
     def stage_dir(self):
         return dataset().dataset_dir() / f"train_{self.variant}_seed{self.seed}"
@@ -233,11 +241,11 @@ class TrainSpeaker(Stage):
     def work_dir(self):
         return dataset().dataset_dir() / ".work" / f"train_{self.variant}_seed{self.seed}-{self.fingerprint()[:16]}"
 
-    def datasets(self, mc: model_config.SpeakerConfig, val_splits=("val_seen", "val_unseen")):
+    def datasets(self, mc: model_config.SpeakerConfig, val_splits=None):
         """(SpeakerData, vocabulary, train dataset, {val split: dataset}) for the speaker ``mc``:
         the vocabulary from R2R train, the path-mixing items in train when the variant uses them,
-        a dataset for each of ``val_splits`` the tree has. ``bench/probe_training.py`` trains on
-        the same, with val_seen alone."""
+        a dataset for each of ``val_splits`` (default: the stage's) the tree has.
+        ``bench/probe_training.py`` trains on the same, with val_seen alone."""
         from model import instruction_vocab as model_vocab
 
         use_pm = self.overrides().get("use_pm", False)
@@ -246,7 +254,8 @@ class TrainSpeaker(Stage):
         texts = data.instructions[data.instructions.split == "train"].text
         vocab = model_vocab.Vocab.build(texts, min_count=self.min_word_count)
         train = data.dataset(["train"] + (["pm"] if use_pm else []), vocab, "train")
-        val = {s: data.dataset([s], vocab, s) for s in val_splits if (data.paths.split == s).any()}
+        splits = checked_val_splits("TrainSpeaker", self.val_splits if val_splits is None else val_splits)
+        val = {s: data.dataset([s], vocab, s) for s in splits if (data.paths.split == s).any()}
         return data, vocab, train, val
 
     def build(self, out):

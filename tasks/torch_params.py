@@ -42,3 +42,21 @@ def device_fingerprint(task) -> dict:
 
     kind = resolve(task.device).type
     return {"device": kind, "amp": bool(getattr(task, "amp", False)) and kind == "cuda"}
+
+
+def val_splits_param():
+    """``val_splits``: the validation sets of a training stage. The first chooses the
+    checkpoint and must not be val_unseen, the reported split; the others are only logged
+    (learning curve, train log). Logging val_unseen costs a decoding of its paths at every
+    validation, for a curve no choice reads: the R2R profile validates on val_seen alone."""
+    return luigi.ListParameter(default=["val_seen", "val_unseen"],
+                               description="validation splits: the first (val_seen) chooses the checkpoint, "
+                                           "the others are only logged")
+
+
+def checked_val_splits(owner: str, splits) -> list[str]:
+    splits = [str(s) for s in splits]
+    if not splits or splits[0] == "val_unseen" or len(set(splits)) != len(splits):
+        raise ValueError(f"[{owner}] val_splits: expected distinct splits, the first of them the one the "
+                         f"checkpoint is chosen on (val_seen; val_unseen is the reported split), got {splits}")
+    return splits

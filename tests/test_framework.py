@@ -226,6 +226,42 @@ def test_variant_settings_set_one_variant_and_fingerprint_only_it():
     Register.clear_instance_cache()
 
 
+def test_val_splits_refuse_val_unseen_as_the_choosing_split():
+    """[TrainSpeaker] / [TrainARL] val_splits: the first split chooses the checkpoint, so
+    val_unseen (the reported split) first, an empty list or a repeat is refused, naming the
+    section; a valid list is taken in order."""
+    from luigi.task_register import Register
+
+    from tasks.torch_params import checked_val_splits
+
+    assert checked_val_splits("TrainSpeaker", ("val_seen",)) == ["val_seen"]
+    assert checked_val_splits("TrainARL", ["val_seen", "val_unseen"]) == ["val_seen", "val_unseen"]
+    for bad in (["val_unseen", "val_seen"], [], ["val_seen", "val_seen"]):
+        with pytest.raises(ValueError, match=r"\[TrainARL\] val_splits"):
+            checked_val_splits("TrainARL", bad)
+    from tasks import speaker
+    Register.clear_instance_cache()
+    a, b = speaker.TrainSpeaker(variant="sas"), speaker.TrainSpeaker(variant="sas", val_splits=["val_seen"])
+    assert a.fingerprint() != b.fingerprint()  # the train log's columns differ
+    Register.clear_instance_cache()
+
+
+def test_trainings_are_scheduled_longest_first():
+    """Luigi runs SAS's trainings (the longest; seed 0 first, ARL waits on it), then ARL, then the
+    baselines', so two workers do not end on one training alone."""
+    from luigi.task_register import Register
+
+    from tasks.arl import TrainARL
+    from tasks.speaker import TrainSpeaker
+    Register.clear_instance_cache()
+    order = [TrainSpeaker(variant="sas", seed=0), TrainSpeaker(variant="sas", seed=1),
+             TrainSpeaker(variant="sas", seed=2), TrainARL(reward="cnn"),
+             TrainSpeaker(variant="speaker_follower", seed=0), TrainSpeaker(variant="speaker_follower", seed=2)]
+    prios = [t.priority for t in order]
+    assert prios == sorted(prios, reverse=True) and len(set(prios)) == len(prios)
+    Register.clear_instance_cache()
+
+
 def test_task_modules_import_each_other_without_a_cycle():
     """tasks/ modules form a DAG of imports, lazy ones included (a stage's module never needs one
     that needs it back)."""

@@ -94,11 +94,11 @@ def label_splits(viewpoints: pd.DataFrame, paths: pd.DataFrame) -> np.ndarray:
     labelled = viewpoints["room"].notna().to_numpy() & (viewpoints["room"].astype(str) != "nan").to_numpy()
     scans_of = {s: set(g) for s, g in paths.groupby("split")["scan"]}
     vs = paths[paths["split"] == "val_seen"]
-    on_val_seen = np.isin(key, _path_keys(vs)) if len(vs) else np.zeros(len(key), bool)
+    on_val_seen = pd.Index(key).isin(_path_keys(vs)) if len(vs) else np.zeros(len(key), bool)
     scan = viewpoints["scan"].to_numpy()
-    in_train = np.isin(scan, sorted(scans_of.get("train", set())))
-    in_unseen = np.isin(scan, sorted(scans_of.get("val_unseen", set())))
-    used = np.isin(scan, sorted(set(paths["scan"])))
+    in_train = pd.Index(scan).isin(sorted(scans_of.get("train", set())))
+    in_unseen = pd.Index(scan).isin(sorted(scans_of.get("val_unseen", set())))
+    used = pd.Index(scan).isin(sorted(set(paths["scan"])))
     out = np.full(len(key), "", dtype=object)
     out[labelled & ~used] = "test"
     out[labelled & in_unseen & ~in_train] = "val_unseen"
@@ -334,7 +334,7 @@ def fit_predict(p: Prepared, cfg: RoomConfig) -> tuple[np.ndarray, np.ndarray]:
     train_scans = np.unique(p.scans[train])
     if len(train_scans) < 2:  # one training house: no other house to fit its rooms on
         return full, cross
-    house = np.isin(p.scans, train_scans)
+    house = pd.Index(p.scans).isin(train_scans)
     fold_of = scan_folds(p.scans[house], cfg.folds)
     rows = np.flatnonzero(house)
     tr_fold = scan_folds(p.scans[train], cfg.folds)
@@ -476,7 +476,7 @@ def infer_rooms(viewpoints, edges, detections, paths, cfg: RoomConfig, use_label
     q["per_room_test"] = per_class(p, full, "test") if (p.split == "test").any() else []
     cov = {}
     vp_split = _viewpoint_splits(t, paths)
-    has_obj = np.isin(p.keys, _keys(detections))
+    has_obj = pd.Index(p.keys).isin(_keys(detections))
     for s, m in vp_split.items():
         cov[s] = {"viewpoints": int(m.sum()), "labelled": int((t["label"].notna().to_numpy() & m).sum()),
                   "with_objects": int((has_obj & m).sum()),
@@ -492,7 +492,7 @@ def _viewpoint_splits(t: pd.DataFrame, paths: pd.DataFrame) -> dict[str, np.ndar
     keys = _keys(t)
     out = {}
     for s, g in paths.groupby("split", sort=True):
-        out[str(s)] = np.isin(keys, _path_keys(g))
-    out["houses_without_paths"] = ~np.isin(t["scan"].to_numpy(), paths["scan"].unique())
+        out[str(s)] = pd.Index(keys).isin(_path_keys(g))
+    out["houses_without_paths"] = ~t["scan"].isin(paths["scan"].unique()).to_numpy()
     out["all"] = np.ones(len(t), bool)
     return out
