@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from pipeline.dataset.connectivity import CONNECTIVITY_SUFFIX, list_scans, read_connectivity
+from pipeline.dataset.connectivity import connectivity_file, list_scans, read_connectivity
 from pipeline.evaluation import landmarks
 from pipeline.perception import reverie
 
@@ -61,7 +61,7 @@ def main():
         boxes, _ = reverie.read_scan_boxes(bbox, scan, v, names)
         if boxes.empty:
             continue
-        ids, vis = reverie.read_visibility(d / "connectivity" / f"{scan}{CONNECTIVITY_SUFFIX}")
+        ids, vis = reverie.read_visibility(connectivity_file(d / "connectivity", scan))
         # (1) half of the viewpoints held out: is what the rule puts there within 2 m what REVERIE lists?
         listed = reverie.to_detections(boxes, mapping, top_k=10 ** 6)[0]
         held = set(sorted(listed.viewpoint.unique())[1::2])

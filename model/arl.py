@@ -739,7 +739,7 @@ def train_arl(cfg: ARLConfig, speaker_checkpoint: str | Path, train_ds: SpeakerD
 
     def beam_scores(d: SpeakerDataset) -> dict[str, float]:
         idx = d.first_item_per_path()
-        idx = idx[evenly_spaced(len(idx), cfg.val_max_paths)]  # evenly spaced, as evaluate()'s cap
+        idx = idx[evenly_spaced(len(idx), cfg.val_max_paths)]  # the same paths as evaluate()'s cap
         gen = generate(model, d, vocab, "beam", cfg.val_batch_size, cfg.decode_max_len, cfg.val_beam_width,
                        cfg.val_length_penalty, indices=idx, amp=amp)
         refs = d.references()

@@ -407,9 +407,9 @@ class PrecomputeBoxes(ShardedStage):
         from pipeline.dataset import connectivity
 
         p = self.reverie_paths()
-        graph = Path(dataset().data_dir) / "connectivity" / f"{scan}{connectivity.CONNECTIVITY_SUFFIX}"
-        far = {} if self.far_radius <= 0 else {"far_radius": self.far_radius, "objpos": str(p["objpos"]),
-                                               "connectivity": str(graph)}
+        far = {} if self.far_radius <= 0 else {
+            "far_radius": self.far_radius, "objpos": str(p["objpos"]),
+            "connectivity": str(connectivity.connectivity_file(Path(dataset().data_dir) / "connectivity", scan))}
         return ReverieBoxesScan(scan=scan, bbox_dir=str(p["bbox_dir"]), category_mapping=str(p["category_mapping"]),
                                 top_k=self.top_k, glove_source=self.glove_source, **far)
 

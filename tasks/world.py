@@ -109,7 +109,7 @@ class WriteSkyboxesScan(Stage):
 
         world = self.input_dirs()["world"]
         h = write.load_house(world, self.scan)
-        poses = skybox.load_poses(world / "connectivity" / f"{self.scan}{connectivity.CONNECTIVITY_SUFFIX}")
+        poses = skybox.load_poses(connectivity.connectivity_file(world / "connectivity", self.scan))
         files = write.write_skyboxes(h, poses, out.dir, self.face_size, self.depth_size, self.quality,
                                      self.supersample,
                                      progress=lambda d, t: self.progress(d, t, f"{self.scan} skyboxes"))
@@ -209,7 +209,7 @@ class RenderViewsScan(Stage):
         from pipeline.dataset import connectivity
 
         base = self.input_dirs()["world"] if dataset().name == "synthetic" else Path(dataset().data_dir)
-        return base / "connectivity" / f"{self.scan}{connectivity.CONNECTIVITY_SUFFIX}"
+        return connectivity.connectivity_file(base / "connectivity", self.scan)
 
     def build(self, out):
         from pipeline.world import write

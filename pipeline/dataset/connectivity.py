@@ -26,6 +26,11 @@ from pipeline.errors import InputError
 SCAN_ID_RE = re.compile(r"[A-Za-z0-9_-]+")
 
 CONNECTIVITY_SUFFIX = "_connectivity.json"
+
+
+def connectivity_file(conn_dir, scan: str) -> Path:
+    """``<conn_dir>/<scan>_connectivity.json``: the one place a graph's file name is made."""
+    return Path(conn_dir) / f"{scan}{CONNECTIVITY_SUFFIX}"
 # Released poses are orthonormal to ~5e-6 (6 printed decimals); 1e-3 leaves room for rounding.
 POSE_TOL = 1e-3
 
@@ -174,7 +179,7 @@ def read_connectivity(conn_dir, scans: Iterable[str] | None = None, progress: Pr
         check_scan_id(scan, conn_dir, None, "scans")
     vparts, eparts = [], []
     for k, scan in enumerate(scans):
-        file = conn_dir / f"{scan}{CONNECTIVITY_SUFFIX}"
+        file = connectivity_file(conn_dir, scan)
         if not file.is_file():
             raise InputError(file, None, None, f"the connectivity graph of scan {scan}", "no such file")
         ids, pos, height, included, unob = _parse_graph(file, scan)
