@@ -1,12 +1,15 @@
 """The human ceiling of Score's landmark rows on real R2R (what Score._landmarks computes for the model
 "human"): REVERIE's boxes along each path, the category vocabulary with its raw-label synonyms.
 
-Usage: .venv/bin/python bench/bench_landmarks.py [--data ../shared/data]
+Usage: .venv/bin/python bench/bench_landmarks.py [--data ../shared/data] [--generations G.parquet ...]
 
 Prints, for val_seen and val_unseen: landmark precision / recall / reference precision and mentions
 per instruction of the human references (each against the other references of its path), the
 share of instructions naming at least one visible landmark, the vocabulary size, the time, and
 the most named landmarks of val_unseen with the share of their mentions visible along the path.
+``--generations``: the same most-named line for a speaker's ``generations.parquet`` (Generate's
+output, e.g. ``artifacts/r2r/generate_sas_seed0/generations.parquet``), which shows the classes a
+speaker names where they are not visible.
 """
 from __future__ import annotations
 
@@ -30,6 +33,7 @@ SPLITS = ("val_seen", "val_unseen")
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", type=Path, default=ROOT.parent / "shared" / "data")
+    ap.add_argument("--generations", type=Path, nargs="*", default=[])
     args = ap.parse_args()
     d = args.data
     t0 = time.perf_counter()
@@ -61,14 +65,25 @@ def main():
               f"{h['landmark_ref_precision']:8.3f} {h['mentions_per_instruction']:10.2f} "
               f"{sum(named_vis) / len(named_vis):11.3f}")
         if s == "val_unseen":
-            n, ok = collections.Counter(), collections.Counter()
-            for p, ms in zip(refs.path_id, ments):
-                for m in ms:
-                    n[m] += 1
-                    ok[m] += m in along[p]
-            print("  most named (mentions, share visible):",
-                  ", ".join(f"{k} {c} ({ok[k] / c:.2f})" for k, c in n.most_common(15)))
+            print("  most named (mentions, share visible):", most_named(refs.path_id, ments, along))
+            for g in args.generations:
+                gen = pd.read_parquet(g)
+                gen = gen[gen.split == s]
+                gm = landmarks.text_mentions(gen.text, classes, terms)
+                n_vis = sum(m in along[p] for p, ms in zip(gen.path_id, gm) for m in ms)
+                n_all = sum(len(ms) for ms in gm)
+                print(f"  {g.parent.name}: {n_all / max(len(gm), 1):.2f} mentions per instruction, "
+                      f"{n_vis / max(n_all, 1):.3f} visible; most named:", most_named(gen.path_id, gm, along))
     print(f"scoring: {time.perf_counter() - t:.1f} s")
+
+
+def most_named(path_ids, mentions, along, k: int = 15) -> str:
+    n, ok = collections.Counter(), collections.Counter()
+    for p, ms in zip(path_ids, mentions):
+        for m in ms:
+            n[m] += 1
+            ok[m] += m in along[p]
+    return ", ".join(f"{c} {x} ({ok[c] / x:.2f})" for c, x in n.most_common(k))
 
 
 if __name__ == "__main__":
