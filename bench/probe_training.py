@@ -10,8 +10,9 @@ stage, into ``--out/<variant>_seed<n>`` (resumed when it is there) rather than t
 trial never touches an artifact. The stages upstream of ``TrainSpeaker`` must be complete
 (run ``All`` once). Per seed it prints the greedy val_seen BLEU-4 / METEOR / ROUGE-L / CIDEr
 against all references (pycocoevalcap, R2R tokenisation: Score's protocol), the distinct
-instructions, words and rep-4 per instruction (Score's diversity figures) and the conditioning gap
-of ``probe_conditioning.py``; then the mean over seeds. ``--decodings`` scores other decodings of
+instructions, words and rep-4 per instruction (Score's diversity figures), on real data the landmark
+precision / recall against REVERIE's objects along the path (Score's ``landmark_*`` rows) and the
+conditioning gap of ``probe_conditioning.py``; then the mean over seeds. ``--decodings`` scores other decodings of
 the same checkpoint as well (``beam<width>:<length_penalty>``, as ``probe_decoding.py``).
 val_unseen is never read: choices are made on val_seen.
 """
@@ -34,6 +35,9 @@ from pipeline.evaluation.scoring.scorer import Scorer  # noqa: E402
 from pipeline.evaluation.scoring.diversity import diversity  # noqa: E402
 from probe_conditioning import losses  # noqa: E402
 from probe_decoding import parse_decoding  # noqa: E402
+from dag.stage import dataset  # noqa: E402
+from pipeline.evaluation import landmarks  # noqa: E402
+from tasks.evaluation import Score  # noqa: E402
 from tasks.speaker import TrainSpeaker  # noqa: E402
 
 METRICS = ("BLEU-4", "METEOR", "ROUGE-L", "CIDEr")
@@ -68,6 +72,7 @@ def probe(variant: str, seed: int, sets: dict, out: Path, decodings: list[str]) 
     own, other = losses(model, val)
     refs = {str(p): list(g.text) for p, g in
             data.instructions[data.instructions.split == "val_seen"].groupby("path_id")}
+    lm = landmark_scorer(data)
     rows = []
     with Scorer(METRICS, tokenizer="r2r") as sc:
         for d in decodings:
@@ -79,11 +84,28 @@ def probe(variant: str, seed: int, sets: dict, out: Path, decodings: list[str]) 
             row = {"variant": variant, "seed": seed, "decoding": d,
                    **{m: round(100 * scores[m].value, 2) for m in METRICS},
                    "distinct": len(set(gen.values())), "paths": len(gen), "words": round(div["mean_length"], 1),
-                   "rep-4": round(100 * div["rep-4"], 1), "gap": round(other - own, 3),
+                   "rep-4": round(100 * div["rep-4"], 1), **lm(g), "gap": round(other - own, 3),
                    "seconds": round(time.perf_counter() - t0)}
             print(row, flush=True)
             rows.append(row)
     return rows
+
+
+def landmark_scorer(data):
+    """gen -> {landmark P, R} on val_seen as Score computes them (REVERIE's objects along the path);
+    {} on the embedded world, whose truth (instance buffers) is not among a speaker's inputs."""
+    d = TrainSpeaker(variant="sas").input_dirs()
+    if dataset().name == "synthetic" or "boxes" not in d:
+        return lambda gen: {}
+    paths, vis, classes, terms, _, _ = Score._landmark_context(d)
+    paths = paths[paths.split == "val_seen"]
+    ins = data.instructions[data.instructions.split == "val_seen"]
+    named = landmarks.reference_mentions(ins[["path_id", "text"]], classes, terms)
+
+    def score(gen):
+        r = landmarks.landmark_scores(gen[["path_id", "text"]], paths, vis, classes, ref_named=named, terms=terms)
+        return {"lm_P": round(100 * r["landmark_precision"], 1), "lm_R": round(100 * r["landmark_recall"], 1)}
+    return score
 
 
 def main() -> None:
@@ -101,7 +123,8 @@ def main() -> None:
     print(rows.to_string(index=False))
     for d, g in rows.groupby("decoding", sort=False):
         if len(g) > 1:
-            print("mean", d, g[list(METRICS) + ["distinct", "words", "rep-4", "gap"]].mean().round(3).to_dict())
+            cols = list(METRICS) + ["distinct", "words", "rep-4"] + [c for c in ("lm_P", "lm_R") if c in g] + ["gap"]
+            print("mean", d, g[cols].mean().round(3).to_dict())
 
 
 if __name__ == "__main__":
