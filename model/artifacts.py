@@ -14,6 +14,7 @@ Only the viewpoints asked for at construction are loaded (R2R has 10,800 viewpoi
 """
 from __future__ import annotations
 
+import functools
 from pathlib import Path
 from typing import Iterable
 
@@ -28,6 +29,14 @@ GEO = 4  # cx, cy, log1p(size), distance / 5
 
 def _key(scan, vp) -> str:
     return f"{scan}_{vp}"
+
+
+@functools.lru_cache(maxsize=None)
+def _zeros(shape, dtype) -> np.ndarray:
+    """One read-only zero array per shape: what every viewpoint without objects or encodings serves."""
+    a = np.zeros(shape, dtype)
+    a.setflags(write=False)
+    return a
 
 
 class ArtifactFeatureProvider:
@@ -57,6 +66,7 @@ class ArtifactFeatureProvider:
                       "sem": max(sem, 3), "angle": min(angle_dim, dv), "object_geo": GEO}
         self.has = {"objects": bool(self._objects), "view_sem": bool(self._view_sem),
                     "room_sem": bool(self._room_sem)}
+        self._served: dict[tuple[str, str], dict[str, np.ndarray]] = {}
 
     @property
     def dims(self) -> dict[str, int]:
@@ -117,18 +127,26 @@ class ArtifactFeatureProvider:
         return enc.shape[1]
 
     def get(self, scan: str, viewpoint: str) -> dict[str, np.ndarray]:
+        """The viewpoint's feature arrays. Built once per viewpoint and then served from a cache:
+        every step of every training item reads one, and the zero arrays and masks were rebuilt at
+        each read. Callers copy what they change (the agent frame gathers into new arrays)."""
+        got = self._served.get((scan, viewpoint))
+        if got is None:
+            got = self._served[(scan, viewpoint)] = self._build(scan, viewpoint)
+        return got
+
+    def _build(self, scan: str, viewpoint: str) -> dict[str, np.ndarray]:
         k = _key(scan, viewpoint)
         if k not in self._views:
             raise InputError(str(self.files["features"]), k, None, "features for this viewpoint", "not loaded")
         d = self._dims
         obj, omask = self._objects.get(k, (None, None))
         if obj is None:
-            obj = np.zeros((36, self.K, d["object"]), np.float32)
-            omask = np.zeros((36, self.K), bool)
+            obj, omask = _zeros((36, self.K, d["object"]), np.float32), _zeros((36, self.K), bool)
         vs = self._view_sem.get(k)
         rs = self._room_sem.get(k)
-        vs_mask = np.abs(vs).sum(1) > 0 if vs is not None else np.zeros(36, bool)
+        vs_mask = np.abs(vs).sum(1) > 0 if vs is not None else _zeros(36, bool)
         rs_mask = np.asarray(bool(np.abs(rs).sum() > 0)) if rs is not None else np.asarray(False)
         return {"views": self._views[k], "objects": obj, "object_mask": omask,
-                "view_sem": vs if vs is not None else np.zeros((36, d["sem"]), np.float32), "view_sem_mask": vs_mask,
-                "room_sem": rs if rs is not None else np.zeros(d["sem"], np.float32), "room_sem_mask": rs_mask}
+                "view_sem": vs if vs is not None else _zeros((36, d["sem"]), np.float32), "view_sem_mask": vs_mask,
+                "room_sem": rs if rs is not None else _zeros(d["sem"], np.float32), "room_sem_mask": rs_mask}

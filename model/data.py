@@ -50,6 +50,7 @@ of the wrong shape or with NaN/inf.
 """
 from __future__ import annotations
 
+import functools
 from typing import Any, Mapping, Sequence
 
 import numpy as np
@@ -85,13 +86,17 @@ def view_angle_features(dim: int, heading: np.ndarray | None = None) -> np.ndarr
     (what rounding it to a view column left) right of where the agent faces."""
     if dim % 4:
         raise ValueError(f"view_angle_features: dim must be a multiple of 4, got {dim}")
+    return _angle_features(dim, None if heading is None else agent_frame_index(heading)[1])
+
+
+def _angle_features(dim: int, resid: np.ndarray | None) -> np.ndarray:
+    """:func:`view_angle_features` from the headings' residuals (None: the panorama's frame)."""
     h, e = camera.view_angles()
-    if heading is not None:
-        _, resid = agent_frame_index(heading)
+    if resid is not None:
         h = h[None, :] - resid[:, None]
         e = np.broadcast_to(e, h.shape)
     base = np.stack([np.sin(h), np.cos(h), np.sin(e), np.cos(e)], -1)
-    return np.tile(base, dim // 4).astype(np.float32)
+    return np.tile(base.astype(np.float32), dim // 4)  # cast before tiling: the same values, 1/32 the work
 
 
 def agent_frame_index(heading: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -120,7 +125,7 @@ def to_agent_frame(steps: Sequence[Mapping[str, np.ndarray]], heading: np.ndarra
     ``angle_dim`` columns of ``views`` (the R2R angle features) are then rewritten with the
     angles relative to the agent (:func:`view_angle_features`). Keys without a view axis
     (``room_sem``, ``room_sem_mask``) are stacked as they are."""
-    idx, _ = agent_frame_index(heading)
+    idx, resid = agent_frame_index(heading)
     if len(idx) != len(steps):
         raise ValueError(f"to_agent_frame: {len(steps)} steps but {len(idx)} headings")
     out = {}
@@ -134,7 +139,7 @@ def to_agent_frame(steps: Sequence[Mapping[str, np.ndarray]], heading: np.ndarra
         else:
             out[k] = np.stack([s[k] for s in steps])
     if angle_dim:
-        out["views"][..., -angle_dim:] = view_angle_features(angle_dim, heading)
+        out["views"][..., -angle_dim:] = _angle_features(angle_dim, resid)
     return out
 
 
@@ -214,6 +219,7 @@ class SpeakerDataset(torch.utils.data.Dataset):
             raise ValueError(f"SpeakerDataset: the provider's angle part must be a multiple of 4 columns "
                              f"within the view features ({self.dims['view']}), got {self.angle_dim}")
         self._angles = view_angle_features(self.angle_dim) if self.angle_dim else None
+        self._checked: set[tuple[str, str]] = set()   # viewpoints whose features passed _features' checks
 
         # Only the paths that have instructions: a full paths table (all splits) is fine.
         used = instructions_df[["split", "path_id"]].drop_duplicates()
@@ -338,6 +344,10 @@ class SpeakerDataset(torch.utils.data.Dataset):
             "split": instr["split"].to_numpy(), "scan": self._scan[pidx], "n_steps": lens[pidx],
             "n_tokens": np.fromiter((len(t) - 1 for t in self._tokens), np.int64, count=len(self._tokens)),
             "truncated": truncated})
+        # __getitem__ reads these per item: a DataFrame column lookup costs ~0.25 ms, the array one ~0
+        self._item_instr = self.items["instr_id"].to_numpy()
+        self._item_path = self.items["path_id"].to_numpy()
+        self._item_synthetic = self.items["split"].isin(list(SYNTHETIC_SPLITS)).to_numpy()
 
     @staticmethod
     def _token_spans(iid, toks, chunk, T) -> np.ndarray:
@@ -376,6 +386,11 @@ class SpeakerDataset(torch.utils.data.Dataset):
 
     def _features(self, scan: str, vp: str) -> dict[str, np.ndarray]:
         feats = self.provider.get(scan, vp)
+        if (scan, vp) in self._checked:
+            # checked at its first read: a provider serves fixed arrays, and repeating the checks
+            # (shapes, finiteness, angle columns) cost ~3/4 of a step's read in every training batch
+            return {k: np.asarray(feats[k]).astype(bool if k.endswith("mask") else np.float32, copy=False)
+                    for k in FEATURE_KEYS}
         where = getattr(self.provider, "name", type(self.provider).__name__)
         out = {}
         for k in FEATURE_KEYS:
@@ -398,6 +413,7 @@ class SpeakerDataset(torch.utils.data.Dataset):
                 raise InputError(where, f"{scan}_{vp}", f"views[:, -{self.angle_dim}:]",
                                  "the R2R angle features of the 36 views (provider dims 'angle')",
                                  f"values up to {dev:.3g} away from them")
+        self._checked.add((scan, vp))
         return out
 
     def __getitem__(self, i: int) -> dict[str, Any]:
@@ -406,9 +422,8 @@ class SpeakerDataset(torch.utils.data.Dataset):
         steps = [self._features(scan, vp) for vp in self._vps[p]]
         item = to_agent_frame(steps, self._headings[p], self.angle_dim)
         item.update(actions=self._actions[p], heading=self._headings[p], tokens=self._tokens[i],
-                    tal_span=self._spans[i], instr_id=self.items["instr_id"].iat[i],
-                    path_id=self.items["path_id"].iat[i],
-                    synthetic=self.items["split"].iat[i] in SYNTHETIC_SPLITS)
+                    tal_span=self._spans[i], instr_id=self._item_instr[i], path_id=self._item_path[i],
+                    synthetic=bool(self._item_synthetic[i]))
         return item
 
 
@@ -504,7 +519,8 @@ def random_batch(cfg, batch_size: int = 8, n_steps: int = 7, n_tokens: int = 80,
     }
 
 
-def _is_word(tok: str) -> bool:
+@functools.lru_cache(maxsize=65536)
+def _is_word(tok: str) -> bool:  # cached: called for every token of every instruction and sub-instruction
     return any(c.isalnum() for c in tok)
 
 

@@ -12,6 +12,7 @@ entries. Ids 0..3 are ``<PAD> <UNK> <BOS> <EOS>``.
 """
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import re
@@ -29,17 +30,22 @@ _SPLIT = re.compile(r"(\W+)")
 _PUNCT = frozenset(string.punctuation)
 
 
+@functools.lru_cache(maxsize=65536)
+def _piece_tokens(piece: str) -> tuple[str, ...]:
+    """Tokens of one piece of the split (cached: the same few thousand pieces recur in every text)."""
+    piece = piece.strip()
+    if not piece:
+        return ()
+    if all(c in _PUNCT for c in piece) and any(c != "." for c in piece):
+        return tuple(piece)
+    return (piece,)
+
+
 def tokenize(text: str) -> list[str]:
     """R2R tokens of one instruction (see module docstring)."""
     out: list[str] = []
     for piece in _SPLIT.split(text.strip().lower()):
-        piece = piece.strip()
-        if not piece:
-            continue
-        if all(c in _PUNCT for c in piece) and any(c != "." for c in piece):
-            out.extend(piece)
-        else:
-            out.append(piece)
+        out.extend(_piece_tokens(piece))
     return out
 
 

@@ -163,6 +163,36 @@ def test_turning_the_agent_alone_changes_inputs_and_logits(world):
     assert not torch.allclose(start["actions"][:, 0], b["actions"][:, 0])
 
 
+def test_an_item_read_again_is_the_item_first_read(world):
+    """A viewpoint's features are checked at their first read and served unchecked after it: the
+    second read of every item (and a fresh dataset's first) gives the same arrays."""
+    ds = dataset(world)
+    first = [ds[i] for i in range(len(ds))]
+    again = [ds[i] for i in range(len(ds))]
+    fresh = dataset(world)
+    for a, b, c in zip(first, again, [fresh[i] for i in range(len(fresh))]):
+        assert a.keys() == b.keys() == c.keys()
+        for k in a:
+            for x in (b[k], c[k]):
+                assert np.array_equal(np.asarray(a[k]), np.asarray(x)) and np.asarray(a[k]).dtype == np.asarray(x).dtype, k
+    assert len(ds._checked) == len({(s, v) for s, p in zip(world["paths"]["scan"], world["paths"]["path"]) for v in p})
+
+
+def test_a_bad_feature_is_refused_at_its_first_read(world):
+    prov = world["provider"]
+    key = next(iter(prov._arrays))
+    arrays = {k: dict(v) for k, v in prov._arrays.items()}
+    arrays[key]["views"] = arrays[key]["views"].copy()
+    arrays[key]["views"][0, 0] = np.nan
+    ds = dataset(world, provider=ArrayFeatureProvider(arrays, prov.dims))
+    p = int(np.flatnonzero([key[1] in path for path in ds._vps])[0])
+    i = int(np.flatnonzero(ds._pidx == p)[0])
+    with pytest.raises(InputError, match="finite"):
+        ds[i]
+    with pytest.raises(InputError, match="finite"):  # not cached as checked after a refusal
+        ds[i]
+
+
 def test_to_agent_frame_keeps_keys_without_a_view_axis():
     rng = np.random.default_rng(0)
     steps = [{"views": rng.standard_normal((36, 12), dtype=np.float32), "view_sem_mask": rng.random(36) < 0.5,

@@ -259,6 +259,9 @@ def test_trainings_are_scheduled_longest_first():
              TrainSpeaker(variant="speaker_follower", seed=0), TrainSpeaker(variant="speaker_follower", seed=2)]
     prios = [t.priority for t in order]
     assert prios == sorted(prios, reverse=True) and len(set(prios)) == len(prios)
+    # the parsing that only Score reads runs before them, not beside the last training
+    from tasks.language import ParseActions
+    assert ParseActions().priority > prios[0]
     Register.clear_instance_cache()
 
 

@@ -67,6 +67,29 @@ def test_tokenize_r2r_convention():
         "door", "'", "s", "end", "."]
 
 
+def test_tokenize_is_the_uncached_rule():
+    """tokenize caches the tokens of each piece of the split; the rule written out per character
+    gives the same tokens on every kind of piece (words, runs of dots, mixed punctuation, spaces)."""
+    import re
+    import string
+
+    def rule(text):
+        out = []
+        for piece in re.split(r"(\W+)", text.strip().lower()):
+            piece = piece.strip()
+            if piece and all(c in string.punctuation for c in piece) and any(c != "." for c in piece):
+                out.extend(piece)
+            elif piece:
+                out.append(piece)
+        return out
+
+    rng = np.random.default_rng(0)
+    alphabet = list("abcXYZ019 .,!?'-_()\t\n") + ["...", "  ", "e\u0301", "\u00e9", "--"]
+    texts = ["".join(rng.choice(alphabet, rng.integers(0, 30))) for _ in range(3000)]
+    for t in texts + texts:  # twice: the second pass is served from the cache
+        assert tokenize(t) == rule(t), t
+
+
 @needs_data
 def test_vocab_r2r_train_matches_published():
     v = Vocab.from_r2r_json(DATA / "R2R" / "R2R_train.json")
