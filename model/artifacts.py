@@ -33,7 +33,8 @@ def _key(scan, vp) -> str:
 
 @functools.lru_cache(maxsize=None)
 def _zeros(shape, dtype) -> np.ndarray:
-    """One read-only zero array per shape: what every viewpoint without objects or encodings serves."""
+    """One read-only zero array per shape: what every viewpoint without objects or encodings serves
+    (SpeakerDataset keeps each viewpoint's arrays, so a fresh zero array per viewpoint would add up)."""
     a = np.zeros(shape, dtype)
     a.setflags(write=False)
     return a
@@ -66,7 +67,6 @@ class ArtifactFeatureProvider:
                       "sem": max(sem, 3), "angle": min(angle_dim, dv), "object_geo": GEO}
         self.has = {"objects": bool(self._objects), "view_sem": bool(self._view_sem),
                     "room_sem": bool(self._room_sem)}
-        self._served: dict[tuple[str, str], dict[str, np.ndarray]] = {}
 
     @property
     def dims(self) -> dict[str, int]:
@@ -127,15 +127,6 @@ class ArtifactFeatureProvider:
         return enc.shape[1]
 
     def get(self, scan: str, viewpoint: str) -> dict[str, np.ndarray]:
-        """The viewpoint's feature arrays. Built once per viewpoint and then served from a cache:
-        every step of every training item reads one, and the zero arrays and masks were rebuilt at
-        each read. Callers copy what they change (the agent frame gathers into new arrays)."""
-        got = self._served.get((scan, viewpoint))
-        if got is None:
-            got = self._served[(scan, viewpoint)] = self._build(scan, viewpoint)
-        return got
-
-    def _build(self, scan: str, viewpoint: str) -> dict[str, np.ndarray]:
         k = _key(scan, viewpoint)
         if k not in self._views:
             raise InputError(str(self.files["features"]), k, None, "features for this viewpoint", "not loaded")

@@ -219,7 +219,10 @@ class SpeakerDataset(torch.utils.data.Dataset):
             raise ValueError(f"SpeakerDataset: the provider's angle part must be a multiple of 4 columns "
                              f"within the view features ({self.dims['view']}), got {self.angle_dim}")
         self._angles = view_angle_features(self.angle_dim) if self.angle_dim else None
-        self._checked: set[tuple[str, str]] = set()   # viewpoints whose features passed _features' checks
+        # each viewpoint's features once they passed _features' checks: a provider serves fixed
+        # arrays, and repeating the checks (shapes, finiteness, angle columns) at every read was
+        # ~3/4 of a step's cost in every training batch
+        self._checked: dict[tuple[str, str], dict[str, np.ndarray]] = {}
 
         # Only the paths that have instructions: a full paths table (all splits) is fine.
         used = instructions_df[["split", "path_id"]].drop_duplicates()
@@ -385,12 +388,10 @@ class SpeakerDataset(torch.utils.data.Dataset):
         return np.flatnonzero(~self.items["path_id"].duplicated().to_numpy())
 
     def _features(self, scan: str, vp: str) -> dict[str, np.ndarray]:
+        got = self._checked.get((scan, vp))
+        if got is not None:
+            return got
         feats = self.provider.get(scan, vp)
-        if (scan, vp) in self._checked:
-            # checked at its first read: a provider serves fixed arrays, and repeating the checks
-            # (shapes, finiteness, angle columns) cost ~3/4 of a step's read in every training batch
-            return {k: np.asarray(feats[k]).astype(bool if k.endswith("mask") else np.float32, copy=False)
-                    for k in FEATURE_KEYS}
         where = getattr(self.provider, "name", type(self.provider).__name__)
         out = {}
         for k in FEATURE_KEYS:
@@ -413,7 +414,7 @@ class SpeakerDataset(torch.utils.data.Dataset):
                 raise InputError(where, f"{scan}_{vp}", f"views[:, -{self.angle_dim}:]",
                                  "the R2R angle features of the 36 views (provider dims 'angle')",
                                  f"values up to {dev:.3g} away from them")
-        self._checked.add((scan, vp))
+        self._checked[(scan, vp)] = out
         return out
 
     def __getitem__(self, i: int) -> dict[str, Any]:
